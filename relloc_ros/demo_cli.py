@@ -1,0 +1,56 @@
+"""Command-line demo without ROS: every estimator on a default scenario, against the truth and the CRLB."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from .crlb import crlb
+from .geometry import rotation_angle_rad
+from .noise import NoiseModel
+from .scenario import TRAJECTORIES, make_scenario, simulate
+from .sdr import METHODS, estimate
+
+
+def _fmt(v: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x:8.4f}" for x in v) + "]"
+
+
+def run(trajectory: str, level_db: float, eta: float, n: int, seed: int) -> None:
+    """Print truth, estimate, error and sqrt(CRLB) for each method."""
+    sc = make_scenario(trajectory)
+    noise = NoiseModel.from_db(level_db, eta=eta)
+    w = simulate(sc, noise, np.random.default_rng(seed)).head(n)
+    print(f"scenario {trajectory}: {sc.description}")
+    print(f"noise {level_db:+.0f} dB (range std {np.sqrt(noise.kappa_m2):.3f} m), eta {eta}, N = {n}, seed {seed}")
+    print(f"truth      phi_rad {_fmt(sc.pose.phi_rad)}  t_m {_fmt(sc.pose.t_m)}")
+    bounds = {
+        False: crlb(sc.pose, sc.p1_m[:n], sc.p2_m[:n], noise, False),
+        True: crlb(sc.pose, sc.p1_m[:n], sc.p2_m[:n], noise, True),
+    }
+    for method in METHODS:
+        e = estimate(method, w, noise)
+        b = bounds[method == "sdr_toa_aoa"]
+        print(
+            f"{method:11s} phi_rad {_fmt(e.phi_rad)}  t_m {_fmt(e.t_m)}\n"
+            f"{'':11s} error rot {rotation_angle_rad(e.R, sc.pose.R):.4f} rad, t {np.linalg.norm(e.t_m - sc.pose.t_m):.4f} m;"
+            f" sqrt(CRLB) rot {b.rmse_phi_rad:.4f} rad, t {b.rmse_t_m:.4f} m;"
+            f" eig ratio {e.eig_ratio:.1e}, {e.solve_time_s * 1e3:.1f} ms"
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: ``python -m relloc_ros.demo_cli [--trajectory s2] ...``."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--trajectory", default="s2", choices=sorted(TRAJECTORIES))
+    ap.add_argument("--noise-db", type=float, default=-20.0)
+    ap.add_argument("--eta", type=float, default=0.3)
+    ap.add_argument("--samples", type=int, default=25)
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args(argv)
+    run(a.trajectory, a.noise_db, a.eta, a.samples, a.seed)
+
+
+if __name__ == "__main__":
+    main()

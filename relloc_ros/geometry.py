@@ -1,0 +1,113 @@
+"""SO(3) maps: hat/vee, exp/log, projection onto SO(3), quaternions.
+
+Rotation vectors ``phi_rad`` are axis * angle (rad). Quaternions are scalar-last
+``(x, y, z, w)`` as in ROS ``geometry_msgs/Quaternion`` and scipy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "GeometryError",
+    "hat",
+    "vee",
+    "so3_exp",
+    "so3_log",
+    "is_so3",
+    "project_to_so3",
+    "quat_from_matrix",
+    "matrix_from_quat",
+    "rotation_angle_rad",
+]
+
+
+class GeometryError(ValueError):
+    """Raised when an input is not a valid vector, skew matrix or rotation."""
+
+
+def _as_vec3(v: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise GeometryError(f"{name} must have shape (3,), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise GeometryError(f"{name} must be finite, got {a}")
+    return a
+
+
+def _as_mat3(m: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(m, dtype=float)
+    if a.shape != (3, 3):
+        raise GeometryError(f"{name} must have shape (3, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise GeometryError(f"{name} must be finite")
+    return a
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Skew matrix ``[v]x`` with ``hat(a) @ b == cross(a, b)``."""
+    x, y, z = _as_vec3(v, "v")
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def vee(m: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat`; raises if ``m`` is not skew-symmetric (tol 1e-9)."""
+    a = _as_mat3(m, "m")
+    if not np.allclose(a, -a.T, atol=1e-9):
+        raise GeometryError("m must be skew-symmetric")
+    return np.array([a[2, 1], a[0, 2], a[1, 0]])
+
+
+def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``exp([phi]x)`` of a rotation vector (rad)."""
+    return Rotation.from_rotvec(_as_vec3(phi_rad, "phi_rad")).as_matrix()
+
+
+def is_so3(r: np.ndarray, atol: float = 1e-6) -> bool:
+    """True when ``r`` is orthonormal with determinant +1 within ``atol``."""
+    a = np.asarray(r, dtype=float)
+    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+        return False
+    return bool(np.allclose(a.T @ a, np.eye(3), atol=atol) and abs(np.linalg.det(a) - 1.0) < atol)
+
+
+def so3_log(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad, angle in [0, pi]) of a rotation matrix."""
+    a = _as_mat3(r, "r")
+    if not is_so3(a, atol=1e-5):
+        raise GeometryError("r is not a rotation matrix (R^T R != I or det != +1)")
+    return Rotation.from_matrix(a).as_rotvec()
+
+
+def project_to_so3(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation in Frobenius norm: ``U diag(1, 1, det(U V^T)) V^T``."""
+    a = _as_mat3(m, "m")
+    u, _, vt = np.linalg.svd(a)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def quat_from_matrix(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix."""
+    a = _as_mat3(r, "r")
+    if not is_so3(a, atol=1e-5):
+        raise GeometryError("r is not a rotation matrix")
+    q = Rotation.from_matrix(a).as_quat()
+    return -q if q[3] < 0 else q
+
+
+def matrix_from_quat(q_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a quaternion ``(x, y, z, w)``; it must be unit within 1e-3."""
+    q = np.asarray(q_xyzw, dtype=float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise GeometryError(f"quaternion must be 4 finite numbers, got {q}")
+    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        raise GeometryError(f"quaternion must be unit length, |q| = {np.linalg.norm(q):.6f}")
+    return Rotation.from_quat(q).as_matrix()
+
+
+def rotation_angle_rad(r_a: np.ndarray, r_b: np.ndarray) -> float:
+    """Geodesic angle (rad) between two rotations, ``|log(R_a^T R_b)|``."""
+    c = (np.trace(_as_mat3(r_a, "r_a").T @ _as_mat3(r_b, "r_b")) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))

@@ -1,0 +1,64 @@
+"""relloc_ros: ament_python package; also installs with pip (ROS from PyPI wheels via the ``ros`` extra).
+
+Versions that matter are pinned here and nowhere else.
+"""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "relloc_ros"
+
+INSTALL_REQUIRES = [
+    "numpy==2.4.6",
+    "scipy==1.17.1",
+    "cvxpy==1.9.3",
+    "clarabel==0.11.1",
+    "matplotlib==3.11.2",
+    "mcap==1.6.0",
+    "mcap-ros2-support==0.6.0",
+    "rosbags==0.11.9",
+    "tqdm==4.70.1",
+]
+EXTRAS = {
+    # ROS 2 Jazzy from PyPI wheels; leave out in a workspace with ROS from apt.
+    "ros": [
+        "ros-jazzy-rclpy==7.1.6",
+        "ros-jazzy-common-interfaces==5.3.6",
+        "ros-jazzy-rmw-fastrtps-cpp==8.4.3",
+    ],
+    "test": [
+        "pytest==9.2.0",
+        "ruff==0.17.7",
+        "colcon-core==0.21.3",
+        "colcon-ros==0.5.0",
+        "colcon-python-setup-py==0.2.9",
+        "colcon-bash==0.5.0",
+        "catkin-pkg==1.1.1",
+    ],
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/bags", sorted(glob("bags/*/*.mcap") + glob("bags/*/*.yaml"))),
+    ],
+    install_requires=INSTALL_REQUIRES,
+    extras_require=EXTRAS,
+    python_requires=">=3.10",
+    zip_safe=True,
+    maintainer="relloc_ros developers",
+    maintainer_email="relloc@example.com",
+    description="Relative pose of two UAVs from TOA/AOA: SDR estimators, CRLB, ROS 2 nodes",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "relloc_demo_cli = relloc_ros.demo_cli:main",
+        ],
+    },
+)
