@@ -32,9 +32,10 @@ def run(trajectory: str, level_db: float, eta: float, n: int, seed: int) -> None
     for method in METHODS:
         e = estimate(method, w, noise)
         b = bounds[method == "sdr_toa_aoa"]
+        err_rad, err_m = rotation_angle_rad(e.R, sc.pose.R), float(np.linalg.norm(e.t_m - sc.pose.t_m))
         print(
             f"{method:11s} phi_rad {_fmt(e.phi_rad)}  t_m {_fmt(e.t_m)}\n"
-            f"{'':11s} error rot {rotation_angle_rad(e.R, sc.pose.R):.4f} rad, t {np.linalg.norm(e.t_m - sc.pose.t_m):.4f} m;"
+            f"{'':11s} error rot {err_rad:.4f} rad, t {err_m:.4f} m;"
             f" sqrt(CRLB) rot {b.rmse_phi_rad:.4f} rad, t {b.rmse_t_m:.4f} m;"
             f" eig ratio {e.eig_ratio:.1e}, {e.solve_time_s * 1e3:.1f} ms"
         )

@@ -156,7 +156,7 @@ def dead_reckon(p0_m: np.ndarray, v_mps: np.ndarray, stamps_s: np.ndarray) -> np
 # the lifted TOA relaxation then is not tight: the curved paths below carry a
 # gentle weave (2-3 m, 0.2-0.4 Hz) so that every component is a distinct signal.
 def _weave(ts: np.ndarray, amp_m: tuple, omega_radps: tuple, phase_rad: tuple) -> np.ndarray:
-    return np.stack([a * np.sin(w * ts + p) for a, w, p in zip(amp_m, omega_radps, phase_rad)], 1)
+    return np.stack([a * np.sin(w * ts + p) for a, w, p in zip(amp_m, omega_radps, phase_rad, strict=True)], 1)
 
 
 def _s1(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,7 +203,7 @@ TRAJECTORIES: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]] =
 
 _DEGENERATE = {
     "s1": "unobservable: constant relative position, constant ranges (singular Fisher information)",
-    "s4": "TOA-only mirror ambiguity: each track is planar, so the pose reflected in UAV 1's plane gives the same ranges",
+    "s4": "TOA-only mirror ambiguity: each track is planar; the pose reflected in UAV 1's plane gives the same ranges",
 }
 
 

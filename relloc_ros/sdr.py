@@ -168,7 +168,8 @@ class _Scaled:
 def _scale(w: Window) -> _Scaled:
     c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
     q1, q2 = w.p1_m - c1, w.p2_m - c2
-    length = float(max(np.sqrt(np.mean(w.d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
+    rms = [np.sqrt(np.mean(w.d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))]
+    length = float(max(rms))
     return _Scaled(q1 / length, q2 / length, w.d_m / length, c1, c2, length)
 
 
@@ -304,6 +305,7 @@ def _solve_toa(
     structure = toa_structure(kind)
     weights = np.ones(w.n)
     solver_time = 0.0
+    R, t = np.eye(3), np.zeros(3)
     for k in range(passes):
         if k > 0:
             weights = _toa_weights(sc, R, t, noise or NoiseModel())
@@ -358,6 +360,7 @@ def sdr_toa_aoa(
     structure = aoa_structure(constraints)
     W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
     solver_time = 0.0
+    R, t = np.eye(3), np.zeros(3)
     for k in range(2):
         if k > 0:
             W = aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
