@@ -58,7 +58,14 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "relloc_demo_cli = relloc_ros.demo_cli:main",
+            "estimator = relloc_ros.ros.estimator:main",
+            "simulator = relloc_ros.ros.simulator:main",
+            "demo = relloc_ros.ros.demo:main",
+            "record = relloc_ros.ros.bag:record_main",
+            "replay = relloc_ros.ros.bag:replay_main",
+            "evaluate = relloc_ros.evaluate:main",
+            "experiments = relloc_ros.experiments:main",
+            "demo_cli = relloc_ros.demo_cli:main",
         ],
     },
 )
