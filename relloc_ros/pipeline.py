@@ -67,8 +67,13 @@ def ros_covariance(bound: Crlb) -> np.ndarray:
     return 0.5 * (c + c.T)
 
 
-def solve_window(method: str, w: Window, noise: NoiseModel, constraints: str = "tight") -> WindowResult:
+def solve_window(
+    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True
+) -> WindowResult:
     """Estimate the pose of one window and attach the CRLB covariance and a status.
+
+    ``refine`` asks for the maximum-likelihood refinement of the SDR answer
+    (issue 6, being added in ``relloc_ros.refine``); the raw SDR answer stays in ``sdr``.
 
     Raises:
         ValueError: unknown method or an invalid window (see ``validate_window``).
