@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import hat
+from .geometry import hat, hat_batch
 from .noise import NoiseModel
 from .scenario import Pose
 
@@ -46,12 +46,12 @@ def measurement_jacobians(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray) -> tup
     d = np.linalg.norm(g, axis=1)
     gh = g / d[:, None]
     n = d.shape[0]
-    hat_rp2 = np.array([hat(v) for v in Rp2])
+    hat_rp2 = hat_batch(Rp2)
     Jd = np.zeros((n, 6))
     Jd[:, :3] = -np.einsum("ni,nij->nj", gh, hat_rp2)
     Jd[:, 3:] = gh
     P = np.eye(3)[None] - np.einsum("ni,nj->nij", gh, gh)
-    hat_gh = np.array([hat(v) for v in gh])
+    hat_gh = hat_batch(gh)
     Ju = np.zeros((n, 3, 6))
     Ju[:, :, :3] = np.einsum("ji,njk->nik", pose.R, hat_gh - np.einsum("nij,njk->nik", P, hat_rp2) / d[:, None, None])
     Ju[:, :, 3:] = np.einsum("ji,njk->nik", pose.R, P) / d[:, None, None]

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 __all__ = [
     "GeometryError",
     "hat",
+    "hat_batch",
     "vee",
     "so3_exp",
     "so3_log",
@@ -49,6 +50,15 @@ def hat(v: np.ndarray) -> np.ndarray:
     """Skew matrix ``[v]x`` with ``hat(a) @ b == cross(a, b)``."""
     x, y, z = _as_vec3(v, "v")
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def hat_batch(v: np.ndarray) -> np.ndarray:
+    """Skew matrices of the rows of ``v`` (N, 3) -> (N, 3, 3); no validation (hot path)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
 
 
 def vee(m: np.ndarray) -> np.ndarray:

@@ -91,14 +91,14 @@ class SdpStructure:
         self._tol = tol
         self._local = threading.local()
 
-    def _settings(self) -> clarabel.DefaultSettings:
+    def _settings(self, tol: float) -> clarabel.DefaultSettings:
         s = clarabel.DefaultSettings()
         s.verbose = False
         s.presolve_enable = False
         s.chordal_decomposition_enable = False
-        s.tol_gap_abs = self._tol
-        s.tol_gap_rel = self._tol
-        s.tol_feas = self._tol
+        s.tol_gap_abs = tol
+        s.tol_gap_rel = tol
+        s.tol_feas = tol
         s.max_iter = 100
         return s
 
@@ -115,19 +115,27 @@ class SdpStructure:
         X[self._ju, self._iu] = z
         return X
 
-    def solve(self, D: np.ndarray, cached: bool = True) -> SdpSolution:
-        """Solve for symmetric cost ``D``; ``cached=False`` builds a new solver (baseline).
+    def solve(self, D: np.ndarray, cached: bool = True, tol: float | None = None) -> SdpSolution:
+        """Solve for symmetric cost ``D``.
+
+        Args:
+            D: symmetric ``n x n`` cost (scaled internally to max |D| = 1).
+            cached: reuse this thread's solver for this tolerance, updating only
+                the cost; ``False`` builds a new Clarabel solver (the baseline).
+            tol: gap and feasibility tolerance (default: the structure's).
 
         Raises:
             SdpError: when Clarabel does not report Solved or AlmostSolved.
         """
+        tol = self._tol if tol is None else float(tol)
         scale = float(np.max(np.abs(D))) or 1.0
         q = self.cost_vector(D / scale)
-        solver = getattr(self._local, "solver", None) if cached else None
+        solvers = self._local.__dict__.setdefault("solvers", {})
+        solver = solvers.get(tol) if cached else None
         if solver is None:
-            solver = clarabel.DefaultSolver(self._P, q, self._A, self._b, self._cones, self._settings())
+            solver = clarabel.DefaultSolver(self._P, q, self._A, self._b, self._cones, self._settings(tol))
             if cached:
-                self._local.solver = solver
+                solvers[tol] = solver
         else:
             solver.update(q=q)
         t0 = time.perf_counter()

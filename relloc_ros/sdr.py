@@ -5,7 +5,9 @@ TOA lifting (NOTES.md): ``x = [vec(R); t; s = R^T t; tau = |t|^2]`` (16), with
 ``-2 (p2 kron p1)^T vec(R) - 2 p1^T t + 2 p2^T s + tau = d^2 - |p1|^2 - |p2|^2``.
 
 TOA-AOA lifting: ``x_H = [vec(R); t]`` (12), ``X_H`` 13 x 13, per sample the
-three rows ``((d u - p2)^T kron I3) vec(R) - t = -p1``.
+three rows ``((d u - p2)^T kron I3) vec(R) - t = -p1``. ``t`` is unconstrained,
+so it is eliminated exactly (Schur complement of the cost): the SDP solved is
+10 x 10 over ``[vec(R); 1]`` and ``t`` follows from ``R`` in closed form.
 
 ``vec`` is column-major. Constraint sets: ``"tight"`` (default: ``R^T R = I``,
 ``R R^T = I``, the det = +1 cross products for columns and rows, and for TOA
@@ -23,7 +25,7 @@ from functools import cache
 
 import numpy as np
 
-from .geometry import hat, project_to_so3, so3_exp, so3_log
+from .geometry import hat, hat_batch, project_to_so3, so3_log
 from .noise import NoiseModel
 from .scenario import Window, validate_window
 from .sdp import Monomials, SdpSolution, SdpStructure
@@ -42,6 +44,19 @@ __all__ = [
 
 CONSTRAINT_SETS = ("tight", "paper")
 MIN_SAMPLES = 6
+#: Clarabel tolerances (weight pass, polished final pass, unpolished final pass). The TOA
+#: problem is ill-conditioned (the lifted rows of a 5 s smooth window span few directions):
+#: a loose tolerance there lands the polish in another basin, so TOA stays tight.
+TOA_TOLS = (1e-6, 1e-9, 1e-9)
+#: The reduced 10 x 10 TOA-AOA problem is well conditioned: the polish absorbs 1e-6.
+AOA_TOLS = (1e-4, 1e-6, 1e-9)
+
+
+def _pass_tol(tols: tuple[float, float, float], final: bool, polish: bool) -> float:
+    """Loose for passes that only set weights, tight for the answer."""
+    if not final:
+        return tols[0]
+    return tols[1] if polish else tols[2]
 
 # index layout of the lifted vectors
 _R = np.arange(9).reshape(3, 3, order="F")  # _R[i, j] = index of R_ij in vec(R)
@@ -142,12 +157,25 @@ def toa_structure(kind: str = "tight") -> SdpStructure:
 
 @cache
 def aoa_structure(kind: str = "tight") -> SdpStructure:
-    """The cached 13 x 13 TOA-AOA SDP for a constraint set."""
+    """The cached 10 x 10 rotation SDP of TOA-AOA (``t`` eliminated) for a constraint set."""
     _check_kind(kind)
-    one = 12
+    one = 9
     cons = _rotation_constraints(one, kind)
     cons.append(({(one, one): 1.0}, 1.0))
-    return SdpStructure(13, cons)
+    return SdpStructure(10, cons)
+
+
+def eliminate_translation(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce the 13 x 13 cost over ``[r; t; 1]`` to 10 x 10 over ``[r; 1]``.
+
+    Returns the reduced cost and ``G`` (3 x 10) with ``t*(r) = G @ [r; 1]``.
+    """
+    keep = np.r_[0:9, 12]
+    Dtt = D[9:12, 9:12]
+    Dtz = D[9:12][:, keep]
+    G = -np.linalg.solve(Dtt, Dtz)
+    Dzz = D[np.ix_(keep, keep)]
+    return Dzz + Dtz.T @ G, G
 
 
 # ------------------------------------------------------------------ scaling
@@ -208,7 +236,7 @@ def _cost_matrix_blocks(A: np.ndarray, b: np.ndarray, W: np.ndarray) -> np.ndarr
 
 
 def _extract(sol: SdpSolution) -> tuple[np.ndarray, np.ndarray, float]:
-    """R (projected onto SO(3)), the scaled t and the eigenvalue ratio from X."""
+    """R (projected onto SO(3)), the entries 9:12 (scaled t for TOA) and the eigenvalue ratio of X."""
     evals, evecs = np.linalg.eigh(sol.X)
     v = evecs[:, -1]
     ratio = float(max(evals[-2], 0.0) / evals[-1]) if evals[-1] > 0 else 1.0
@@ -234,6 +262,15 @@ def _lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return y, J
 
 
+def _exp_fast(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula without validation (hot path of the polish)."""
+    th = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+
+
 def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss-Newton on SO(3) x R^3; ``residual(R, t) -> (r, J)`` with J over (dtheta, dt)."""
     r, J = residual(R, t)
@@ -243,13 +280,14 @@ def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tu
         H = J.T @ J
         g = J.T @ r
         step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-        R_new, t_new = so3_exp(step[:3]) @ R, t + step[3:]
+        R_new, t_new = _exp_fast(step[:3]) @ R, t + step[3:]
         r_new, J_new = residual(R_new, t_new)
         cost_new = float(r_new @ r_new)
         if cost_new <= cost:
+            converged = cost - cost_new <= 1e-12 * cost or np.linalg.norm(step) < 1e-10
             R, t, r, J, cost = R_new, t_new, r_new, J_new, cost_new
             lam = max(lam / 10, 1e-12)
-            if np.linalg.norm(step) < 1e-12:
+            if converged:
                 break
         else:
             lam *= 100
@@ -277,7 +315,7 @@ def polish_aoa(wv: np.ndarray, p1: np.ndarray, W: np.ndarray, R: np.ndarray, t: 
         Rw = wv @ R_.T
         r = Rw - t_ + p1
         J = np.zeros((r.shape[0], 3, 6))
-        J[:, :, :3] = -np.array([hat(v) for v in Rw])
+        J[:, :, :3] = -hat_batch(Rw)
         J[:, :, 3:] = -np.eye(3)
         Lt = np.transpose(L, (0, 2, 1))
         return np.einsum("nij,nj->ni", Lt, r).ravel(), np.einsum("nij,njk->nik", Lt, J).reshape(-1, 6)
@@ -309,11 +347,12 @@ def _solve_toa(
     for k in range(passes):
         if k > 0:
             weights = _toa_weights(sc, R, t, noise or NoiseModel())
-        sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached)
+        tol = _pass_tol(TOA_TOLS, k == passes - 1, polish)
+        sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached, tol=tol)
         solver_time += sol.solve_time_s
         R, t, ratio = _extract(sol)
-        if polish:
-            R, t = polish_toa(A, b, weights, R, t)
+    if polish:  # on the last pass only: earlier passes only set the weights
+        R, t = polish_toa(A, b, weights, R, t)
     R, t_m = sc.pose_m(R, t)
     return Estimate(method, R, t_m, so3_log(R), sol.status, ratio, time.perf_counter() - t_start, solver_time, passes)
 
@@ -328,7 +367,11 @@ def sdr_toa_raw(w: Window, constraints: str = "tight", cached: bool = True, poli
 
 
 def sdr_toa(
-    w: Window, noise: NoiseModel, constraints: str = "tight", cached: bool = True, polish: bool = True
+    w: Window,
+    noise: NoiseModel,
+    constraints: str = "tight",
+    cached: bool = True,
+    polish: bool = True,
 ) -> Estimate:
     """SDR-TOA (Algorithm 1): ``W = I``, then reweighted with distances of the first estimate."""
     return _solve_toa(w, noise, 2, constraints, "sdr_toa", cached, polish)
@@ -349,7 +392,11 @@ def aoa_weights(sc_p1: np.ndarray, sc_p2: np.ndarray, u: np.ndarray, R: np.ndarr
 
 
 def sdr_toa_aoa(
-    w: Window, noise: NoiseModel, constraints: str = "tight", cached: bool = True, polish: bool = True
+    w: Window,
+    noise: NoiseModel,
+    constraints: str = "tight",
+    cached: bool = True,
+    polish: bool = True,
 ) -> Estimate:
     """SDR-TOA-AOA (Algorithm 2): ``W_H = I``, then reweighted with the first estimate."""
     t_start = time.perf_counter()
@@ -364,11 +411,13 @@ def sdr_toa_aoa(
     for k in range(2):
         if k > 0:
             W = aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
-        sol = structure.solve(_cost_matrix_blocks(A, b, W), cached=cached)
+        D_red, G = eliminate_translation(_cost_matrix_blocks(A, b, W))
+        sol = structure.solve(D_red, cached=cached, tol=_pass_tol(AOA_TOLS, k == 1, polish))
         solver_time += sol.solve_time_s
-        R, t, ratio = _extract(sol)
-        if polish:
-            R, t = polish_aoa(sc.d[:, None] * u - sc.p2, sc.p1, np.ascontiguousarray(W), R, t)
+        R, _, ratio = _extract(sol)
+        t = G @ np.append(R.flatten(order="F"), 1.0)
+    if polish:
+        R, t = polish_aoa(sc.d[:, None] * u - sc.p2, sc.p1, np.ascontiguousarray(W), R, t)
     R, t_m = sc.pose_m(R, t)
     return Estimate("sdr_toa_aoa", R, t_m, so3_log(R), sol.status, ratio, time.perf_counter() - t_start, solver_time, 2)
 
@@ -377,9 +426,14 @@ METHODS = ("sdr_toa_raw", "sdr_toa", "sdr_toa_aoa")
 
 
 def estimate(
-    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", cached: bool = True, polish: bool = True
+    method: str,
+    w: Window,
+    noise: NoiseModel,
+    constraints: str = "tight",
+    cached: bool = True,
+    polish: bool = True,
 ) -> Estimate:
-    """Dispatch by method name (one of :data:`METHODS`)."""
+    """Dispatch by method name (one of :data:`METHODS`); see the functions for the options."""
     if method == "sdr_toa_raw":
         return sdr_toa_raw(w, constraints, cached, polish)
     if method == "sdr_toa":
