@@ -118,6 +118,6 @@ def matrix_from_quat(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_rad(r_a: np.ndarray, r_b: np.ndarray) -> float:
-    """Geodesic angle (rad) between two rotations, ``|log(R_a^T R_b)|``."""
-    c = (np.trace(_as_mat3(r_a, "r_a").T @ _as_mat3(r_b, "r_b")) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Geodesic angle (rad) between two rotations, ``|log(R_a^T R_b)|`` (accurate near 0)."""
+    rel = project_to_so3(_as_mat3(r_a, "r_a").T @ _as_mat3(r_b, "r_b"))
+    return float(Rotation.from_matrix(rel).magnitude())

@@ -169,8 +169,8 @@ def _s1(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _s2(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Intersecting paths: UAV 1 flies east, UAV 2 north, crossing in plan view 15 m apart in height."""
-    p1 = np.stack([15 + 4.5 * ts, 40 + 12 * np.sin(0.25 * ts), np.full_like(ts, 45.0)], 1)
-    p2 = np.stack([55 - 8 * np.sin(0.25 * ts), 15 + 4.5 * ts, np.full_like(ts, 60.0)], 1)
+    p1 = np.stack([15 + 4.3 * ts, 40 + 12 * np.sin(0.25 * ts), np.full_like(ts, 45.0)], 1)
+    p2 = np.stack([55 - 8 * np.sin(0.25 * ts), 15 + 4.3 * ts, np.full_like(ts, 60.0)], 1)
     p1 = p1 + _weave(ts, (2.0, 2.5, 3.0), (1.9, 1.3, 1.6), (0.0, 1.0, 2.0))
     p2 = p2 + _weave(ts, (2.5, 2.0, 3.0), (1.4, 2.1, 1.1), (0.5, 1.5, 2.5))
     return p1, p2

@@ -1,0 +1,76 @@
+"""SO(3) maps against analytic identities."""
+
+import numpy as np
+import pytest
+
+from relloc_ros.geometry import (
+    GeometryError,
+    hat,
+    hat_batch,
+    is_so3,
+    matrix_from_quat,
+    project_to_so3,
+    quat_from_matrix,
+    rotation_angle_rad,
+    so3_exp,
+    so3_log,
+    vee,
+)
+
+
+def test_hat_is_cross_product_and_vee_inverts_it():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    assert np.allclose(hat(a) @ b, np.cross(a, b))
+    assert np.allclose(vee(hat(a)), a)
+    assert np.allclose(hat_batch(np.stack([a, b])), np.stack([hat(a), hat(b)]))
+
+
+@pytest.mark.parametrize("angle", [1e-9, 1e-3, 0.5, 2.0, 3.1])
+def test_exp_log_round_trip(angle):
+    axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
+    phi = axis * angle
+    R = so3_exp(phi)
+    assert is_so3(R, atol=1e-12)
+    assert np.allclose(so3_log(R), phi, atol=1e-10)
+    assert rotation_angle_rad(np.eye(3), R) == pytest.approx(angle, abs=1e-10)
+
+
+def test_exp_matches_rodrigues_series():
+    phi = np.array([0.1, 0.2, 0.3])
+    K = hat(phi)
+    series = sum(np.linalg.matrix_power(K, k) / np.prod(np.arange(1, k + 1)) for k in range(25))
+    assert np.allclose(so3_exp(phi), series, atol=1e-14)
+
+
+def test_projection_returns_rotation_not_reflection():
+    rng = np.random.default_rng(1)
+    R = so3_exp(np.array([0.3, -0.2, 1.0]))
+    assert np.allclose(project_to_so3(R + 1e-3 * rng.normal(size=(3, 3))), R, atol=5e-3)
+    reflection = np.diag([1.0, 1.0, -1.0]) @ R
+    P = project_to_so3(reflection)
+    assert is_so3(P) and np.linalg.det(P) == pytest.approx(1.0)
+
+
+def test_quaternion_round_trip_scalar_last():
+    R = so3_exp(np.array([0.1, 0.2, 0.3]))
+    q = quat_from_matrix(R)
+    assert q[3] >= 0 and np.linalg.norm(q) == pytest.approx(1.0)
+    assert np.allclose(matrix_from_quat(q), R)
+    assert np.allclose(quat_from_matrix(np.eye(3)), [0, 0, 0, 1])
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: hat(np.array([1.0, 2.0])), "shape"),
+        (lambda: so3_exp(np.array([np.nan, 0.0, 0.0])), "finite"),
+        (lambda: so3_log(np.diag([1.0, 1.0, -1.0])), "not a rotation"),
+        (lambda: vee(np.eye(3)), "skew"),
+        (lambda: matrix_from_quat(np.array([0.0, 0.0, 0.0, 2.0])), "unit"),
+    ],
+)
+def test_bad_input_raises_value_error(call, match):
+    assert issubclass(GeometryError, ValueError)
+    with pytest.raises(ValueError, match=match):
+        call()
