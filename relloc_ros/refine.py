@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import project_to_so3, so3_exp
+from .geometry import project_to_so3
 from .noise import NoiseModel
 from .scenario import Pose, Window
 
@@ -35,6 +35,7 @@ __all__ = [
     "Likelihood",
     "refine",
     "hat_rows",
+    "exp_left",
 ]
 
 #: LM stops when the Newton decrement ``g^T F^-1 g`` falls below this (nats).
@@ -62,6 +63,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
     out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     return out
+
+
+def exp_left(w_rad: np.ndarray) -> np.ndarray:
+    """Rodrigues ``exp([w]x)`` without input validation (inner loops)."""
+    th = float(np.sqrt(w_rad @ w_rad))
+    K = np.array([[0.0, -w_rad[2], w_rad[1]], [w_rad[2], 0.0, -w_rad[0]], [-w_rad[1], w_rad[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
 
 
 @dataclass(frozen=True)
@@ -217,7 +227,7 @@ def refine(
         if dec < DECREMENT_TOL:
             break
         step = -np.linalg.solve(F + lam * np.diag(diag + 1e-12 * max(np.max(diag), 1.0)), g)
-        R_new = so3_exp(step[:3]) @ R
+        R_new = exp_left(step[:3]) @ R
         t_new = t + step[3:]
         f_new = lik.nll(R_new, t_new)
         if f_new <= f:

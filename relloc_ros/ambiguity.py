@@ -1,0 +1,338 @@
+"""Observability, ambiguity, candidate poses and the certificate of global optimality.
+
+* Observability: the Fisher information at the estimate, with translation
+  scaled by the window's length scale ``L`` (so rotation in rad and
+  translation in units of ``L`` weigh alike): ``unobservable`` when its
+  numerical rank is below 6 or its condition number exceeds :data:`COND_LIMIT`.
+* Ambiguity: several local minima of the exact likelihood. Candidate starts
+  are the SDR / CWLS answer, the best points of a rotation grid (the
+  translation solved linearly for each rotation), and the mirror images of
+  the best pose in the planes fitted to the tracks (the s4 TOA mirror). Each
+  start is refined (:func:`relloc_ros.refine.refine`); when the second-best
+  distinct minimum is within :data:`AMBIGUITY_NATS` of the best NLL (a
+  likelihood ratio below ``exp(AMBIGUITY_NATS)``) the window is ``ambiguous``.
+* Certificate: for a quadratic program ``min y^T D y`` s.t. ``y^T C_k y = c_k``
+  (the lifted CWLS problems), a feasible ``y`` is globally optimal when
+  multipliers ``lambda`` exist with ``S = D - sum lambda_k C_k >= 0`` and
+  ``S y = 0`` (Lagrangian duality, zero gap). ``lambda`` is taken from the
+  first-order conditions by least squares; the certificate holds when the
+  smallest eigenvalue of ``S`` is above ``-CERT_TOL * |D|``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .geometry import rotation_angle_rad
+from .refine import Likelihood, Refined, refine
+from .scenario import Pose
+
+__all__ = [
+    "COND_LIMIT",
+    "AMBIGUITY_NATS",
+    "Certificate",
+    "Observability",
+    "observability",
+    "length_scale_m",
+    "dual_certificate",
+    "rotation_constraint_matrices",
+    "toa_lifting_constraint_matrices",
+    "fit_plane",
+    "mirror_poses",
+    "grid_starts_toa",
+    "Candidates",
+    "search_candidates",
+]
+
+#: Condition number of the length-scaled Fisher information above which the pose is unobservable.
+COND_LIMIT = 1e8
+#: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 20).
+AMBIGUITY_NATS = 3.0
+#: Relative tolerance on the smallest eigenvalue of the certificate matrix.
+CERT_TOL = 1e-7
+#: Largest RMS distance (relative to the window length scale) of a track from its fitted plane for mirrors.
+PLANARITY_TOL = 0.05
+
+
+# ------------------------------------------------------------ observability
+@dataclass(frozen=True)
+class Observability:
+    """Rank and condition of the length-scaled Fisher information."""
+
+    rank: int
+    cond: float
+    length_m: float
+
+    @property
+    def observable(self) -> bool:
+        """Full rank and condition below :data:`COND_LIMIT`."""
+        return self.rank == 6 and self.cond < COND_LIMIT
+
+
+def length_scale_m(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray) -> float:
+    """The window's length scale: the largest RMS of the ranges and of the centred tracks (m)."""
+    q1 = p1_m - p1_m.mean(0)
+    q2 = p2_m - p2_m.mean(0)
+    return float(max(np.sqrt(np.mean(d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
+
+
+def observability(fisher_left: np.ndarray, length_m: float) -> Observability:
+    """Rank / condition of ``T F T`` with ``T = diag(1, 1, 1, L, L, L)``."""
+    T = np.diag([1.0, 1.0, 1.0, length_m, length_m, length_m])
+    ev = np.linalg.eigvalsh(T @ fisher_left @ T)
+    if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
+        return Observability(0, float("inf"), length_m)
+    rank = int(np.sum(ev > 1e-12 * ev[-1]))
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    return Observability(rank, cond, length_m)
+
+
+# --------------------------------------------------------------- certificate
+@dataclass(frozen=True)
+class Certificate:
+    """Tightness / optimality facts attached to an estimate.
+
+    Attributes:
+        kind: ``"dual"`` (Lagrangian certificate at the CWLS minimiser), ``"eig_ratio"`` (from an SDP) or ``"none"``.
+        certified: the CWLS answer is proven globally optimal (dual) or the SDP returned rank one.
+        min_eig_rel: smallest eigenvalue of the certificate matrix / its norm (``nan`` if not computed).
+        eig_ratio: second / first eigenvalue of the SDP matrix (``nan`` if no SDP ran).
+        residual_rel: relative residual of the first-order conditions ``|S y| / |D y|``.
+    """
+
+    kind: str
+    certified: bool
+    min_eig_rel: float = float("nan")
+    eig_ratio: float = float("nan")
+    residual_rel: float = float("nan")
+
+
+def _monomial_matrix(n: int, terms: dict[tuple[int, int], float]) -> np.ndarray:
+    C = np.zeros((n, n))
+    for (i, j), v in terms.items():
+        if i == j:
+            C[i, i] += v
+        else:
+            C[i, j] += 0.5 * v
+            C[j, i] += 0.5 * v
+    return C
+
+
+_RI = np.arange(9).reshape(3, 3, order="F")  # index of R_ij in vec(R), column-major
+
+
+def rotation_constraint_matrices(n: int, one: int) -> tuple[list[np.ndarray], list[float]]:
+    """``R^T R = I``, ``R R^T = I`` and the det = +1 cross products as symmetric ``n x n`` matrices."""
+    mats, rhs = [], []
+    for a in range(3):
+        for b in range(a, 3):
+            mats.append(_monomial_matrix(n, {(_RI[i, a], _RI[i, b]): 1.0 for i in range(3)}))
+            rhs.append(float(a == b))
+            mats.append(_monomial_matrix(n, {(_RI[a, j], _RI[b, j]): 1.0 for j in range(3)}))
+            rhs.append(float(a == b))
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        for k in range(3):
+            i, j = (k + 1) % 3, (k + 2) % 3
+            cols = {(_RI[i, a], _RI[j, b]): 1.0, (_RI[j, a], _RI[i, b]): -1.0, (_RI[k, c], one): -1.0}
+            rows = {(_RI[a, i], _RI[b, j]): 1.0, (_RI[a, j], _RI[b, i]): -1.0, (_RI[c, k], one): -1.0}
+            mats += [_monomial_matrix(n, cols), _monomial_matrix(n, rows)]
+            rhs += [0.0, 0.0]
+    return mats, rhs
+
+
+def toa_lifting_constraint_matrices() -> tuple[list[np.ndarray], list[float]]:
+    """``s = R^T t``, ``t = R s``, ``tau = |t|^2 = |s|^2`` for ``y = [vec R, t, s, tau, 1]`` (17)."""
+    n, one = 17, 16
+    T, S, TAU = np.arange(9, 12), np.arange(12, 15), 15
+    mats, rhs = [], []
+    for j in range(3):
+        terms = {(_RI[i, j], T[i]): -1.0 for i in range(3)}
+        terms[(S[j], one)] = 1.0
+        mats.append(_monomial_matrix(n, terms))
+        terms = {(_RI[j, i], S[i]): -1.0 for i in range(3)}
+        terms[(T[j], one)] = 1.0
+        mats.append(_monomial_matrix(n, terms))
+        rhs += [0.0, 0.0]
+    for V in (T, S):
+        terms = {(V[i], V[i]): 1.0 for i in range(3)}
+        terms[(TAU, one)] = -1.0
+        mats.append(_monomial_matrix(n, terms))
+        rhs.append(0.0)
+    return mats, rhs
+
+
+def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_iter: int = 12) -> Certificate:
+    """Lagrangian certificate that the feasible ``y`` minimises ``y^T D y`` under the constraints ``mats``.
+
+    The homogenising constraint ``y_last^2 = 1`` is added here. Multipliers solve
+    ``sum lambda_k C_k y = D y``; with redundant constraints they form an affine
+    family ``lambda0 + N z``. ``z`` is then moved (a few linearised steps on the
+    negative eigenvalues of ``S`` restricted to the complement of ``y``) to make
+    ``S`` positive semidefinite; any PSD member certifies global optimality.
+    """
+    n = D.shape[0]
+    E = np.zeros((n, n))
+    E[-1, -1] = 1.0
+    Cs = np.stack([*mats, E])
+    scale = float(np.max(np.abs(D))) or 1.0
+    Dn = D / scale
+    A = Cs @ y  # (m, n): row k is C_k y
+    target = Dn @ y
+    lam, *_ = np.linalg.lstsq(A.T, target, rcond=None)
+    S = Dn - np.tensordot(lam, Cs, axes=1)
+    res = float(np.linalg.norm(S @ y) / max(np.linalg.norm(target), 1e-300))
+    # null space of lambda -> sum lambda_k C_k y, and the complement of y
+    _, sv, vt = np.linalg.svd(A.T)
+    rank = int(np.sum(sv > 1e-10 * sv[0]))
+    N = vt[rank:].T
+    yq, _ = np.linalg.qr(np.column_stack([y / np.linalg.norm(y), np.eye(n)]))
+    Q = yq[:, 1:n]
+    Sr = Q.T @ S @ Q
+    Gr = Q.T[None] @ np.tensordot(N.T, Cs, axes=1) @ Q[None] if N.shape[1] else np.zeros((0, n - 1, n - 1))
+    norm = float(max(np.max(np.abs(np.linalg.eigvalsh(Sr))), 1e-300))
+    goal = 1e-6 * norm
+    ev = np.linalg.eigvalsh(Sr)
+    for _ in range(max_iter):
+        ev, V = np.linalg.eigh(Sr)
+        if ev[0] > -CERT_TOL * norm or Gr.shape[0] == 0:
+            break
+        low = ev < goal
+        Vl = V[:, low]
+        M = np.sum(Vl[None] * (Gr @ Vl[None]), axis=1).T  # d eig_k / d z_j = -v_k^T G_j v_k
+        dz, *_ = np.linalg.lstsq(M, ev[low] - 2.0 * goal, rcond=None)
+        Sr = Sr - np.tensordot(dz, Gr, axes=1)
+    min_rel = float(ev[0] / norm)
+    ok = bool(min_rel > -CERT_TOL and res < 1e-6)
+    return Certificate("dual", ok, min_rel, float("nan"), res)
+
+
+# ---------------------------------------------------------------- mirrors
+def fit_plane(points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares plane of points: unit normal, centroid (m) and RMS distance from the plane (m)."""
+    c = points_m.mean(0)
+    _, s, vt = np.linalg.svd(points_m - c, full_matrices=False)
+    rms = float(s[-1] / np.sqrt(points_m.shape[0]))
+    return vt[-1], c, rms
+
+
+def mirror_poses(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray, length_m: float) -> list[Pose]:
+    """Mirror images of ``pose`` giving (near-)equal ranges when both tracks are (near-)planar.
+
+    Reflect the global picture in UAV 1's plane (``M = I - 2 n n^T`` through
+    ``c1``) and UAV 2's local track in its own plane (``S`` through ``c2``):
+    ``R' = M R S``, ``t' = M t + 2 (n.c1) n - 2 (m.c2) M R m``. Exact for planar tracks.
+    """
+    n1, c1, rms1 = fit_plane(p1_m)
+    n2, c2, rms2 = fit_plane(p2_m)
+    if max(rms1, rms2) > PLANARITY_TOL * length_m:
+        return []
+    M = np.eye(3) - 2.0 * np.outer(n1, n1)
+    S = np.eye(3) - 2.0 * np.outer(n2, n2)
+    R = M @ pose.R @ S
+    t = M @ pose.t_m + 2.0 * (n1 @ c1) * n1 - 2.0 * (n2 @ c2) * (M @ pose.R @ n2)
+    return [Pose(R, t)]
+
+
+# ------------------------------------------------------------- grid starts
+_GRID_CACHE: dict[int, np.ndarray] = {}
+
+
+def _rotation_grid(k: int) -> np.ndarray:
+    """``k`` fixed, roughly uniform rotations (seeded), (k, 3, 3)."""
+    if k not in _GRID_CACHE:
+        _GRID_CACHE[k] = Rotation.random(k, random_state=np.random.default_rng(20251212)).as_matrix()
+    return _GRID_CACHE[k]
+
+
+def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
+    """Best ``top`` poses of a rotation grid, each with its translation solved linearly from the ranges.
+
+    For fixed ``R``, ``d^2 - |R p2 - p1|^2 = 2 (R p2 - p1)^T t + tau`` is linear in ``(t, tau)``
+    (``tau`` for ``|t|^2``, left free): weighted least squares per grid rotation, then the
+    poses are ranked by the NLL (variances at the measured ranges; bearings included when the
+    likelihood has them). Kept starts differ by more than 0.5 rad in rotation.
+    """
+    Rs = _rotation_grid(k)
+    p1, p2, d = lik.p1, lik.p2, lik.d
+    q = np.einsum("kij,nj->kni", Rs, p2) - p1[None]  # (k, n, 3)
+    var = lik.noise.range_var_m2(d)
+    wgt = 1.0 / (4.0 * d**2 * var)
+    A = np.concatenate([2.0 * q, np.ones(q.shape[:2] + (1,))], axis=2)  # (k, n, 4)
+    b = d[None] ** 2 - np.einsum("kni,kni->kn", q, q)
+    Aw = A * wgt[None, :, None]
+    H = np.einsum("kni,knj->kij", Aw, A) + 1e-12 * np.eye(4)[None]
+    x = np.linalg.solve(H, np.einsum("kni,kn->ki", Aw, b)[..., None])[..., 0]
+    ts = x[:, :3]
+    g = q + ts[:, None, :]
+    r = np.linalg.norm(g, axis=2)
+    cost = 0.5 * np.sum((d[None] - r) ** 2 / var[None], axis=1)  # range part of the NLL (variance at d)
+    if lik.with_bearings:
+        gh = g / r[..., None]
+        ug = np.einsum("kij,nj->kni", Rs, lik.u)
+        c = np.cross(gh, ug)
+        cost += 0.5 * np.sum(np.einsum("kni,kni->kn", c, c) / (lik.eta2 * var[None]), axis=1)
+    order = np.argsort(cost)
+    out: list[Pose] = []
+    for i in order:
+        if len(out) >= top:
+            break
+        if all(rotation_angle_rad(Rs[i], p.R) > 0.5 for p in out):
+            out.append(Pose(Rs[i], ts[i]))
+    return out
+
+
+# -------------------------------------------------------------- candidates
+@dataclass(frozen=True)
+class Candidates:
+    """Distinct local minima of the NLL, best first."""
+
+    minima: tuple[Refined, ...]
+
+    @property
+    def best(self) -> Refined:
+        """The minimum with the lowest NLL."""
+        return self.minima[0]
+
+    @property
+    def gap_nats(self) -> float:
+        """NLL of the second-best minimum minus the best (inf when only one)."""
+        return float(self.minima[1].nll - self.minima[0].nll) if len(self.minima) > 1 else float("inf")
+
+    @property
+    def ambiguous(self) -> bool:
+        """Two distinct minima within :data:`AMBIGUITY_NATS`."""
+        return self.gap_nats < AMBIGUITY_NATS
+
+
+def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
+    return rotation_angle_rad(a.R, b.R) > 0.05 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
+
+
+def search_candidates(
+    lik: Likelihood, starts: list[Pose], length_m: float, mirrors: bool = True, max_iter: int = 40
+) -> Candidates:
+    """Refine every start (and the mirror images of the best minimum); keep the distinct minima, best first."""
+    found: list[Refined] = []
+
+    def add(p: Pose) -> None:
+        r = refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)  # type: ignore[arg-type]
+        if not np.isfinite(r.nll):
+            return
+        for i, f in enumerate(found):
+            if not _distinct(r, f, length_m):
+                if r.nll < f.nll:
+                    found[i] = r
+                return
+        found.append(r)
+
+    for p in starts:
+        add(p)
+    if mirrors and found:
+        best = min(found, key=lambda f: f.nll)
+        for m in mirror_poses(best.pose, lik.p1, lik.p2, length_m):
+            add(m)
+    found.sort(key=lambda f: f.nll)
+    return Candidates(tuple(found))
