@@ -17,7 +17,9 @@ methods see identical ranges for every ``eta`` and a TOA cell is shared by all
 ``eta`` values (its cache key drops ``eta`` too).
 
 Cache: one ``.npz`` per cell under ``cache_dir`` holding the per-run arrays and
-the JSON key (trajectory, method, noise, N, runs, seed, variant, code version);
+the JSON key (trajectory, method, noise, N, runs, seed, variant, and a code
+version that includes a digest of the core sources, so a changed estimator or
+scenario never reuses stale numbers);
 a key mismatch or a corrupt file is recomputed. Files are written atomically,
 so an interrupted sweep resumes from its finished cells.
 
@@ -62,8 +64,21 @@ __all__ = [
     "run_seed",
 ]
 
-#: Bump when anything that changes the per-run numbers changes (invalidates caches).
-CODE_VERSION = "mc-1"
+#: Files whose edits cannot change the numbers (plots, CLI, ROS nodes, bag I/O) stay out of the code digest.
+_NOT_NUMERIC = {"experiments.py", "demo_cli.py", "bagio.py", "__init__.py"}
+
+
+def _code_digest() -> str:
+    """SHA-1 (12 hex) of the core sources: any edit to them invalidates every cache cell."""
+    h = hashlib.sha1()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        if f.name not in _NOT_NUMERIC:
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+#: Cache version: a manual tag plus the digest of the core sources.
+CODE_VERSION = "mc-1-" + _code_digest()
 #: ``callable(window, noise) -> (R, t_m)``.
 MethodFn = Callable[[Window, NoiseModel], tuple[np.ndarray, np.ndarray]]
 VARIANTS = ("ours", "paper")
