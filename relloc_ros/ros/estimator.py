@@ -1,0 +1,413 @@
+"""The estimator node: ranges, bearings and twists in; ``relative_pose`` and ``/diagnostics`` out.
+
+Subscribes (relative names; push the node into a namespace per UAV pair):
+``range`` (sensor_msgs/Range), ``bearing`` (geometry_msgs/Vector3Stamped, AOA
+methods only), ``uav1/twist`` and ``uav2/twist`` (geometry_msgs/TwistStamped).
+Publishes ``relative_pose`` (geometry_msgs/PoseWithCovarianceStamped: UAV 2
+local -> global, stamp of the window's last sample, covariance = CRLB at the
+estimate in ROS order with the rotation perturbation on the left about the
+global axes) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray).
+
+Threads: the subscriptions only feed the :class:`~relloc_ros.assembler.SampleAssembler`
+(cheap); complete windows go into a bounded queue (``queue_size``) served by one
+worker thread that solves and publishes. When the queue is full the OLDEST
+pending window is dropped (the newest data is the most useful for a live pose)
+and counted (``windows_dropped``). Reception never waits for a solve.
+
+A window whose result is not confident (status unobservable / ambiguous /
+failed) publishes nothing on ``relative_pose``; its status and message go to
+diagnostics at WARN (unobservable, ambiguous) or ERROR (failed, or an exception
+in the solver, which is caught, counted and survived).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3Stamped
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import Range
+
+from .. import pipeline
+from ..assembler import NS_PER_S, REASONS, AssemblerConfig, Rejection, SampleAssembler, StampedWindow
+from ..noise import NoiseModel
+from .conversions import (
+    QOS_HISTORY,
+    QOS_RELIABILITY,
+    ParamSpec,
+    declare_validated,
+    in_range,
+    one_of,
+    param_values,
+    pose_with_covariance_msg,
+    qos_profile,
+    stamp_to_ns,
+    vec3,
+    vector3_to_array,
+)
+
+__all__ = ["EstimatorNode", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
+
+
+def _int_at_least(lo: int):
+    def _check(v: object) -> str | None:
+        return None if isinstance(v, int) and v >= lo else f"{v!r} must be an integer >= {lo}"
+
+    return _check
+
+
+def _window_stride(v: object) -> str | None:
+    return None if isinstance(v, int) and v >= 0 else f"{v!r} must be an integer >= 0 (0 = window_size)"
+
+
+def _frame(v: object) -> str | None:
+    return None if isinstance(v, str) and v.strip() and " " not in v else f"{v!r} must be a non-empty frame id"
+
+
+ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("method", "sdr_toa", "estimator: sdr_toa, sdr_toa_aoa (needs bearings) or sdr_toa_raw",
+              one_of(lambda: pipeline.PIPELINE_METHODS)),
+    ParamSpec("window_size", 25, "samples per window N (>= 6)", _int_at_least(6)),
+    ParamSpec("window_stride", 0, "samples between window starts: 0 = N (batches), 1 = sliding window", _window_stride),
+    ParamSpec("noise_db", -20.0, "range noise level L dB: kappa = 10^(L/10) m^2 (-20 dB = 0.1 m std)",
+              in_range(-120.0, 40.0), read_only=False),
+    ParamSpec("kappa_m2", 0.0, "range variance at d_ref (m^2); > 0 overrides noise_db, 0 = use noise_db",
+              in_range(0.0), read_only=False),
+    ParamSpec("mu", 0.0, "exponent of the range variance in distance, var = kappa (d/d_ref)^mu", in_range(0.0, 10.0),
+              read_only=False),
+    ParamSpec("d_ref_m", 1.0, "reference distance of the noise model (m)", in_range(0.0, lo_open=True),
+              read_only=False),
+    ParamSpec("eta", 0.3, "bearing std / range std (rad per m)", in_range(0.0), read_only=False),
+    ParamSpec("p1_initial_m", [0.0, 0.0, 0.0], "UAV 1 position at its first twist (global frame, m)", vec3()),
+    ParamSpec("p2_initial_m", [0.0, 0.0, 0.0], "UAV 2 position at its first twist (its local frame, m)", vec3()),
+    ParamSpec("sync_tolerance_s", 0.02, "max stamp difference between a range and its twists / bearing (s)",
+              in_range(0.0, 10.0)),
+    ParamSpec("match_timeout_s", 1.0, "give up on a range's twists / bearing once a range this much newer arrived (s)",
+              in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
+              in_range(0.0, 0.5, lo_open=True)),
+    ParamSpec("bearing_frame", "", "required bearing header.frame_id (UAV 2's frame); empty = any",
+              lambda v: None if isinstance(v, str) and " " not in v else f"{v!r} is not a frame id"),
+    ParamSpec("global_frame", "map", "frame_id of relative_pose (UAV 1's global frame)", _frame),
+    ParamSpec("constraints", "tight", "SDP constraint set: tight (redundant, default) or paper",
+              one_of(("tight", "paper")), read_only=False),
+    ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer",
+              lambda v: None if isinstance(v, bool) else f"{v!r} must be a bool", read_only=False),
+    ParamSpec("qos_reliability", "best_effort",
+              "input QoS reliability: best_effort (default: receives from reliable and best-effort publishers), "
+              "reliable (lossless replay of a bag at full speed, with keep_all or a deep history), best_available",
+              one_of(QOS_RELIABILITY)),
+    ParamSpec("qos_history", "keep_last", "input QoS history: keep_last (qos_depth) or keep_all", one_of(QOS_HISTORY)),
+    ParamSpec("qos_depth", 200, "input QoS depth (messages kept per topic)", _int_at_least(1)),
+    ParamSpec("queue_size", 2, "windows waiting for the solver; when full the oldest is dropped and counted",
+              _int_at_least(1)),
+    ParamSpec("diagnostics_period_s", 1.0, "period of the /diagnostics heartbeat (s)", in_range(0.01, 3600.0)),
+    ParamSpec("warn_throttle_s", 5.0, "min time between two warnings of the same rejection reason (s)",
+              in_range(0.0, 3600.0), read_only=False),
+)
+
+
+def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: float, eta: float) -> NoiseModel:
+    """The noise model: ``kappa_m2`` when > 0, else ``10^(noise_db/10)``."""
+    if kappa_m2 > 0:
+        return NoiseModel(kappa_m2, mu, d_ref_m, eta)
+    return NoiseModel.from_db(noise_db, mu, d_ref_m, eta)
+
+
+@dataclass
+class _Pending:
+    window: StampedWindow
+    arrival_s: float  # perf_counter when the window's last sample arrived
+
+
+class EstimatorNode(Node):
+    """Relative pose estimator (see the module docstring).
+
+    Attributes:
+        assembler: the sample assembler (its ``rejections`` are the counted bad inputs).
+        stats: counters shown in diagnostics.
+        latencies_s: recent latencies, last sample's arrival -> pose published (s).
+        last_result: the last :class:`~relloc_ros.pipeline.WindowResult` (or None).
+    """
+
+    def __init__(self, node_name: str = "relloc_estimator", **kwargs):
+        super().__init__(node_name, **kwargs)
+        declare_validated(self, ESTIMATOR_PARAMS)
+        p = param_values(self, ESTIMATOR_PARAMS)
+        self._method = str(p["method"])
+        self._need_bearing = self._method == "sdr_toa_aoa"
+        cfg = AssemblerConfig(
+            window_size=int(p["window_size"]),
+            window_stride=int(p["window_stride"]),
+            need_bearing=self._need_bearing,
+            p1_initial_m=tuple(p["p1_initial_m"]),
+            p2_initial_m=tuple(p["p2_initial_m"]),
+            sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
+            match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),
+            bearing_unit_tol=float(p["bearing_unit_tolerance"]),
+            expected_bearing_frame=str(p["bearing_frame"]),
+        )
+        self._lock = threading.Lock()
+        self.assembler = SampleAssembler(cfg, on_reject=self._on_reject)
+        self._global_frame = str(p["global_frame"])
+        self._queue: deque[_Pending] = deque()
+        self._queue_size = int(p["queue_size"])
+        self._wake = threading.Condition(self._lock)
+        self._stop = False
+        self._last_warn_s: dict[str, float] = {}
+        self._unwarned: dict[str, int] = {}
+        self.latencies_s: deque[float] = deque(maxlen=10_000)
+        self.last_result: pipeline.WindowResult | None = None
+        self.stats: dict[str, object] = {
+            "windows_queued": 0,
+            "windows_solved": 0,
+            "windows_published": 0,
+            "windows_not_confident": 0,
+            "windows_dropped": 0,
+            "solver_errors": 0,
+            "last_status": "waiting",
+            "last_message": "no window yet",
+            "samples_used": 0,
+            "solve_time_s": float("nan"),
+            "tightness_eig_ratio": float("nan"),
+            "fisher_cond": float("nan"),
+            "latency_s": float("nan"),
+        }
+        self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
+
+        qos = qos_profile(str(p["qos_reliability"]), str(p["qos_history"]), int(p["qos_depth"]))
+        self.create_subscription(Range, "range", self._on_range, qos)
+        self.create_subscription(TwistStamped, "uav1/twist", self._on_twist1, qos)
+        self.create_subscription(TwistStamped, "uav2/twist", self._on_twist2, qos)
+        if self._need_bearing:
+            self.create_subscription(Vector3Stamped, "bearing", self._on_bearing, qos)
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
+        self._worker = threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"method {self._method}, N = {cfg.window_size}, stride {cfg.stride}, "
+            f"noise {self._noise().level_db:.1f} dB, QoS {p['qos_reliability']}/{p['qos_history']}/{p['qos_depth']}"
+        )
+
+    # ---------------------------------------------------------------- inputs
+    def _on_range(self, msg: Range) -> None:
+        with self._lock:
+            self.assembler.add_range(stamp_to_ns(msg.header.stamp), msg.range, msg.min_range, msg.max_range)
+            self._collect_windows()
+
+    def _on_bearing(self, msg: Vector3Stamped) -> None:
+        with self._lock:
+            self.assembler.add_bearing(stamp_to_ns(msg.header.stamp), vector3_to_array(msg.vector), msg.header.frame_id)
+            self._collect_windows()
+
+    def _on_twist1(self, msg: TwistStamped) -> None:
+        with self._lock:
+            self.assembler.add_twist1(stamp_to_ns(msg.header.stamp), vector3_to_array(msg.twist.linear))
+            self._collect_windows()
+
+    def _on_twist2(self, msg: TwistStamped) -> None:
+        with self._lock:
+            self.assembler.add_twist2(stamp_to_ns(msg.header.stamp), vector3_to_array(msg.twist.linear))
+            self._collect_windows()
+
+    def _collect_windows(self) -> None:
+        """Move complete windows into the solver queue (lock held); drop the oldest when full."""
+        while (w := self.assembler.pop_window()) is not None:
+            if len(self._queue) >= self._queue_size:
+                old = self._queue.popleft()
+                self.stats["windows_dropped"] += 1
+                self._warn("window_dropped", f"solver busy: dropped the window ending at {old.window.last_stamp_ns} ns")
+            self._queue.append(_Pending(w, time.perf_counter()))
+            self.stats["windows_queued"] += 1
+            self._wake.notify()
+
+    def _on_reject(self, r: Rejection) -> None:
+        self._warn(r.reason, f"rejected {r.stream} at {r.stamp_ns} ns: {r.reason}: {r.detail}")
+
+    def _warn(self, key: str, text: str) -> None:
+        """A warning per key at most every ``warn_throttle_s``; the ones held back are counted in the next."""
+        now = time.monotonic()
+        period = float(self.get_parameter("warn_throttle_s").value)
+        last = self._last_warn_s.get(key)
+        if last is not None and now - last < period:
+            self._unwarned[key] = self._unwarned.get(key, 0) + 1
+            return
+        held = self._unwarned.pop(key, 0)
+        self._last_warn_s[key] = now
+        self.get_logger().warning(text + (f" (+{held} more since the last warning)" if held else ""))
+
+    # ----------------------------------------------------------------- solver
+    def _noise(self) -> NoiseModel:
+        g = self.get_parameter
+        return noise_from_params(
+            float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
+            float(g("d_ref_m").value), float(g("eta").value),
+        )
+
+    def _work(self) -> None:
+        while True:
+            with self._wake:
+                while not self._queue and not self._stop:
+                    self._wake.wait(0.5)
+                if self._stop:
+                    return
+                job = self._queue.popleft()
+            self._solve(job)
+
+    def _solve(self, job: _Pending) -> None:
+        w = job.window
+        try:
+            res = pipeline.solve_window(
+                self._method, w, self._noise(),
+                constraints=str(self.get_parameter("constraints").value),
+                refine=bool(self.get_parameter("refine").value),
+            )
+        except Exception as exc:  # noqa: BLE001 - a solver failure must not stop the node
+            with self._lock:
+                self.stats["solver_errors"] += 1
+                self.stats["last_status"] = "error"
+                self.stats["last_message"] = f"{type(exc).__name__}: {exc}"
+                self.stats["samples_used"] = w.n
+            self.get_logger().error(f"window ending at {w.last_stamp_ns} ns: solver raised {type(exc).__name__}: {exc}")
+            self.publish_diagnostics()
+            return
+        published = False
+        cov_ok = bool(np.all(np.isfinite(res.cov_ros)))
+        if res.confident and cov_ok:
+            msg = pose_with_covariance_msg(res.pose, res.cov_ros, self._global_frame, w.last_stamp_ns)
+            try:
+                self._pose_pub.publish(msg)
+                published = True
+            except Exception as exc:  # noqa: BLE001 - context shut down while solving
+                self.get_logger().debug(f"publish failed: {exc}")
+        latency = time.perf_counter() - job.arrival_s
+        with self._lock:
+            self.last_result = res
+            self.stats["windows_solved"] += 1
+            self.stats["samples_used"] = w.n
+            self.stats["solve_time_s"] = res.solve_time_s
+            self.stats["tightness_eig_ratio"] = res.sdr.eig_ratio
+            self.stats["fisher_cond"] = res.bound.cond
+            if published:
+                self.stats["windows_published"] += 1
+                self.stats["latency_s"] = latency
+                self.latencies_s.append(latency)
+                self.stats["last_status"], self.stats["last_message"] = res.status, res.message
+            else:
+                self.stats["windows_not_confident"] += 1
+                status = res.status if res.status != "ok" else "failed"
+                message = res.message or ("covariance not finite" if not cov_ok else "not published")
+                self.stats["last_status"], self.stats["last_message"] = status, message
+        if not published and (not res.confident or not cov_ok):
+            self._warn("not_confident", f"window ending at {w.last_stamp_ns} ns not published: {res.status}: "
+                                        f"{self.stats['last_message']}")
+        self.publish_diagnostics()
+
+    # ------------------------------------------------------------ diagnostics
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """The current health as one DiagnosticStatus (level OK / WARN / ERROR)."""
+        with self._lock:
+            st = dict(self.stats)
+            rej = dict(self.assembler.rejections)
+            accepted, pending = self.assembler.accepted, self.assembler.pending
+            n_rej = self.assembler.rejected_total
+            new_rej = n_rej - self._reported["rejected"]
+            new_drop = st["windows_dropped"] - self._reported["dropped"]
+            new_err = st["solver_errors"] - self._reported["errors"]
+            self._reported = {"rejected": n_rej, "dropped": st["windows_dropped"], "errors": st["solver_errors"]}
+        level, text = _level(st["last_status"], st["last_message"], new_rej, new_drop, new_err)
+        s = DiagnosticStatus(level=level, name=f"{self.get_fully_qualified_name()}: relative pose",
+                             message=text, hardware_id=self.get_fully_qualified_name())
+        values = {
+            "method": self._method,
+            "status": st["last_status"],
+            "status_message": st["last_message"],
+            "samples_used": st["samples_used"],
+            "samples_accepted": accepted,
+            "samples_waiting": pending,
+            "rejected_total": n_rej,
+            **{f"rejected.{r}": rej.get(r, 0) for r in REASONS},
+            "windows_solved": st["windows_solved"],
+            "windows_published": st["windows_published"],
+            "windows_not_confident": st["windows_not_confident"],
+            "windows_dropped": st["windows_dropped"],
+            "solver_errors": st["solver_errors"],
+            "solve_time_s": f"{st['solve_time_s']:.6f}",
+            "tightness_eig_ratio": f"{st['tightness_eig_ratio']:.3e}",
+            "fisher_cond": f"{st['fisher_cond']:.3e}",
+            "latency_s": f"{st['latency_s']:.6f}",
+        }
+        s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        return s
+
+    def publish_diagnostics(self) -> None:
+        """Publish :meth:`diagnostic_status` on ``/diagnostics``."""
+        arr = DiagnosticArray(status=[self.diagnostic_status()])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        try:
+            self._diag_pub.publish(arr)
+        except Exception as exc:  # noqa: BLE001 - context shut down
+            self.get_logger().debug(f"diagnostics publish failed: {exc}")
+
+    def destroy_node(self) -> None:
+        """Stop the solver thread, then destroy the node."""
+        with self._wake:
+            self._stop = True
+            self._wake.notify_all()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=30.0)
+        super().destroy_node()
+
+
+def _level(status: str, message: str, new_rej: int, new_drop: int, new_err: int) -> tuple[bytes, str]:
+    """ERROR: solver failure or exception; WARN: pose withheld, or new rejections / drops; else OK."""
+    if status in ("error", "failed") or new_err:
+        return DiagnosticStatus.ERROR, f"{status}: {message}"
+    if status in ("unobservable", "ambiguous"):
+        return DiagnosticStatus.WARN, f"{status}: {message} (pose not published)"
+    notes = []
+    if new_rej:
+        notes.append(f"{new_rej} inputs rejected")
+    if new_drop:
+        notes.append(f"{new_drop} windows dropped (solver busy)")
+    if notes:
+        return DiagnosticStatus.WARN, "; ".join(notes)
+    if status == "waiting":
+        return DiagnosticStatus.OK, "waiting for a complete window"
+    return DiagnosticStatus.OK, "ok"
+
+
+def main(args: list[str] | None = None) -> int:
+    """``ros2 run relloc_ros estimator [--ros-args -p method:=sdr_toa_aoa ...]``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = EstimatorNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterException, ValueError) as exc:
+        print(f"estimator: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
