@@ -49,7 +49,7 @@ MIN_SAMPLES = 6
 #: a loose tolerance there lands the polish in another basin, so TOA stays tight.
 TOA_TOLS = (1e-6, 1e-9, 1e-9)
 #: The reduced 10 x 10 TOA-AOA problem is well conditioned: the polish absorbs 1e-6.
-AOA_TOLS = (1e-4, 1e-6, 1e-9)
+AOA_TOLS = (1e-3, 1e-5, 1e-9)
 
 
 def _pass_tol(tols: tuple[float, float, float], final: bool, polish: bool) -> float:
