@@ -91,7 +91,8 @@ def main() -> None:
     noise = NoiseModel.from_db(a.noise_db)
     rng = np.random.default_rng(0)
     windows = [simulate(sc, noise, rng).head(25) for _ in range(a.runs)]
-    print(f"trajectory {a.trajectory}, N = 25, {a.noise_db:+.0f} dB, {a.runs} windows (baseline: first {a.baseline_runs})")
+    print(f"trajectory {a.trajectory}, N = 25, {a.noise_db:+.0f} dB, {a.runs} windows", end="")
+    print(f" (baseline: first {a.baseline_runs})")
     hdr = f"{'method':12s} {'ours med':>9s} {'p95':>7s} {'clarabel':>9s} {'base med':>9s} {'speed-up':>8s}"
     print(hdr + f" {'goal':>6s}  RMSE ours rot/t   RMSE base rot/t (same windows)")
     for method in sdr.METHODS:
