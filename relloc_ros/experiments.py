@@ -579,7 +579,14 @@ def main(argv: list[str] | None = None) -> int:
         s = settings_from_args(a)
     except ExperimentError as exc:
         ap.error(str(exc))
-    for out in run(a.figure, s):
+    names = FIGURES if a.figure == "all" else (a.figure,)
+    for name in names:
+        try:
+            out = RUNNERS[name](s)
+        except KeyboardInterrupt:
+            where = f"{s.out / 'cache'}; run the same command again to resume" if s.cache else "nowhere (--no-cache)"
+            print(f"{name}: interrupted; finished cells are saved in {where}", file=sys.stderr)
+            return 130
         print(f"{out.name}: {out.png} {out.csv} ({len(out.rows)} rows; {out.n_solves} estimates solved, "
               f"{out.n_cached} cells from cache; {out.wall_s:.1f} s)", file=sys.stdout, flush=True)
     return 0

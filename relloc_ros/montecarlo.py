@@ -24,7 +24,10 @@ a key mismatch or a corrupt file is recomputed. Files are written atomically,
 so an interrupted sweep resumes from its finished cells.
 
 Parallelism: a ``ProcessPoolExecutor`` (spawn context) over chunks of runs;
-each worker process builds its own cached SDP structures.
+each worker process builds its own cached SDP structures. As with any spawn
+pool, a script that calls :meth:`MonteCarlo.run` with ``jobs > 1`` must do so
+under ``if __name__ == "__main__":``. Methods are looked up by name in
+:func:`method_registry` inside the workers, so a method must be importable there.
 """
 
 from __future__ import annotations
