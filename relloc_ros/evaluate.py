@@ -356,7 +356,10 @@ def report(ev: Evaluation, out: Any = None, show_rows: bool = True) -> None:
     )
     if ev.has_truth:
         er, et = ev.rmse()
-        print(f"RMS error over confident windows: rot {er:.4f} rad, t {et:.4f} m", file=out)
+        if np.isfinite(er):
+            print(f"RMS error over confident windows: rot {er:.4f} rad, t {et:.4f} m", file=out)
+        else:
+            print("no confident window: no RMS error", file=out)
     else:
         print("no ground_truth in the bag: no errors", file=out)
 

@@ -23,6 +23,7 @@ import argparse
 import importlib
 import json
 import signal
+import struct
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -87,6 +88,9 @@ class Recorder(Node):
         config: run configuration JSON text for ``custom_data`` (else taken from ``relloc/config``).
         reliability: subscription reliability (``reliable`` matches reliable publishers only).
         depth: subscription queue depth (0 = keep all).
+        log_time: ``"receive"`` (the node clock at reception, as rosbag2) or ``"header"``
+            (the message's ``header.stamp`` where it has one: the bag then replays at the
+            sample rate even when recorded from a sped-up simulator, and is reproducible).
 
     Raises:
         BagError: the output exists, or an unknown message type.
@@ -100,6 +104,7 @@ class Recorder(Node):
         config: str | None = None,
         reliability: str = "reliable",
         depth: int = 1000,
+        log_time: str = "receive",
         node_name: str = "relloc_record",
         **node_kw: Any,
     ) -> None:
@@ -107,7 +112,10 @@ class Recorder(Node):
         classes = {name: msg_class(t) for name, t in topics.items()}
         if config is not None:
             _check_json_object(config)
+        if log_time not in ("receive", "header"):
+            raise BagError(f"log_time must be 'receive' or 'header', got {log_time!r}")
         super().__init__(node_name, **node_kw)
+        self._header_time = log_time == "header"
         self._config_arg = config
         self._config_seen: str | None = None
         self.counts: dict[str, int] = {}
@@ -126,8 +134,13 @@ class Recorder(Node):
         self.get_logger().info(f"recording {sorted(self._types)} into {self.writer.path}")
 
     def _callback(self, topic: str, is_config: bool) -> Any:
+        has_header = self._header_time and "header" in bagio.typestore().types[self._types[topic]].__dataclass_fields__
+
         def cb(data: bytes) -> None:
-            self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+            stamp_ns = header_stamp_ns(data) if has_header else None
+            if stamp_ns is None:
+                stamp_ns = self.get_clock().now().nanoseconds
+            self.writer.write(topic, stamp_ns, data)
             self.counts[topic] += 1
             self.last_msg_time = time.monotonic()
             if is_config:
@@ -147,6 +160,15 @@ class Recorder(Node):
         self.writer.close()
         self.get_logger().info(f"closed {self.writer.path}: {self.total} messages {self.counts}")
         return self.writer.path
+
+
+def header_stamp_ns(cdr: bytes) -> int | None:
+    """``header.stamp`` (ns) of a CDR message whose first field is a ``std_msgs/Header``; None if too short."""
+    if len(cdr) < 12:
+        return None
+    fmt = "<iI" if cdr[1] & 1 else ">iI"
+    sec, nanosec = struct.unpack(fmt, cdr[4:12])
+    return sec * 1_000_000_000 + nanosec
 
 
 def _config_text(data: bytes, msgtype: str) -> str | None:
@@ -193,6 +215,9 @@ def _record_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config-file", type=Path, help="file with the run configuration JSON")
     ap.add_argument("--reliability", default="reliable", choices=("reliable", "best_effort"))
     ap.add_argument("--depth", type=int, default=1000, help="subscription depth (0 = keep all)")
+    ap.add_argument(
+        "--log-time", default="receive", choices=("receive", "header"), help="bag time: reception or header.stamp"
+    )
     ap.add_argument("--max-messages", type=int, default=0, help="stop after this many messages (0 = no limit)")
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = no limit)")
     ap.add_argument(
@@ -242,7 +267,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     rclpy.init(args=["record", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
     node: Recorder | None = None
     try:
-        node = Recorder(a.output, topics, a.storage, config, a.reliability, a.depth)
+        node = Recorder(a.output, topics, a.storage, config, a.reliability, a.depth, a.log_time)
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         t0 = time.monotonic()
