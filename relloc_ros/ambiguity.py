@@ -53,8 +53,6 @@ COND_LIMIT = 1e8
 AMBIGUITY_NATS = 3.0
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
 CERT_TOL = 1e-7
-#: Largest RMS distance (relative to the window length scale) of a track from its fitted plane for mirrors.
-PLANARITY_TOL = 0.05
 
 
 # ------------------------------------------------------------ observability
@@ -100,7 +98,7 @@ class Certificate:
         certified: the CWLS answer is proven globally optimal (dual) or the SDP returned rank one.
         min_eig_rel: smallest eigenvalue of the certificate matrix / its norm (``nan`` if not computed).
         eig_ratio: second / first eigenvalue of the SDP matrix (``nan`` if no SDP ran).
-        residual_rel: relative residual of the first-order conditions ``|S y| / |D y|``.
+        residual_rel: relative residual of the first-order conditions ``|S y| / (|D| |y|)``.
     """
 
     kind: str
@@ -183,7 +181,7 @@ def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_i
     target = Dn @ y
     lam, *_ = np.linalg.lstsq(A.T, target, rcond=None)
     S = Dn - np.tensordot(lam, Cs, axes=1)
-    res = float(np.linalg.norm(S @ y) / max(np.linalg.norm(target), 1e-300))
+    res = float(np.linalg.norm(S @ y) / (np.linalg.norm(Dn, 2) * np.linalg.norm(y)))
     # null space of lambda -> sum lambda_k C_k y, and the complement of y
     _, sv, vt = np.linalg.svd(A.T)
     rank = int(np.sum(sv > 1e-10 * sv[0]))
@@ -219,16 +217,17 @@ def fit_plane(points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def mirror_poses(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray, length_m: float) -> list[Pose]:
-    """Mirror images of ``pose`` giving (near-)equal ranges when both tracks are (near-)planar.
+    """Mirror image of ``pose`` in the tracks' best-fit planes: equal ranges when both tracks are planar.
+
+    Used as an extra start whatever the planarity (a near-planar pair, like s2, has
+    a near-mirror minimum); ``length_m`` is kept for the signature's stability.
 
     Reflect the global picture in UAV 1's plane (``M = I - 2 n n^T`` through
     ``c1``) and UAV 2's local track in its own plane (``S`` through ``c2``):
     ``R' = M R S``, ``t' = M t + 2 (n.c1) n - 2 (m.c2) M R m``. Exact for planar tracks.
     """
-    n1, c1, rms1 = fit_plane(p1_m)
-    n2, c2, rms2 = fit_plane(p2_m)
-    if max(rms1, rms2) > PLANARITY_TOL * length_m:
-        return []
+    n1, c1, _ = fit_plane(p1_m)
+    n2, c2, _ = fit_plane(p2_m)
     M = np.eye(3) - 2.0 * np.outer(n1, n1)
     S = np.eye(3) - 2.0 * np.outer(n2, n2)
     R = M @ pose.R @ S
@@ -263,7 +262,8 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     A = np.concatenate([2.0 * q, np.ones(q.shape[:2] + (1,))], axis=2)  # (k, n, 4)
     b = d[None] ** 2 - np.einsum("kni,kni->kn", q, q)
     Aw = A * wgt[None, :, None]
-    H = np.einsum("kni,knj->kij", Aw, A) + 1e-12 * np.eye(4)[None]
+    H = np.einsum("kni,knj->kij", Aw, A)
+    H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
     x = np.linalg.solve(H, np.einsum("kni,kn->ki", Aw, b)[..., None])[..., 0]
     ts = x[:, :3]
     g = q + ts[:, None, :]
@@ -331,8 +331,8 @@ def search_candidates(
     for p in starts:
         add(p)
     if mirrors and found:
-        best = min(found, key=lambda f: f.nll)
-        for m in mirror_poses(best.pose, lik.p1, lik.p2, length_m):
-            add(m)
+        for f in sorted(found, key=lambda f: f.nll)[:2]:
+            for m in mirror_poses(f.pose, lik.p1, lik.p2, length_m):
+                add(m)
     found.sort(key=lambda f: f.nll)
     return Candidates(tuple(found))

@@ -37,9 +37,9 @@ from .geometry import project_to_so3, so3_log
 from .noise import NoiseModel
 from .refine import exp_left, hat_rows
 from .scenario import Window, validate_window
-from .sdr import Estimate, toa_rows, toa_structure
+from .sdr import Estimate, aoa_rows, toa_rows, toa_structure
 
-__all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "JOINT_METHOD"]
+__all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "FastSdr", "fast_sdr", "JOINT_METHOD"]
 
 JOINT_METHOD = "joint_toa_aoa"
 MIN_SAMPLES = 6
@@ -61,21 +61,41 @@ def _lift_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """d y / d(dtheta, dt) for the left perturbation ``R <- exp([dtheta]x) R`` (17, 6)."""
     J = np.zeros((17, 6))
     for j in range(3):
-        J[3 * j : 3 * j + 3, :3] = -hat_rows(R[:, j][None])[0]
+        c = R[:, j]
+        # d(col_j) = dtheta x col_j = -[col_j]x dtheta
+        J[3 * j : 3 * j + 3, :3] = [[0.0, c[2], -c[1]], [-c[2], 0.0, c[0]], [c[1], -c[0], 0.0]]
     J[9:12, 3:] = np.eye(3)
-    J[12:15, :3] = R.T @ hat_rows(t[None])[0]
+    J[12:15, :3] = R.T @ np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
     J[12:15, 3:] = R.T
     J[15, 3:] = 2.0 * t
     return J
 
 
+def lift_aoa(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``y = [vec R (column-major); t; 1]`` (13), the SDR-TOA-AOA lifting."""
+    return np.concatenate([R.flatten(order="F"), t, [1.0]])
+
+
+def _lift_jacobian_aoa(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    J = np.zeros((13, 6))
+    J[:12] = _lift_jacobian(R, t)[:12]
+    return J
+
+
 @dataclass(frozen=True)
 class _Problem:
-    D: np.ndarray  # 17 x 17 cost matrix (scaled units), y^T D y
+    D: np.ndarray  # cost matrix (scaled units), y^T D y
     L: np.ndarray  # factor with D = L^T L (rows of weighted residuals)
     c1: np.ndarray
     c2: np.ndarray
     length_m: float
+    size: int = 17  # 17: TOA lifting, 13: TOA-AOA lifting
+
+    def lift(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return lift(R, t) if self.size == 17 else lift_aoa(R, t)
+
+    def jac(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return _lift_jacobian(R, t) if self.size == 17 else _lift_jacobian_aoa(R, t)
 
     def pose_m(self, R: np.ndarray, t_scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return R, self.length_m * t_scaled - R @ self.c2 + self.c1
@@ -129,27 +149,62 @@ def linear_aoa_start(w: Window) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _curvature(R: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``sum_k z_k d^2 y_k`` over ``(dtheta, dt)`` (6 x 6), ``1/2 p^T H p`` convention.
+
+    From ``exp([d]x) c = c + d x c + 1/2 d x (d x c)``: a column ``c`` paired with ``g``
+    gives ``sym(g c^T) - (g.c) I``; ``s = R^T exp(-[d]x) (t + dt)`` adds the same form
+    with ``h = R g_s`` and ``t``, plus the cross term ``-dt^T [h]x d``; ``tau`` adds ``2 z_tau I``.
+    """
+    H = np.zeros((6, 6))
+    for j in range(3):
+        g, c = z[3 * j : 3 * j + 3], R[:, j]
+        H[:3, :3] += 0.5 * (np.outer(g, c) + np.outer(c, g)) - (g @ c) * np.eye(3)
+    if z.shape[0] == 17:
+        h = R @ z[12:15]
+        H[:3, :3] += 0.5 * (np.outer(h, t) + np.outer(t, h)) - (h @ t) * np.eye(3)
+        K = _skew(h)
+        H[3:, :3] -= K
+        H[:3, 3:] += K
+        H[3:, 3:] += 2.0 * z[15] * np.eye(3)
+    return H
+
+
 def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
-    """Gauss-Newton (damped) on ``|L y(R, t)|^2`` over SO(3) x R^3 (scaled units)."""
-    r = prob.L @ lift(R, t)
-    cost = float(r @ r)
-    lam = 1e-9
+    """Riemannian Newton (Gauss-Newton + LM fallback) on ``y(R, t)^T D y(R, t)`` over SO(3) x R^3.
+
+    Stops when the step is below 1e-10 (rad / scaled length): the first-order
+    conditions then hold to the precision the certificate needs.
+    """
+    y = prob.lift(R, t)
+    cost = float(y @ prob.D @ y)
+    lam = 0.0
     for _ in range(iters):
-        J = prob.L @ _lift_jacobian(R, t)
-        H = J.T @ J
-        g = J.T @ r
-        step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-15), g)
+        J = prob.jac(R, t)
+        z = prob.D @ y
+        g = J.T @ z
+        H = J.T @ prob.D @ J + _curvature(R, t, z)
+        Hgn = J.T @ prob.D @ J
+        base = H if lam == 0.0 else Hgn + lam * np.diag(np.diag(Hgn) + 1e-15)
+        try:
+            step = -np.linalg.solve(base, g)
+        except np.linalg.LinAlgError:
+            lam = 1e-9
+            continue
+        if np.linalg.norm(step) < 1e-10:
+            break
         R_new, t_new = exp_left(step[:3]) @ R, t + step[3:]
-        r_new = prob.L @ lift(R_new, t_new)
-        cost_new = float(r_new @ r_new)
-        if cost_new <= cost:
-            done = cost - cost_new <= 1e-14 * max(cost, 1e-300)
-            R, t, r, cost = R_new, t_new, r_new, cost_new
-            lam = max(lam / 10, 1e-12)
-            if done or np.linalg.norm(step) < 1e-10:
-                break
+        y_new = prob.lift(R_new, t_new)
+        cost_new = float(y_new @ prob.D @ y_new)
+        if cost_new <= cost * (1 + 1e-12):
+            R, t, y, cost = R_new, t_new, y_new, cost_new
+            lam = 0.0 if lam < 1e-6 else lam / 10
         else:
-            lam *= 100
+            lam = max(lam * 100, 1e-9)
             if lam > 1e6:
                 break
     return R, t, cost
@@ -196,3 +251,94 @@ def joint_cwls(w: Window, noise: NoiseModel, force_sdp: bool = False) -> JointCw
     cert = Certificate("eig_ratio", ratio < 1e-3, float("nan"), ratio, float("nan"))
     e = Estimate(JOINT_METHOD, R_m, t_m, so3_log(R_m), sol.status, ratio, time.perf_counter() - t0, sol.solve_time_s, 1)
     return JointCwls(e, cert, "sdp")
+
+
+# ------------------------------------------------ the paper's CWLS, fast path
+@cache
+def _aoa_constraint_mats() -> tuple[np.ndarray, ...]:
+    rot, _ = rotation_constraint_matrices(13, 12)
+    return tuple(rot)
+
+
+def _scaled(w: Window) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
+    c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
+    return (w.p1_m - c1) / L_m, (w.p2_m - c2) / L_m, w.d_m / L_m, c1, c2, L_m
+
+
+def _toa_problem(w: Window, weights: np.ndarray) -> _Problem:
+    p1, p2, d, c1, c2, L_m = _scaled(w)
+    A, b = toa_rows(p1, p2, d)
+    rows = np.hstack([A, -b[:, None]]) * np.sqrt(weights / np.max(weights))[:, None]
+    rows = rows / (float(np.max(np.abs(rows))) or 1.0)
+    return _Problem(rows.T @ rows, rows, c1, c2, L_m, 17)
+
+
+def _aoa_problem(w: Window, W: np.ndarray) -> _Problem:
+    p1, p2, d, c1, c2, L_m = _scaled(w)
+    A, b = aoa_rows(p1, p2, d, np.asarray(w.u, float))
+    M = np.concatenate([A, -b[:, :, None]], axis=2)  # (N, 3, 13)
+    Lc = np.linalg.cholesky(W)  # W = Lc Lc^T: r^T W r = |Lc^T r|^2
+    rows = (np.transpose(Lc, (0, 2, 1)) @ M).reshape(-1, 13)
+    rows = rows / (float(np.max(np.abs(rows))) or 1.0)
+    return _Problem(rows.T @ rows, rows, c1, c2, L_m, 13)
+
+
+def _toa_pass_weights(w: Window, noise: NoiseModel, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
+    """``(B Sigma B)^-1`` of Algorithm 1 at the distances of the estimate."""
+    dist = np.maximum(np.linalg.norm(w.p2_m @ R.T + t_m - w.p1_m, axis=1), 1e-9)
+    return 1.0 / (4.0 * dist**2 * noise.range_var_m2(dist))
+
+
+def _aoa_pass_weights(w: Window, noise: NoiseModel, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
+    """``W_n = (R Sigma_n R^T)^-1`` of Algorithm 2 at the distances of the estimate (scale-free)."""
+    dist = np.maximum(np.linalg.norm(w.p2_m @ R.T + t_m - w.p1_m, axis=1), 1e-9)
+    var_d = noise.range_var_m2(dist)
+    var_q = np.maximum(noise.bearing_var_rad2(dist), 1e-300)
+    u = np.asarray(w.u, float)
+    uu = u[:, :, None] * u[:, None, :]
+    inv_local = uu / var_d[:, None, None] + (np.eye(3)[None] - uu) / (dist**2 * var_q)[:, None, None]
+    W = R[None] @ inv_local @ R.T[None]
+    return W / np.max(np.abs(W))
+
+
+@dataclass(frozen=True)
+class FastSdr:
+    """Result of the certified fast path for SDR-TOA(-RAW) / SDR-TOA-AOA; ``None`` fields when it failed."""
+
+    estimate: Estimate | None
+    certificate: Certificate
+
+
+def fast_sdr(method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray, np.ndarray] | None = None) -> FastSdr:
+    """The paper's CWLS answer of ``method`` without an SDP, when a dual certificate proves it global.
+
+    Each pass (``W = I``, then reweighted at the estimate; one pass for ``sdr_toa_raw``)
+    is polished from the previous answer (first pass: ``start``, or for TOA-AOA the
+    linear AOA start) and certified. A certified pass equals the SDR answer of a
+    tight relaxation. Returns ``estimate=None`` as soon as one pass is not certified.
+    """
+    t0 = time.perf_counter()
+    aoa = method == "sdr_toa_aoa"
+    validate_window(w, MIN_SAMPLES, need_bearings=aoa)
+    if start is None:
+        if not aoa:
+            raise ValueError("fast_sdr for TOA methods needs a start pose")
+        start = linear_aoa_start(w)
+    R_m, t_m = start
+    passes = 1 if method == "sdr_toa_raw" else 2
+    cert = Certificate("none", False)
+    for k in range(passes):
+        if aoa:
+            W = np.broadcast_to(np.eye(3), (w.n, 3, 3)) if k == 0 else _aoa_pass_weights(w, noise, R_m, t_m)
+            prob, mats = _aoa_problem(w, np.ascontiguousarray(W)), list(_aoa_constraint_mats())
+        else:
+            wts = np.ones(w.n) if k == 0 else _toa_pass_weights(w, noise, R_m, t_m)
+            prob, mats = _toa_problem(w, wts), list(_constraint_mats())
+        R, t, _ = _polish(prob, R_m, prob.scaled_t(R_m, t_m))
+        cert = dual_certificate(prob.D, prob.lift(R, t), mats)
+        if not cert.certified:
+            return FastSdr(None, cert)
+        R_m, t_m = prob.pose_m(R, t)
+    e = Estimate(method, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
+    return FastSdr(e, cert)

@@ -1,12 +1,32 @@
-"""One window in, one published-ready answer out: estimate, CRLB covariance, health.
+"""One window in, one published-ready answer out: estimate, covariance, certificate, health.
 
 This is what the ROS estimator node and the offline bag evaluation call. It
 never imports rclpy.
 
+Steps of :func:`solve_window` (``refine=True``, the default):
+
+1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw``/
+   ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
+   (:func:`relloc_ros.joint.fast_sdr`), the SDP only when the certificate fails;
+   for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.joint.joint_cwls`);
+2. maximum-likelihood refinement (:mod:`relloc_ros.refine`) from that answer;
+   unless a method with bearings got a certified convex answer, also from extra
+   starts (rotation-grid starts; joint: also the linear AOA start) and from the
+   mirror images of the two best minima in the tracks' planes;
+3. status: ``unobservable`` (length-scaled Fisher information rank < 6 or
+   condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
+   ``AMBIGUITY_NATS`` of the best), else ``ok``.
+
+``refine=False`` returns the SDR answer as before (``sdr.estimate``, the paper's
+algorithm with the lead's polish) with the TOA statuses from the Fisher information only.
+
 Covariance convention (ROS ``PoseWithCovariance``): row-major 6 x 6 over
 ``(x, y, z, rot X, rot Y, rot Z)``; the rotation perturbation is applied on the
 left, ``R = exp([dtheta]x) R_hat``, so ``dtheta`` is about the axes of the
-global frame (``frame_id``). The covariance is the CRLB evaluated at the estimate.
+global frame (``frame_id``). ``ok``: the CRLB at the estimate. ``ambiguous``: the
+covariance of the mixture of the candidates (weights ``exp(-NLL)``) about the
+best one. ``unobservable``: ``(F + I / UNINFORMATIVE_VAR)^-1``, i.e. the bound
+with a vague prior, huge along the unobservable directions.
 """
 
 from __future__ import annotations
@@ -16,16 +36,33 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .crlb import Crlb, crlb
+from .ambiguity import (
+    AMBIGUITY_NATS,
+    Candidates,
+    Certificate,
+    Observability,
+    grid_starts_toa,
+    length_scale_m,
+    observability,
+    search_candidates,
+)
+from .crlb import Crlb, left_jacobian
+from .geometry import so3_log
+from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
 from .noise import NoiseModel
-from .scenario import Pose, Window
+from .refine import Likelihood
+from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
 
-__all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS"]
+__all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "UNINFORMATIVE_VAR"]
 
-PIPELINE_METHODS = METHODS
-#: Fisher condition number above which the pose is called unobservable.
-COND_LIMIT = 1e12
+PIPELINE_METHODS = (*METHODS, JOINT_METHOD)
+#: Prior variance (m^2 and rad^2) added to the information when the pose is unobservable.
+UNINFORMATIVE_VAR = 1e6
+#: Rotation-grid starts refined for TOA-only methods and for the joint method.
+GRID_STARTS_TOA = 12
+GRID_STARTS_JOINT = 12
+_PERM = [3, 4, 5, 0, 1, 2]  # (dtheta, t) -> ROS (t, dtheta)
 
 
 @dataclass(frozen=True)
@@ -34,14 +71,20 @@ class WindowResult:
 
     Attributes:
         method: estimator name.
-        pose: the estimate (UAV 2 local -> global).
+        pose: the estimate (UAV 2 local -> global); for ``ambiguous`` the best candidate.
         cov_ros: 6 x 6 covariance in ROS order (x, y, z, rot X, rot Y, rot Z), left perturbation.
         bound: the CRLB at the estimate.
-        sdr: the raw SDR estimate (before any refinement).
+        sdr: the raw convex (SDR / CWLS) estimate, before refinement.
         status: "ok", "unobservable", "ambiguous" or "failed".
         message: human-readable reason for a status other than "ok".
-        candidates: alternative poses when ambiguous.
+        candidates: the distinct likelihood minima within the ambiguity threshold, best first (when ambiguous).
         solve_time_s: wall time of the whole call.
+        certificate: tightness / optimality of the convex answer (dual certificate or SDP eigenvalue ratio).
+        path: "certified" (no SDP needed) or "sdp".
+        refined: the ML refinement ran.
+        nll: negative log-likelihood of ``pose`` (nan without refinement).
+        ambiguity_gap_nats: NLL of the second-best distinct minimum minus the best (inf if none).
+        observability: rank / condition of the length-scaled Fisher information.
     """
 
     method: str
@@ -53,6 +96,12 @@ class WindowResult:
     message: str = ""
     candidates: tuple[Pose, ...] = field(default_factory=tuple)
     solve_time_s: float = 0.0
+    certificate: Certificate = field(default_factory=lambda: Certificate("none", False))
+    path: str = "sdp"
+    refined: bool = False
+    nll: float = float("nan")
+    ambiguity_gap_nats: float = float("inf")
+    observability: Observability | None = None
 
     @property
     def confident(self) -> bool:
@@ -62,18 +111,85 @@ class WindowResult:
 
 def ros_covariance(bound: Crlb) -> np.ndarray:
     """Reorder the left-perturbation CRLB ``(dtheta, t)`` to ROS ``(t, dtheta)``."""
-    perm = [3, 4, 5, 0, 1, 2]
-    c = bound.cov_left[np.ix_(perm, perm)]
+    c = bound.cov_left[np.ix_(_PERM, _PERM)]
     return 0.5 * (c + c.T)
+
+
+def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray) -> Crlb:
+    """The :class:`Crlb` from the left-perturbation Fisher information at ``pose``."""
+    T = np.eye(6)
+    T[:3, :3] = left_jacobian(pose.phi_rad)
+    F = 0.5 * (T.T @ fisher_left @ T + (T.T @ fisher_left @ T).T)
+    ev = np.linalg.eigvalsh(F)
+    rank = int(np.sum(ev > 1e-10 * ev[-1])) if ev[-1] > 0 else 0
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    if rank < 6:
+        inf = np.full((6, 6), np.inf)
+        return Crlb(F, inf, inf, rank, cond)
+    return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), rank, cond)
+
+
+def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
+    c = np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR)[np.ix_(_PERM, _PERM)]
+    return 0.5 * (c + c.T)
+
+
+def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
+    """Covariance (ROS order) of the mixture of the first ``keep`` minima, about the best one."""
+    best = cands.best
+    nll = np.array([m.nll for m in cands.minima[:keep]])
+    wts = np.exp(-(nll - nll.min()))
+    wts /= wts.sum()
+    cov = np.zeros((6, 6))
+    for wgt, m in zip(wts, cands.minima[:keep], strict=True):
+        e = np.concatenate([m.t_m - best.t_m, so3_log(m.R @ best.R.T)])
+        cov += wgt * (_vague_covariance(m.fisher_left) + np.outer(e, e))
+    return 0.5 * (cov + cov.T)
+
+
+def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
+                   lik: Likelihood) -> tuple[Estimate, Certificate, str, list[Pose]]:
+    """The method's convex answer, its certificate, the path taken and the extra ML starts.
+
+    Extra starts: none when a method with bearings has a certified convex answer
+    (the CWLS is then provably globally optimal and the bearings break the TOA
+    mirror); otherwise rotation-grid starts (and for the joint method the linear AOA start).
+    """
+    if method == JOINT_METHOD:
+        j = joint_cwls(w, noise)
+        if j.certificate.certified and j.path == "certified":
+            return j.estimate, j.certificate, j.path, []
+        R0, t0 = linear_aoa_start(w)
+        return j.estimate, j.certificate, j.path, [Pose(R0, t0), *grid_starts_toa(lik, top=GRID_STARTS_JOINT)]
+    extra: list[Pose] = []
+    fast = None
+    if constraints == "tight":
+        if method == "sdr_toa_aoa":
+            fast = fast_sdr(method, w, noise)
+        else:
+            extra = grid_starts_toa(lik, top=GRID_STARTS_TOA)
+            fast = fast_sdr(method, w, noise, (extra[0].R, extra[0].t_m))
+    if fast is not None and fast.estimate is not None:
+        return fast.estimate, fast.certificate, "certified", extra
+    e = estimate(method, w, noise, constraints)
+    cert = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan"))
+    if method == "sdr_toa_aoa" and not extra:
+        extra = grid_starts_toa(lik, top=GRID_STARTS_JOINT)
+    return e, cert, "sdp", extra
 
 
 def solve_window(
     method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True
 ) -> WindowResult:
-    """Estimate the pose of one window and attach the CRLB covariance and a status.
+    """Estimate the pose of one window and attach a covariance, a certificate and a status.
 
-    ``refine`` asks for the maximum-likelihood refinement of the SDR answer
-    (issue 6, being added in ``relloc_ros.refine``); the raw SDR answer stays in ``sdr``.
+    Args:
+        method: one of :data:`PIPELINE_METHODS`.
+        w: the window.
+        noise: the noise model (ranges and bearings).
+        constraints: SDP constraint set of the ``sdr_*`` methods ("tight" or "paper";
+            the fast certified path is used with "tight" only).
+        refine: run the ML refinement and the ambiguity search (the raw answer stays in ``sdr``).
 
     Raises:
         ValueError: unknown method or an invalid window (see ``validate_window``).
@@ -81,11 +197,44 @@ def solve_window(
     if method not in PIPELINE_METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {PIPELINE_METHODS}")
     t0 = time.perf_counter()
-    e = estimate(method, w, noise, constraints)
-    pose = Pose(e.R, e.t_m)
-    bound = crlb(pose, w.p1_m, w.p2_m, noise, with_bearings=method == "sdr_toa_aoa")
-    status, message = "ok", ""
-    if not bound.observable:
+    with_bearings = method in ("sdr_toa_aoa", JOINT_METHOD)
+    validate_window(w, 6, need_bearings=with_bearings)
+    L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
+    lik = Likelihood(w, noise, with_bearings)
+    if not refine:
+        if method == JOINT_METHOD:
+            j = joint_cwls(w, noise)
+            e, cert, path = j.estimate, j.certificate, j.path
+        else:
+            e = estimate(method, w, noise, constraints)
+            cert, path = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan")), "sdp"
+        pose = Pose(e.R, e.t_m)
+        _, _, F = lik.evaluate(pose.R, pose.t_m)
+        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False)
+    e, cert, path, extra = _convex_answer(method, w, noise, constraints, lik)
+    quick = with_bearings and path == "certified"
+    cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
+    best = cands.best
+    return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True)
+
+
+def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
+            cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool) -> WindowResult:
+    obs = observability(fisher_left, L_m)
+    bound = _bound_from_fisher(pose, fisher_left)
+    gap = cands.gap_nats if cands is not None else float("inf")
+    status, message, candidates = "ok", "", ()
+    if not obs.observable:
         status = "unobservable"
-        message = f"Fisher information rank {bound.rank}/6, condition {bound.cond:.2e}"
-    return WindowResult(method, pose, ros_covariance(bound), bound, e, status, message, (), time.perf_counter() - t0)
+        message = f"Fisher information (length-scaled) rank {obs.rank}/6, condition {obs.cond:.2e}"
+        cov = _vague_covariance(fisher_left)
+    elif cands is not None and cands.ambiguous:
+        keep = sum(1 for m in cands.minima if m.nll - cands.best.nll < AMBIGUITY_NATS)
+        status = "ambiguous"
+        message = f"{keep} likelihood minima within {AMBIGUITY_NATS} nats (second-best gap {gap:.3g} nats)"
+        candidates = tuple(m.pose for m in cands.minima[:keep])
+        cov = _mixture_covariance(cands, keep)
+    else:
+        cov = ros_covariance(bound)
+    return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
+                        cert, path, refined, nll, gap, obs)
