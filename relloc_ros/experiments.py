@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .crlb import crlb
+from .geometry import hat
 from .montecarlo import Cell, CellResult, MonteCarlo, MonteCarloError, available_methods, check_methods, uses_bearings
 from .noise import NoiseModel
 from .scenario import TRAJECTORIES, make_scenario
@@ -483,9 +484,58 @@ def fig3_summary(rows: list[dict], s: Settings, level_db: float = -20.0) -> str:
         vals = [(r["rmse_phi_rad"], tr) for tr in s.trajectories
                 if (r := _pick(rows, trajectory=tr, method=m, level_db=level_db, kind="estimator"))]
         lines.append(f"- {m}: " + ", ".join(f"{tr} {_num(v)}" for v, tr in sorted(vals, key=lambda p: p[0])))
+    lines += ["", "Medians of the error norms at this level (robust to outliers), " + " / ".join(s.methods) + ":", ""]
+    for tr in s.trajectories:
+        ours = [_pick(rows, trajectory=tr, method=m, level_db=level_db, kind="estimator") for m in s.methods]
+        lines.append(f"- {tr}: phi " + " / ".join(_num(o["median_phi_rad"]) if o else "-" for o in ours)
+                     + " rad; t " + " / ".join(_num(o["median_t_m"]) if o else "-" for o in ours) + " m")
+    lines += lever_arm_lines(s, level_db)
     fails = sum(int(r["failures"]) for r in rows if r["kind"] == "estimator")
     lines += ["", f"Failed estimates over the whole sweep: {fails}."]
     return "\n".join(lines) + "\n"
+
+
+def centroid_bound_m(s: Settings, trajectory: str, level_db: float, bearings: bool) -> tuple[float, float]:
+    """``(|c| (m), sqrt trace CRLB (m))`` of UAV 2's global position at its local window centroid ``c``.
+
+    ``R c + t`` is what the ranges pin down; ``t`` alone (UAV 2's local origin)
+    adds the lever arm ``|c| x`` the rotation error.
+    """
+    sc = make_scenario(trajectory, n_samples=max(FIG2_SAMPLES, s.samples))
+    p1, p2 = sc.p1_m[: s.samples], sc.p2_m[: s.samples]
+    c = p2.mean(axis=0)
+    b = crlb(sc.pose, p1, p2, s.noise(level_db), with_bearings=bearings)
+    if not b.observable:
+        return float(np.linalg.norm(c)), math.inf
+    J = np.hstack([-hat(sc.pose.R @ c), np.eye(3)])  # d(R c + t) over (dtheta_left, dt)
+    return float(np.linalg.norm(c)), float(np.sqrt(np.trace(J @ b.cov_left @ J.T)))
+
+
+def known_rotation_bound_m(s: Settings, trajectory: str, level_db: float, bearings: bool) -> float:
+    """sqrt trace of the translation CRLB if the rotation were known exactly (``F_tt^-1``): a floor for RMSE(t)."""
+    sc = make_scenario(trajectory, n_samples=max(FIG2_SAMPLES, s.samples))
+    b = crlb(sc.pose, sc.p1_m[: s.samples], sc.p2_m[: s.samples], s.noise(level_db), with_bearings=bearings)
+    f_tt = b.fisher[3:, 3:]
+    if np.linalg.matrix_rank(f_tt) < 3:
+        return math.inf
+    return float(np.sqrt(np.trace(np.linalg.inv(f_tt))))
+
+
+def lever_arm_lines(s: Settings, level_db: float) -> list[str]:
+    """Markdown table: translation bound at UAV 2's local origin vs at its window centroid."""
+    lines = ["", "Translation bound at UAV 2's local origin (t) and at its window centroid (R c + t):", "",
+             "| traj | centroid distance from local origin (m) | CRLB t TOA -> TOA-AOA (m) | "
+             "CRLB R c + t TOA -> TOA-AOA (m) | CRLB t with R known TOA -> TOA-AOA (m) |", "|---|---|---|---|---|"]
+    for tr in s.trajectories:
+        c_m, toa = centroid_bound_m(s, tr, level_db, False)
+        _, aoa = centroid_bound_m(s, tr, level_db, True)
+        t_toa = _crlb_values(s, tr, level_db, s.eta, s.samples, False)[1]
+        t_aoa = _crlb_values(s, tr, level_db, s.eta, s.samples, True)[1]
+        k_toa = known_rotation_bound_m(s, tr, level_db, False)
+        k_aoa = known_rotation_bound_m(s, tr, level_db, True)
+        lines.append(f"| {tr} | {c_m:.1f} | {_num(t_toa)} -> {_num(t_aoa)} | {_num(toa)} -> {_num(aoa)} | "
+                     f"{_num(k_toa)} -> {_num(k_aoa)} |")
+    return lines
 
 
 def fig4_summary(rows: list[dict], s: Settings) -> str:
