@@ -65,7 +65,8 @@ def test_fig3_rows_cover_the_grid_with_runs_and_failures(out_dir):
     ok = [r for r in est if r["trajectory"] == "s2"]
     assert all(math.isfinite(r["rmse_phi_rad"]) and r["rmse_phi_rad"] > 0 for r in ok)
     assert abs(ok[0]["range_std_m"] - 0.1) < 1e-12  # -20 dB = 0.1 m std
-    assert (out_dir / "fig3_summary.md").read_text().count("| s2 |") == 2
+    summary = (out_dir / "fig3_summary.md").read_text()
+    assert summary.count("| s2 | RMSE(") == 2 and "0.085 -> 0.026" in summary
 
 
 def test_fig4_toa_is_one_cell_and_toa_aoa_one_per_eta(out_dir):
