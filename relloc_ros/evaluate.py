@@ -316,6 +316,7 @@ def evaluate_bag(path: str | Path, overrides: dict[str, Any] | None = None) -> E
     overrides = dict(overrides or {})
     ns = overrides.get("namespace") or "/"
     with bagio.BagReader(path) as r:
+        r.check_topics(bagio.REQUIRED_INPUTS, ns)
         config = bagio.read_config(r, ns)
     s = settings_from(config, overrides, where=f"bag {str(path)!r}")
     messages, _ = load_messages(path, s)
