@@ -62,6 +62,8 @@ UNINFORMATIVE_VAR = 1e6
 #: Rotation-grid starts refined for TOA-only methods and for the joint method.
 GRID_STARTS_TOA = 12
 GRID_STARTS_JOINT = 12
+#: Largest bearing std (rad) for which a certified answer with bearings skips the candidate search.
+QUICK_BEARING_STD_RAD = 0.1
 _PERM = [3, 4, 5, 0, 1, 2]  # (dtheta, t) -> ROS (t, dtheta)
 
 
@@ -147,17 +149,29 @@ def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
+def _quick(with_bearings: bool, path: str, w: Window, noise: NoiseModel) -> bool:
+    """A single ML start suffices: certified convex answer and informative bearings.
+
+    Informative: the bearing std at every measured range is at most
+    :data:`QUICK_BEARING_STD_RAD`; weaker bearings do not break the TOA mirror or
+    the TOA local minima, so the full candidate search runs.
+    """
+    if not with_bearings or path != "certified":
+        return False
+    return bool(np.max(noise.bearing_std_rad(w.d_m)) <= QUICK_BEARING_STD_RAD)
+
+
 def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
                    lik: Likelihood) -> tuple[Estimate, Certificate, str, list[Pose]]:
     """The method's convex answer, its certificate, the path taken and the extra ML starts.
 
-    Extra starts: none when a method with bearings has a certified convex answer
-    (the CWLS is then provably globally optimal and the bearings break the TOA
-    mirror); otherwise rotation-grid starts (and for the joint method the linear AOA start).
+    Extra starts: none when :func:`_quick` (certified convex answer, informative
+    bearings that break the TOA mirror); otherwise rotation-grid starts (and for
+    the joint method the linear AOA start).
     """
     if method == JOINT_METHOD:
         j = joint_cwls(w, noise)
-        if j.certificate.certified and j.path == "certified":
+        if _quick(True, j.path, w, noise):
             return j.estimate, j.certificate, j.path, []
         R0, t0 = linear_aoa_start(w)
         return j.estimate, j.certificate, j.path, [Pose(R0, t0), *grid_starts_toa(lik, top=GRID_STARTS_JOINT)]
@@ -170,6 +184,8 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
             extra = grid_starts_toa(lik, top=GRID_STARTS_TOA)
             fast = fast_sdr(method, w, noise, (extra[0].R, extra[0].t_m))
     if fast is not None and fast.estimate is not None:
+        if method == "sdr_toa_aoa" and not _quick(True, "certified", w, noise):
+            extra = grid_starts_toa(lik, top=GRID_STARTS_JOINT)
         return fast.estimate, fast.certificate, "certified", extra
     e = estimate(method, w, noise, constraints)
     cert = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan"))
@@ -212,7 +228,7 @@ def solve_window(
         _, _, F = lik.evaluate(pose.R, pose.t_m)
         return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False)
     e, cert, path, extra = _convex_answer(method, w, noise, constraints, lik)
-    quick = with_bearings and path == "certified"
+    quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True)

@@ -1,0 +1,100 @@
+"""Unit tests of the ML refinement: gradient, Fisher information, convergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relloc_ros.crlb import fisher_information
+from relloc_ros.geometry import rotation_angle_rad, so3_exp
+from relloc_ros.noise import NoiseModel
+from relloc_ros.refine import Likelihood, RefineError, exp_left, hat_rows, refine
+from relloc_ros.scenario import Window, make_scenario, simulate
+
+N = 25
+
+
+def _perturbed(pose, dphi, dt):
+    return so3_exp(np.asarray(dphi, float)) @ pose.R, pose.t_m + np.asarray(dt, float)
+
+
+@pytest.mark.parametrize("with_bearings", [False, True])
+@pytest.mark.parametrize("mu", [0.0, 2.0])
+def test_gradient_matches_finite_differences(with_bearings: bool, mu: float) -> None:
+    noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0)
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, noise, np.random.default_rng(3))
+    lik = Likelihood(w, noise, with_bearings)
+    R, t = _perturbed(sc.pose, [0.05, -0.02, 0.03], [0.3, -0.2, 0.1])
+    _, g, _ = lik.evaluate(R, t)
+    h = 1e-6
+    g_fd = np.zeros(6)
+    for k in range(6):
+        dv = np.zeros(6)
+        dv[k] = h
+        fp = lik.nll(so3_exp(dv[:3]) @ R, t + dv[3:])
+        fm = lik.nll(so3_exp(-dv[:3]) @ R, t - dv[3:])
+        g_fd[k] = (fp - fm) / (2 * h)
+    assert np.max(np.abs(g - g_fd)) < 1e-6 * np.max(np.abs(g))
+
+
+@pytest.mark.parametrize("with_bearings", [False, True])
+def test_fisher_at_truth_equals_crlb_module(with_bearings: bool) -> None:
+    noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0)
+    sc = make_scenario("s2", n_samples=N)
+    w = simulate(sc, None)
+    _, _, F = Likelihood(w, noise, with_bearings).evaluate(sc.pose.R, sc.pose.t_m)
+    F_ref = fisher_information(sc.pose, sc.p1_m[:N], sc.p2_m[:N], noise, with_bearings, "left")
+    assert np.allclose(F, F_ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(F_ref)))
+
+
+@pytest.mark.parametrize(
+    ("name", "with_bearings", "dphi", "dt"),
+    [
+        ("s3", True, [0.3, -0.2, 0.25], [5.0, -3.0, 2.0]),
+        ("s4", True, [0.2, 0.3, -0.2], [4.0, 2.0, -3.0]),
+        ("s3", False, [0.1, -0.08, 0.1], [2.0, -1.0, 1.0]),
+    ],
+)
+def test_noise_free_start_away_from_truth_converges(name, with_bearings, dphi, dt) -> None:
+    noise = NoiseModel.from_db(-20)
+    sc = make_scenario(name, n_samples=N)
+    w = simulate(sc, None)
+    R0, t0 = _perturbed(sc.pose, dphi, dt)
+    r = refine(w, noise, R0, t0, with_bearings)
+    assert r.converged
+    assert rotation_angle_rad(r.R, sc.pose.R) < 1e-6
+    assert np.linalg.norm(r.t_m - sc.pose.t_m) < 1e-5
+
+
+def test_refinement_never_raises_the_nll() -> None:
+    noise = NoiseModel.from_db(-20, eta=3.0)
+    sc = make_scenario("s2", n_samples=N)
+    w = simulate(sc, noise, np.random.default_rng(11))
+    lik = Likelihood(w, noise, True)
+    R0, t0 = _perturbed(sc.pose, [1.0, -0.5, 0.7], [20.0, 10.0, -5.0])
+    r = refine(w, noise, R0, t0, True)
+    assert r.nll <= lik.nll(R0, t0)
+    assert np.isclose(r.nll, lik.nll(r.R, r.t_m))
+
+
+def test_bad_inputs_raise() -> None:
+    noise = NoiseModel.from_db(-20)
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, None)
+    no_u = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+    with pytest.raises(RefineError, match="no bearings"):
+        Likelihood(no_u, noise, True)
+    with pytest.raises(RefineError, match="eta"):
+        Likelihood(w, NoiseModel(eta=0.0), True)
+    with pytest.raises(RefineError, match="finite"):
+        refine(w, noise, np.full((3, 3), np.nan), np.zeros(3), False)
+
+
+def test_helpers_match_geometry() -> None:
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal((5, 3))
+    b = rng.standard_normal((5, 3))
+    assert np.allclose(hat_rows(v) @ b[:, :, None], np.cross(v, b)[:, :, None])
+    for w in (np.array([0.3, -1.2, 2.0]), np.array([1e-10, 0.0, 0.0])):
+        assert np.allclose(exp_left(w), so3_exp(w), atol=1e-12)
