@@ -1,0 +1,193 @@
+"""Seeded Monte Carlo tests (CI size) of issue 6: CRLB efficiency, NEES, flags, joint method, certificates.
+
+The full figures come from ``benchmarks/bench_beyond.py``; the bounds here are
+looser by the Monte Carlo error of the small run counts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relloc_ros.ambiguity import (
+    dual_certificate,
+    mirror_poses,
+    observability,
+    rotation_constraint_matrices,
+    toa_lifting_constraint_matrices,
+)
+from relloc_ros.crlb import crlb
+from relloc_ros.geometry import rotation_angle_rad, so3_exp, so3_log
+from relloc_ros.joint import JOINT_METHOD, fast_sdr, joint_cwls, lift
+from relloc_ros.noise import NoiseModel
+from relloc_ros.pipeline import PIPELINE_METHODS, solve_window
+from relloc_ros.scenario import Window, make_scenario, simulate, true_ranges
+from relloc_ros.sdr import estimate
+
+N = 25
+NOISE = NoiseModel.from_db(-20, eta=0.3)
+
+
+def _toa_only(w: Window) -> Window:
+    return Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+
+
+def _nees(res, pose) -> float:
+    e = np.concatenate([pose.t_m - res.pose.t_m, so3_log(pose.R @ res.pose.R.T)])
+    return float(e @ np.linalg.solve(res.cov_ros, e))
+
+
+# ------------------------------------------------------------ certificates
+@pytest.mark.parametrize("name", ["s2", "s3", "s4"])
+def test_joint_cwls_noise_free_is_certified_and_exact(name: str) -> None:
+    sc = make_scenario(name, n_samples=N)
+    j = joint_cwls(simulate(sc, None), NOISE)
+    assert j.path == "certified" and j.certificate.certified
+    assert rotation_angle_rad(j.estimate.R, sc.pose.R) < 1e-6
+    assert np.linalg.norm(j.estimate.t_m - sc.pose.t_m) < 1e-4
+
+
+def test_fast_path_equals_sdp_answer() -> None:
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, NOISE, np.random.default_rng(1))
+    fast = fast_sdr("sdr_toa_aoa", w, NOISE)
+    assert fast.estimate is not None and fast.certificate.certified
+    sdp = estimate("sdr_toa_aoa", w, NOISE)
+    assert rotation_angle_rad(fast.estimate.R, sdp.R) < 1e-4
+    assert np.linalg.norm(fast.estimate.t_m - sdp.t_m) < 1e-3
+
+
+def test_certificate_rejects_a_wrong_feasible_point() -> None:
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, None)
+    # noise-free joint cost: the truth has zero cost, a rotated pose does not
+    from relloc_ros.joint import _problem
+
+    prob = _problem(w, NOISE)
+    mats = rotation_constraint_matrices(17, 16)[0] + toa_lifting_constraint_matrices()[0]
+    R = so3_exp(np.array([0.0, 0.0, 0.5])) @ sc.pose.R
+    y_bad = lift(R, prob.scaled_t(R, sc.pose.t_m))
+    assert not dual_certificate(prob.D, y_bad, mats).certified
+    y_true = lift(sc.pose.R, prob.scaled_t(sc.pose.R, sc.pose.t_m))
+    assert dual_certificate(prob.D, y_true, mats).certified
+
+
+def test_constraint_matrices_hold_on_so3() -> None:
+    R = so3_exp(np.array([0.4, -0.3, 1.1]))
+    t = np.array([1.0, -2.0, 0.5])
+    y = lift(R, t)
+    rot, rhs = rotation_constraint_matrices(17, 16)
+    lif, rhs2 = toa_lifting_constraint_matrices()
+    for C, c in zip(rot + lif, rhs + rhs2, strict=True):
+        assert y @ C @ y == pytest.approx(c, abs=1e-12)
+
+
+# ------------------------------------------------------- CRLB efficiency
+@pytest.mark.parametrize(("name", "mu"), [("s3", 0.0), ("s4", 2.0)])
+def test_toa_aoa_refined_reaches_the_crlb(name: str, mu: float) -> None:
+    noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=0.3)
+    sc = make_scenario(name, n_samples=N)
+    bound = crlb(sc.pose, sc.p1_m, sc.p2_m, noise, True)
+    rng = np.random.default_rng(7)
+    err_phi, err_t, nees = [], [], []
+    for _ in range(30):
+        r = solve_window("sdr_toa_aoa", simulate(sc, noise, rng), noise)
+        assert r.status == "ok"
+        err_phi.append(np.linalg.norm(r.pose.phi_rad - sc.pose.phi_rad))
+        err_t.append(np.linalg.norm(r.pose.t_m - sc.pose.t_m))
+        nees.append(_nees(r, sc.pose))
+    # 30 runs: the RMSE ratio has a Monte Carlo std of ~8 %
+    assert np.sqrt(np.mean(np.square(err_phi))) / bound.rmse_phi_rad < 1.3
+    assert np.sqrt(np.mean(np.square(err_t))) / bound.rmse_t_m < 1.3
+    assert 4.0 < np.mean(nees) < 8.5
+
+
+def test_toa_only_refined_reaches_the_crlb_on_s3() -> None:
+    sc = make_scenario("s3", n_samples=N)
+    bound = crlb(sc.pose, sc.p1_m, sc.p2_m, NOISE, False)
+    rng = np.random.default_rng(8)
+    err = []
+    for _ in range(15):
+        r = solve_window("sdr_toa", _toa_only(simulate(sc, NOISE, rng)), NOISE)
+        assert r.status == "ok"
+        err.append(np.linalg.norm(r.pose.phi_rad - sc.pose.phi_rad))
+    assert np.sqrt(np.mean(np.square(err))) / bound.rmse_phi_rad < 1.45
+
+
+# ---------------------------------------------------- flags and candidates
+@pytest.mark.parametrize("method", ["sdr_toa_aoa", JOINT_METHOD, "sdr_toa"])
+def test_s1_is_flagged_unobservable(method: str) -> None:
+    sc = make_scenario("s1", n_samples=N)
+    rng = np.random.default_rng(9)
+    for _ in range(6):
+        w = simulate(sc, NOISE, rng)
+        r = solve_window(method, w if method != "sdr_toa" else _toa_only(w), NOISE)
+        assert r.status == "unobservable" and not r.confident
+        assert "rank" in r.message
+        assert np.all(np.isfinite(r.cov_ros)) and np.max(np.diag(r.cov_ros)) > 1e3
+
+
+def test_s4_toa_mirror_is_flagged_ambiguous_with_both_candidates() -> None:
+    sc = make_scenario("s4", n_samples=N)
+    mirror = mirror_poses(sc.pose, sc.p1_m, sc.p2_m, 30.0)[0]
+    assert np.allclose(true_ranges(mirror, sc.p1_m, sc.p2_m), true_ranges(sc.pose, sc.p1_m, sc.p2_m))
+    rng = np.random.default_rng(10)
+    for _ in range(6):
+        r = solve_window("sdr_toa", _toa_only(simulate(sc, NOISE, rng)), NOISE)
+        assert r.status == "ambiguous" and not r.confident
+        assert len(r.candidates) >= 2
+        near = [min(rotation_angle_rad(c.R, p.R) for c in r.candidates) for p in (sc.pose, mirror)]
+        assert max(near) < 0.5  # the truth and its mirror are both among the candidates
+        ev = np.linalg.eigvalsh(r.cov_ros)
+        assert ev[0] > 0 and np.all(np.isfinite(ev))
+
+
+def test_observability_separates_s1_from_s4() -> None:
+    for name, expect in (("s1", False), ("s4", True)):
+        sc = make_scenario(name, n_samples=N)
+        F = crlb(sc.pose, sc.p1_m, sc.p2_m, NOISE, False).fisher
+        # fisher over phi; observability is invariant to the left-Jacobian change for rank
+        assert observability(F, 30.0).observable is expect
+
+
+# ------------------------------------------------------------ joint method
+def test_joint_is_not_worse_than_toa_only_at_large_eta() -> None:
+    noise = NoiseModel.from_db(-20, eta=20.0)
+    sc = make_scenario("s3", n_samples=N)
+    rng = np.random.default_rng(12)
+    ej, et = [], []
+    for _ in range(8):
+        w = simulate(sc, noise, rng)
+        ej.append(np.linalg.norm(solve_window(JOINT_METHOD, w, noise).pose.phi_rad - sc.pose.phi_rad))
+        et.append(np.linalg.norm(solve_window("sdr_toa", _toa_only(w), noise).pose.phi_rad - sc.pose.phi_rad))
+    assert np.sqrt(np.mean(np.square(ej))) <= 1.02 * np.sqrt(np.mean(np.square(et)))
+
+
+def test_joint_beats_paper_toa_aoa_at_moderate_eta() -> None:
+    noise = NoiseModel.from_db(-20, eta=3.0)
+    sc = make_scenario("s4", n_samples=N)
+    rng = np.random.default_rng(13)
+    ej, ep = [], []
+    for _ in range(8):
+        w = simulate(sc, noise, rng)
+        ej.append(np.linalg.norm(solve_window(JOINT_METHOD, w, noise).pose.phi_rad - sc.pose.phi_rad))
+        ep.append(np.linalg.norm(solve_window("sdr_toa_aoa", w, noise, refine=False).pose.phi_rad - sc.pose.phi_rad))
+    assert np.sqrt(np.mean(np.square(ej))) < np.sqrt(np.mean(np.square(ep)))
+
+
+# --------------------------------------------------------------- pipeline API
+def test_pipeline_result_fields_and_errors() -> None:
+    assert JOINT_METHOD in PIPELINE_METHODS
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, NOISE, np.random.default_rng(2))
+    r = solve_window(JOINT_METHOD, w, NOISE)
+    assert r.status == "ok" and r.confident and r.refined
+    assert r.cov_ros.shape == (6, 6) and np.allclose(r.cov_ros, r.cov_ros.T)
+    assert np.linalg.eigvalsh(r.cov_ros)[0] > 0
+    assert r.certificate.kind in ("dual", "eig_ratio") and np.isfinite(r.nll)
+    raw = solve_window("sdr_toa_aoa", w, NOISE, refine=False)
+    assert not raw.refined and np.allclose(raw.pose.R, raw.sdr.R)
+    with pytest.raises(ValueError, match="unknown method"):
+        solve_window("nope", w, NOISE)
+    with pytest.raises(ValueError, match="bearings"):
+        solve_window(JOINT_METHOD, _toa_only(w), NOISE)
