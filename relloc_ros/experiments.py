@@ -246,6 +246,19 @@ def _figure(size_in: tuple[float, float]):
     return Figure(figsize=size_in, dpi=80, layout="constrained")
 
 
+def _save_png(fig, path: Path, colors: int = 128) -> None:
+    """Write a small PNG: Agg render, then an adaptive palette (about 4x smaller than RGBA line art)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+        im.convert("RGB").quantize(colors=colors).save(path, format="PNG", optimize=True)
+
+
 def _finite(y: Sequence[float]) -> np.ndarray:
     a = np.asarray(y, float)
     return np.where(np.isfinite(a) & (a > 0), a, np.nan)
@@ -296,7 +309,7 @@ def _sweep_figure(rows: list[dict], trajectories: Sequence[str], xkey: str, xlab
             ax.set_title(f"({letters[(2 * i + j) % 26]}) {tr}", fontsize=9)
     _figure_legend(fig, axes.ravel())
     fig.suptitle(title, fontsize=10)
-    fig.savefig(path)
+    _save_png(fig, path)
 
 
 def _figure_legend(fig, axes) -> None:
@@ -336,7 +349,7 @@ def fig2(s: Settings) -> FigureOutput:
     fig.suptitle(f"Fig. 2: trajectories, {FIG2_SAMPLES} samples at 5 Hz (o start, * end), global frame", fontsize=10)
     s.out.mkdir(parents=True, exist_ok=True)
     png, csv_path = s.out / "fig2.png", s.out / "fig2.csv"
-    fig.savefig(png)
+    _save_png(fig, png)
     _write_csv(csv_path, FIG2_COLUMNS, rows)
     return FigureOutput("fig2", png, csv_path, rows, wall_s=time.perf_counter() - t0)
 
@@ -439,7 +452,7 @@ def fig5(s: Settings) -> FigureOutput:
                  f"eta = {s.eta:g}", fontsize=10)
     s.out.mkdir(parents=True, exist_ok=True)
     png, csv_path = s.out / "fig5.png", s.out / "fig5.csv"
-    fig.savefig(png)
+    _save_png(fig, png)
     _write_csv(csv_path, FIG5_COLUMNS, rows)
     return FigureOutput("fig5", png, csv_path, rows, wall_s=time.perf_counter() - t0)
 
