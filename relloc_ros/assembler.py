@@ -28,10 +28,15 @@ Rules:
   ``s`` (the nearest is taken). Its positions are the dead-reckoned positions
   at the matched twists, carried to ``s`` with their velocity (exact when the
   stamps are equal, as from the simulator).
-- A range waits until every stream it needs has a match or has moved past
-  ``s + sync_tolerance_ns`` (streams are in order), or until a range more than
-  ``match_timeout_ns`` newer arrives; then it is accepted or rejected
-  (``range_without_twist``, ``missing_bearing``). Samples come out in stamp order.
+- A range waits until every stream it needs has a match or has moved past its
+  stamp (streams are in order, so the nearest stamp is then known); then it is
+  accepted or rejected (``range_without_twist``, ``missing_bearing``). This only
+  looks at stamps' order, never at their pace, so a bag replayed at any speed
+  gives the same samples. A stream that stops (a dead driver) cannot hold
+  samples forever: once more than ``max_waiting`` ranges wait, the oldest is
+  decided with what is there; ``match_timeout_ns`` > 0 also decides a range once
+  a range that much newer (in stamp time) arrived (off by default: under fast
+  replay stamp time runs ahead of delivery). Samples come out in stamp order.
   :meth:`flush` decides every waiting range at the end of a recording.
 - Windows: ``window_size`` consecutive accepted samples; the next window starts
   ``window_stride`` samples later (= window_size: disjoint batches; 1: sliding).
@@ -100,7 +105,8 @@ class AssemblerConfig:
         p1_initial_m: UAV 1's position (global frame, m) at its first twist.
         p2_initial_m: UAV 2's position (its local frame, m) at its first twist.
         sync_tolerance_ns: max stamp difference between a range and its twists / bearing.
-        match_timeout_ns: give up on a waiting range once a range this much newer arrived.
+        match_timeout_ns: if > 0, decide a waiting range once a range this much newer (stamp time) arrived.
+        max_waiting: decide the oldest waiting range once more than this many wait.
         bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
         expected_bearing_frame: required ``frame_id`` of bearings ("" = any).
         history: samples of each stream kept for matching (bounds memory).
@@ -112,7 +118,8 @@ class AssemblerConfig:
     p1_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
     p2_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
     sync_tolerance_ns: int = 20_000_000
-    match_timeout_ns: int = 1_000_000_000
+    match_timeout_ns: int = 0
+    max_waiting: int = 200
     bearing_unit_tol: float = 1e-3
     expected_bearing_frame: str = ""
     history: int = 2000
@@ -128,8 +135,10 @@ class AssemblerConfig:
                 raise AssemblerError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
         if not self.sync_tolerance_ns >= 0:
             raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {self.sync_tolerance_ns!r}")
-        if not self.match_timeout_ns > 0:
-            raise AssemblerError(f"match_timeout_ns must be > 0, got {self.match_timeout_ns!r}")
+        if not self.match_timeout_ns >= 0:
+            raise AssemblerError(f"match_timeout_ns must be >= 0 (0 = off), got {self.match_timeout_ns!r}")
+        if int(self.max_waiting) != self.max_waiting or self.max_waiting < 1:
+            raise AssemblerError(f"max_waiting must be an integer >= 1, got {self.max_waiting!r}")
         if not (np.isfinite(self.bearing_unit_tol) and 0 < self.bearing_unit_tol < 1):
             raise AssemblerError(f"bearing_unit_tol must be in (0, 1), got {self.bearing_unit_tol!r}")
         if self.history < 2:
@@ -397,7 +406,10 @@ class SampleAssembler:
         newest = self._last_stamp["range"]
         while self._pending:
             stamp_ns, d = self._pending[0]
-            timed_out = newest is not None and newest - stamp_ns > self.config.match_timeout_ns
+            timeout = self.config.match_timeout_ns
+            timed_out = len(self._pending) > self.config.max_waiting or (
+                timeout > 0 and newest is not None and newest - stamp_ns > timeout
+            )
             k1, i1 = self._decide(self._tw1.stamps, stamp_ns, final, timed_out)
             k2, i2 = self._decide(self._tw2.stamps, stamp_ns, final, timed_out)
             kb, ib = "match", None

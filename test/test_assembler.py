@@ -168,8 +168,29 @@ def test_toa_needs_no_bearing_and_timeout_gives_up():
     for n, s in enumerate(stamps):
         asm.add_twist1(s, sc.v1_mps[n])
         asm.add_range(s, w.d_m[n])  # UAV 2's twists never come
-    assert asm.rejections.get("range_without_twist", 0) >= 12 - 4
-    assert asm.pop_window() is None
+    assert asm.rejections == {"range_without_twist": 12 - 3}  # the last 3 are within 0.5 s of the newest
+    assert asm.pop_window() is None and asm.pending == 3
+
+
+def test_a_dead_stream_holds_at_most_max_waiting_ranges():
+    sc, w, asm, stamps = _setup(n=30, need_bearing=False, max_waiting=5)
+    for n, s in enumerate(stamps):
+        asm.add_twist1(s, sc.v1_mps[n])
+        asm.add_range(s, w.d_m[n])
+    assert asm.pending == 5 and asm.rejections == {"range_without_twist": 25}
+
+
+def test_lagging_stream_at_any_pace_loses_nothing():
+    # UAV 2's twists arrive 40 samples late (a fast replay with one slow topic): no timeout by default
+    sc, w, asm, stamps = _setup(n=60, need_bearing=False)
+    for n, s in enumerate(stamps):
+        asm.add_twist1(s, sc.v1_mps[n])
+        asm.add_range(s, w.d_m[n])
+        if n >= 40:
+            asm.add_twist2(stamps[n - 40], sc.v2_mps[n - 40])
+    for n in range(20, 60):
+        asm.add_twist2(stamps[n], sc.v2_mps[n])
+    assert asm.rejections == {} and asm.accepted == 60
 
 
 def test_wrong_bearing_frame():

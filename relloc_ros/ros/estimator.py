@@ -91,8 +91,10 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("p2_initial_m", [0.0, 0.0, 0.0], "UAV 2 position at its first twist (its local frame, m)", vec3()),
     ParamSpec("sync_tolerance_s", 0.02, "max stamp difference between a range and its twists / bearing (s)",
               in_range(0.0, 10.0)),
-    ParamSpec("match_timeout_s", 1.0, "give up on a range's twists / bearing once a range this much newer arrived (s)",
-              in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("match_timeout_s", 0.0, "if > 0: give up on a range's twists / bearing once a range this much newer "
+              "(stamp time) arrived; 0 = off (safe for fast bag replay)", in_range(0.0, 3600.0)),
+    ParamSpec("max_waiting_ranges", 200, "ranges that may wait for their twists / bearing; beyond, the oldest is "
+              "decided with what has arrived", _int_at_least(1)),
     ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
               in_range(0.0, 0.5, lo_open=True)),
     ParamSpec("bearing_frame", "", "required bearing header.frame_id (UAV 2's frame); empty = any",
@@ -153,6 +155,7 @@ class EstimatorNode(Node):
             p2_initial_m=tuple(p["p2_initial_m"]),
             sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
             match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),
+            max_waiting=int(p["max_waiting_ranges"]),
             bearing_unit_tol=float(p["bearing_unit_tolerance"]),
             expected_bearing_frame=str(p["bearing_frame"]),
         )
