@@ -130,6 +130,8 @@ class Settings:
                 raise ExperimentError(f"{name} must be finite, got {getattr(self, name)}")
         if self.eta <= 0 or any(not (e > 0 and math.isfinite(e)) for e in self.etas):
             raise ExperimentError(f"eta values must be finite and > 0, got {self.eta} and {self.etas}")
+        if not self.levels_db or not self.etas:
+            raise ExperimentError(f"need at least one noise level and one eta, got {self.levels_db} and {self.etas}")
         if any(not math.isfinite(v) for v in self.levels_db):
             raise ExperimentError(f"noise levels must be finite, got {self.levels_db}")
         try:

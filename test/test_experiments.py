@@ -219,6 +219,8 @@ BAD_ARGS = [
     ["fig3", "--jobs", "0"],
     ["fig4", "--etas", "0.3,-1"],
     ["fig3", "--d-ref", "0"],
+    ["fig3", "--levels="],
+    ["fig3", "--levels=-20,abc"],
 ]
 
 
