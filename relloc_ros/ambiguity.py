@@ -273,7 +273,7 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
         gh = g / r[..., None]
         ug = np.einsum("kij,nj->kni", Rs, lik.u)
         c = np.cross(gh, ug)
-        cost += 0.5 * np.sum(np.einsum("kni,kni->kn", c, c) / (lik.eta2 * var[None]), axis=1)
+        cost += 0.5 * np.sum(lik.bw * np.einsum("kni,kni->kn", c, c) / (lik.eta2 * var[None]), axis=1)
     order = np.argsort(cost)
     out: list[Pose] = []
     for i in order:
@@ -334,5 +334,6 @@ def search_candidates(
         for f in sorted(found, key=lambda f: f.nll)[:2]:
             for m in mirror_poses(f.pose, lik.p1, lik.p2, length_m):
                 add(m)
-    found.sort(key=lambda f: f.nll)
+    # exact ties (the planar mirror) are broken the same way by every method: by NLL to 1e-6 nats, then t
+    found.sort(key=lambda f: (round(f.nll, 6), *np.round(f.t_m, 3)))
     return Candidates(tuple(found))

@@ -15,7 +15,8 @@ path: a linear start (unconstrained least squares of the AOA rows, projected
 onto SO(3)), Gauss-Newton on the CWLS cost over SO(3) x R^3, and the Lagrangian
 dual certificate (:func:`relloc_ros.ambiguity.dual_certificate`); only when the
 certificate fails is the 17 x 17 SDP solved (``sdr.toa_structure``). Weights
-use the measured ranges (one pass). The result then goes to the ML refinement.
+use the measured ranges (one pass); bearings noisier than
+``refine.BEARING_STD_LIMIT_RAD`` are left out, as in the likelihood. The result then goes to the ML refinement.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from .ambiguity import (
 )
 from .geometry import project_to_so3, so3_log
 from .noise import NoiseModel
-from .refine import exp_left, hat_rows
+from .refine import BEARING_STD_LIMIT_RAD, exp_left, hat_rows
 from .scenario import Window, validate_window
 from .sdr import Estimate, aoa_rows, toa_rows, toa_structure
 
@@ -126,7 +127,8 @@ def _problem(w: Window, noise: NoiseModel) -> _Problem:
     rows_toa = np.hstack([A, -b[:, None]]) / np.sqrt(4.0 * d**2 * var_d)[:, None]
     H = _angular_rows(p1, p2, u)
     # |u x h|^2 = h^T [u]x^T [u]x h: the rows [u]x H / (d s_q) carry exactly the tangent residual
-    rows_ang = (hat_rows(u) @ H) / (d * np.sqrt(var_q))[:, None, None]
+    keep = noise.bearing_std_rad(w.d_m) <= BEARING_STD_LIMIT_RAD  # as in the likelihood
+    rows_ang = (hat_rows(u) @ H)[keep] / (d * np.sqrt(var_q))[keep, None, None]
     Lrows = np.vstack([rows_toa, rows_ang.reshape(-1, 17)])
     scale = float(np.max(np.abs(Lrows))) or 1.0
     Lrows = Lrows / scale

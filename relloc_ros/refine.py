@@ -13,6 +13,11 @@ bearing ``u0_n = R^T g_n / r_n``:
   the angle between them, ``c = P(u0) dq`` to first order), Gaussian with
   covariance ``s_q^2 (I - u0 u0^T)`` (rank 2): ``sum |c_n|^2 / (2 s_q^2(r_n)) + log s_q^2(r_n)``.
 
+Bearings with ``s_q`` above :data:`BEARING_STD_LIMIT_RAD` (at the measured
+range) are left out: at such noise the rotation ``exp([dq]x)`` wraps round the
+sphere, ``sin`` of the angle no longer grows with it and the tangent-plane
+Gaussian would mislead the estimate; they carry little information anyway.
+
 The minimiser is found by Levenberg-Marquardt with the Fisher information as
 the (expected) Hessian (Fisher scoring), on the left perturbation
 ``R <- exp([dtheta]x) R``, ``t <- t + dt``: every step is accepted only if it
@@ -36,8 +41,12 @@ __all__ = [
     "refine",
     "hat_rows",
     "exp_left",
+    "BEARING_STD_LIMIT_RAD",
 ]
 
+#: Bearings whose std (rad, at the measured range) exceeds this are left out of the likelihood: the
+#: tangent-plane Gaussian of ``u = exp([dq]x) u0`` no longer describes them (the noise wraps round the sphere).
+BEARING_STD_LIMIT_RAD = 0.5
 #: LM stops when the Newton decrement ``g^T F^-1 g`` falls below this (nats).
 DECREMENT_TOL = 1e-10
 MAX_ITER = 40
@@ -126,6 +135,8 @@ class Likelihood:
         self.noise = noise
         self.with_bearings = with_bearings
         self.eta2 = noise.eta**2
+        # bearings too noisy for the tangent-plane Gaussian are left out (weight 0)
+        self.bw = (noise.bearing_std_rad(self.d) <= BEARING_STD_LIMIT_RAD).astype(float) if with_bearings else None
 
     # ------------------------------------------------------------ pieces
     def _var(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +155,7 @@ class Likelihood:
         if self.with_bearings:
             c = _cross(g / r[:, None], self.u @ R.T)
             vq = self.eta2 * v
-            total += 0.5 * np.sum(np.einsum("ni,ni->n", c, c) / vq) + np.sum(np.log(vq))
+            total += np.sum(self.bw * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq)))
         return float(total)
 
     def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -171,16 +182,18 @@ class Likelihood:
         c = _cross(gh, ug)
         vq = self.eta2 * v
         cc = np.einsum("ni,ni->n", c, c)
-        total += 0.5 * np.sum(cc / vq) + np.sum(np.log(vq))
+        bw = self.bw
+        total += np.sum(bw * (0.5 * cc / vq + np.log(vq)))
         # R du0 = J dparam with J = [[gh]x - P_g [Rp2]x / r, P_g / r], P_g = I - gh gh^T
         ghx = gh[:, :, None] * gh[:, None, :]
         J = np.empty((n, 3, 6))
         J[:, :, :3] = hat_rows(gh) - (hat_rows(Rp2) - gh[:, :, None] * _cross(gh, Rp2)[:, None, :]) / r[:, None, None]
         J[:, :, 3:] = (np.eye(3)[None] - ghx) / r[:, None, None]
         # d(|c|^2 / 2) = -(R (c_local x u))^T R du0 = -(c x ug)^T J
-        grad = Jd.T @ (dnll_dr + (1.0 - 0.5 * cc / vq) * rel) - np.einsum("ni,nik->k", _cross(c, ug) / vq[:, None], J)
-        F = (Jd * (wd + rel * rel)[:, None]).T @ Jd
-        Js = (J / np.sqrt(vq)[:, None, None]).reshape(3 * n, 6)
+        grad = Jd.T @ (dnll_dr + bw * (1.0 - 0.5 * cc / vq) * rel)
+        grad -= np.einsum("ni,nik->k", _cross(c, ug) * (bw / vq)[:, None], J)
+        F = (Jd * (wd + bw * rel * rel)[:, None]).T @ Jd
+        Js = (J * np.sqrt(bw / vq)[:, None, None]).reshape(3 * n, 6)
         F += Js.T @ Js  # J already lies in the tangent plane of gh: P J = J
         return float(total), grad, 0.5 * (F + F.T)
 
