@@ -151,6 +151,9 @@ def linear_aoa_start(w: Window) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
+_EYE3 = np.eye(3)
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -162,17 +165,18 @@ def _curvature(R: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
     gives ``sym(g c^T) - (g.c) I``; ``s = R^T exp(-[d]x) (t + dt)`` adds the same form
     with ``h = R g_s`` and ``t``, plus the cross term ``-dt^T [h]x d``; ``tau`` adds ``2 z_tau I``.
     """
+    G = z[:9].reshape(3, 3, order="F")  # column j pairs with R[:, j]
+    A = G @ R.T  # sum_j g_j c_j^T
     H = np.zeros((6, 6))
-    for j in range(3):
-        g, c = z[3 * j : 3 * j + 3], R[:, j]
-        H[:3, :3] += 0.5 * (np.outer(g, c) + np.outer(c, g)) - (g @ c) * np.eye(3)
+    H[:3, :3] = 0.5 * (A + A.T) - np.trace(A) * _EYE3
     if z.shape[0] == 17:
         h = R @ z[12:15]
-        H[:3, :3] += 0.5 * (np.outer(h, t) + np.outer(t, h)) - (h @ t) * np.eye(3)
+        B = np.outer(h, t)
+        H[:3, :3] += 0.5 * (B + B.T) - (h @ t) * _EYE3
         K = _skew(h)
         H[3:, :3] -= K
         H[:3, 3:] += K
-        H[3:, 3:] += 2.0 * z[15] * np.eye(3)
+        H[3:, 3:] += 2.0 * z[15] * _EYE3
     return H
 
 
@@ -197,13 +201,16 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
         except np.linalg.LinAlgError:
             lam = 1e-9
             continue
-        if np.linalg.norm(step) < 1e-10:
+        size = float(np.linalg.norm(step))
+        if size < 1e-10:
             break
         R_new, t_new = exp_left(step[:3]) @ R, t + step[3:]
         y_new = prob.lift(R_new, t_new)
         cost_new = float(y_new @ prob.D @ y_new)
         if cost_new <= cost * (1 + 1e-12):
             R, t, y, cost = R_new, t_new, y_new, cost_new
+            if lam == 0.0 and size < 1e-7:
+                break  # a Newton step this small leaves an error ~ size^2
             lam = 0.0 if lam < 1e-6 else lam / 10
         else:
             lam = max(lam * 100, 1e-9)
