@@ -54,9 +54,11 @@ from .refine import Likelihood
 from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
 
-__all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "UNINFORMATIVE_VAR"]
+__all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
 PIPELINE_METHODS = (*METHODS, JOINT_METHOD)
+#: Methods that need bearings in every window (the node must subscribe to ``bearing`` for these).
+BEARING_METHODS = ("sdr_toa_aoa", JOINT_METHOD)
 #: Prior variance (m^2 and rad^2) added to the information when the pose is unobservable.
 UNINFORMATIVE_VAR = 1e6
 #: Rotation-grid starts refined for TOA-only methods and for the joint method.
@@ -213,7 +215,7 @@ def solve_window(
     if method not in PIPELINE_METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {PIPELINE_METHODS}")
     t0 = time.perf_counter()
-    with_bearings = method in ("sdr_toa_aoa", JOINT_METHOD)
+    with_bearings = method in BEARING_METHODS
     validate_window(w, 6, need_bearings=with_bearings)
     L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
     lik = Likelihood(w, noise, with_bearings)
