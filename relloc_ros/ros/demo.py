@@ -34,7 +34,7 @@ def prepare_environment() -> None:
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="relloc_ros demo", description=__doc__.splitlines()[0])
     ap.add_argument("--trajectory", default="s2", help="s1..s4 (default s2)")
-    ap.add_argument("--method", default="sdr_toa_aoa", help="sdr_toa, sdr_toa_aoa or sdr_toa_raw")
+    ap.add_argument("--method", default="sdr_toa_aoa", help="a pipeline method (default sdr_toa_aoa)")
     ap.add_argument("--window", type=int, default=25, help="samples per window N (default 25)")
     ap.add_argument("--windows", type=int, default=2, help="windows to estimate before exiting (default 2)")
     ap.add_argument("--noise-db", type=float, default=-20.0, help="range noise level in dB (default -20: 0.1 m)")
@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
+    from .. import pipeline
     from ..geometry import rotation_angle_rad
     from .conversions import covariance_from_msg, pose_error_ros, pose_from_msg, stamp_to_ns
     from .estimator import EstimatorNode
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             Parameter("noise_db", value=args.noise_db),
             Parameter("eta", value=args.eta),
             Parameter("seed", value=args.seed),
-            Parameter("with_bearings", value=args.method == "sdr_toa_aoa"),
+            Parameter("with_bearings", value=args.method in getattr(pipeline, "BEARING_METHODS", ("sdr_toa_aoa",))),
             Parameter("wait_for_subscribers", value=1),
         ])
         nodes.append(sim)

@@ -1,8 +1,8 @@
 """The estimator node: ranges, bearings and twists in; ``relative_pose`` and ``/diagnostics`` out.
 
 Subscribes (relative names; push the node into a namespace per UAV pair):
-``range`` (sensor_msgs/Range), ``bearing`` (geometry_msgs/Vector3Stamped, AOA
-methods only), ``uav1/twist`` and ``uav2/twist`` (geometry_msgs/TwistStamped).
+``range`` (sensor_msgs/Range), ``bearing`` (geometry_msgs/Vector3Stamped, only
+for ``pipeline.BEARING_METHODS``), ``uav1/twist`` and ``uav2/twist`` (geometry_msgs/TwistStamped).
 Publishes ``relative_pose`` (geometry_msgs/PoseWithCovarianceStamped: UAV 2
 local -> global, stamp of the window's last sample, covariance = CRLB at the
 estimate in ROS order with the rotation perturbation on the left about the
@@ -74,7 +74,8 @@ def _frame(v: object) -> str | None:
 
 
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("method", "sdr_toa", "estimator: sdr_toa, sdr_toa_aoa (needs bearings) or sdr_toa_raw",
+    ParamSpec("method", "sdr_toa", "estimator, one of relloc_ros.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, "
+              "sdr_toa_aoa (needs bearings; so do the other BEARING_METHODS)",
               one_of(lambda: pipeline.PIPELINE_METHODS)),
     ParamSpec("window_size", 25, "samples per window N (>= 6)", _int_at_least(6)),
     ParamSpec("window_stride", 0, "samples between window starts: 0 = N (batches), 1 = sliding window", _window_stride),
@@ -146,7 +147,7 @@ class EstimatorNode(Node):
         declare_validated(self, ESTIMATOR_PARAMS)
         p = param_values(self, ESTIMATOR_PARAMS)
         self._method = str(p["method"])
-        self._need_bearing = self._method == "sdr_toa_aoa"
+        self._need_bearing = self._method in getattr(pipeline, "BEARING_METHODS", ("sdr_toa_aoa",))
         cfg = AssemblerConfig(
             window_size=int(p["window_size"]),
             window_stride=int(p["window_stride"]),

@@ -86,7 +86,7 @@ SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("t_m", [float("nan")] * 3, "truth translation (m); NaN = UAV 2's global start", vec3(allow_nan=True)),
     ParamSpec("with_bearings", True, "publish bearings", _bool),
     ParamSpec("start_stamp_ns", 0, "stamp of sample 0 (ns); 0 = the node clock at the first sample", _int_at_least(0)),
-    ParamSpec("wait_for_subscribers", 0, "hold sample 0 until every topic has this many subscribers",
+    ParamSpec("wait_for_subscribers", 0, "hold sample 0 until range and both twists have this many subscribers",
               _int_at_least(0)),
     ParamSpec("global_frame", "map", "frame_id of UAV 1's twist and of ground_truth", _frame),
     ParamSpec("uav2_frame", "uav2", "frame_id of UAV 2's twist and of the bearing", _frame),
@@ -206,7 +206,7 @@ class SimulatorNode(Node):
 
     def _ready(self) -> bool:
         need = int(self._p["wait_for_subscribers"])
-        return all(pub.get_subscription_count() >= need for pub in self._pubs.values())
+        return all(self._pubs[k].get_subscription_count() >= need for k in ("range", "twist1", "twist2"))
 
     def _tick(self) -> None:
         if self.done:
