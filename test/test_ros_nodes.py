@@ -251,16 +251,20 @@ def test_every_bad_input_is_counted_and_the_node_keeps_estimating(rig, spin_unti
             "nonfinite": 4, "range_nonpositive": 2, "range_outside_limits": 1, "bearing_not_unit": 1,
             "duplicate_stamp": 2, "out_of_order_stamp": 1, "range_without_twist": 1, "missing_bearing": 1,
         }
-        assert spin_until(executor, lambda: est.assembler.rejections == expected and col.poses, 20.0), (
-            est.assembler.rejections, est.stats)
-        assert est.assembler.accepted == 23  # every good sample kept (24 minus the one without bearing)
+        # every good sample kept: 24 minus the one without bearing
+        assert spin_until(executor, lambda: est.assembler.rejections == expected and col.poses
+                          and est.assembler.accepted == 23, 20.0), (est.assembler.rejections, est.stats)
         got = pose_from_msg(col.poses[0].pose.pose)
         np.testing.assert_allclose(got.t_m, sc.pose.t_m, atol=2e-3)
         assert spin_until(executor, lambda: any(
-            {kv.key: kv.value for kv in s.values}.get("rejected_total") == "13" for s in col.diags), 5.0)
+            {kv.key: kv.value for kv in s.values}.get("samples_accepted") == "23" for s in col.diags), 5.0)
         diag = {kv.key: kv.value for kv in col.diags[-1].values}
+        assert diag["rejected_total"] == "13"
         for reason, count in expected.items():
             assert diag[f"rejected.{reason}"] == str(count)
+        assert diag["method"] == "sdr_toa_aoa" and diag["samples_used"] == "20" and diag["samples_accepted"] == "23"
+        for key in ("solve_time_s", "tightness_eig_ratio", "fisher_cond", "latency_s"):
+            assert math.isfinite(float(diag[key])), key
         assert any(s.level == DiagnosticStatus.WARN for s in col.diags)
     finally:
         for n in (feed, col):
@@ -428,3 +432,42 @@ def test_runtime_parameter_changes_are_validated(ros_context):
         assert ok.successful and node.get_parameter("noise_db").value == -30.0
     finally:
         node.destroy_node()
+
+
+def test_warnings_are_throttled_per_reason(ros_context):
+    node = EstimatorNode(context=ros_context, namespace=_namespace(), parameter_overrides=_params(warn_throttle_s=60.0))
+    try:
+        for _ in range(5):
+            node.assembler.add_range(BASE_NS, float("nan"))
+        node.assembler.add_range(BASE_NS, -1.0)
+        assert node.assembler.rejections == {"nonfinite": 5, "range_nonpositive": 1}
+        assert node._unwarned == {"nonfinite": 4}  # one warning per reason, the rest held back and counted
+    finally:
+        node.destroy_node()
+
+
+# ------------------------------------------------------------------------------------------------ simulator data
+def test_simulated_run_is_reproducible_and_loops_continuously():
+    from relloc_ros.assembler import AssemblerConfig, SampleAssembler
+    from relloc_ros.noise import NoiseModel
+    from relloc_ros.ros.simulator import SimulatedRun
+    from relloc_ros.scenario import simulate
+
+    noise = NoiseModel.from_db(-20.0, eta=0.3)
+    run = SimulatedRun("s3", 20, 5.0, noise=noise, seed=11)
+    c0, c1 = run.chunk(0), run.chunk(1)
+    ref = simulate(make_scenario("s3", n_samples=20), noise, np.random.default_rng(11))
+    np.testing.assert_array_equal(c0.d_m, ref.d_m)
+    np.testing.assert_array_equal(c0.u, ref.u)
+    long = make_scenario("s3", n_samples=40)
+    np.testing.assert_allclose(np.vstack([c0.p1_m, c1.p1_m]), long.p1_m, atol=1e-12)
+    asm = SampleAssembler(AssemblerConfig(window_size=40, p1_initial_m=c0.p1_m[0], p2_initial_m=c0.p2_m[0]))
+    for c in (c0, c1):
+        for i, n in enumerate(c.index):
+            s = BASE_NS + int(n) * NS_PER_S // 5
+            asm.add_twist1(s, c.v1_mps[i])
+            asm.add_twist2(s, c.v2_mps[i])
+            asm.add_range(s, c.d_m[i])
+    w = asm.pop_window()
+    np.testing.assert_allclose(w.p1_m, long.p1_m, atol=1e-9)
+    np.testing.assert_allclose(w.p2_m, long.p2_m, atol=1e-9)
