@@ -401,7 +401,26 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--constraints", choices=("tight", "paper"))
     ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None)
     ap.add_argument("-q", "--quiet", action="store_true", help="only the summary")
+    ap.add_argument(
+        "--ros-params", action="store_true", help="print the estimator node's --ros-args for this bag and exit"
+    )
     return ap
+
+
+def ros_params(s: EvalSettings) -> str:
+    """``--ros-args -p name:=value ...`` that make the estimator node match these settings."""
+
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, tuple | list):
+            return "[" + ",".join(repr(float(x)) for x in v) + "]"
+        return repr(v) if isinstance(v, float) else str(v)
+
+    items = {k: getattr(s, k) for k in ("p1_initial_m", "p2_initial_m", *DEFAULTS)}
+    args = " ".join(f"-p {k}:={val(v)}" for k, v in items.items() if k in ("p1_initial_m", "p2_initial_m")
+                    or v != DEFAULTS[k] or k == "method")  # fmt: skip
+    return f"--ros-args {args}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -410,6 +429,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     keys = ("namespace", "p1_initial_m", "p2_initial_m", *DEFAULTS)
     overrides = {k: getattr(a, k, None) for k in keys}
     try:
+        if a.ros_params:
+            with bagio.BagReader(a.bag) as r:
+                config = bagio.read_config(r, a.namespace)
+            print(ros_params(settings_from(config, overrides, where=f"bag {str(a.bag)!r}")))
+            return 0
         ev = evaluate_bag(a.bag, overrides)
         if a.csv is not None:
             write_csv(ev, a.csv)

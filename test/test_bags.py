@@ -567,3 +567,10 @@ def test_replay_cli_foreign_bag_rate0_loop_into_estimator(tmp_path, ros_context,
     np.testing.assert_allclose(_poses(got), _rows(ref), atol=1e-9)
     est.destroy_node()
     sink.destroy_node()
+
+
+def test_evaluate_ros_params_for_the_estimator(capsys):
+    assert evaluate.main([str(BAGS / "s2"), "--ros-params", "--window-size", "10"]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("--ros-args ") and "-p method:=sdr_toa_aoa" in out and "-p window_size:=10" in out
+    assert "-p p1_initial_m:=[15.0,42.10367746201974,47.72789228047704]" in out
