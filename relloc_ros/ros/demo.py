@@ -50,6 +50,24 @@ def _fmt(v: np.ndarray, digits: int = 4) -> str:
     return "[" + ", ".join(f"{x:+.{digits}f}" for x in np.asarray(v, float)) + "]"
 
 
+def _print_pose(k: int, msg, truth_msg) -> None:
+    """Estimate, truth, error (with its chi-square against the covariance) and the covariance's std."""
+    from ..geometry import rotation_angle_rad
+    from .conversions import covariance_from_msg, pose_error_ros, pose_from_msg, stamp_to_ns
+
+    est_pose, true_pose = pose_from_msg(msg.pose.pose), pose_from_msg(truth_msg.pose)
+    cov = covariance_from_msg(msg.pose.covariance)
+    err = pose_error_ros(true_pose, est_pose)
+    chi2 = float(err @ np.linalg.solve(cov, err))
+    std = np.sqrt(np.diag(cov))
+    print(f"window {k} (stamp {stamp_to_ns(msg.header.stamp)} ns, frame {msg.header.frame_id}):")
+    print(f"  estimate  phi_rad {_fmt(est_pose.phi_rad)}  t_m {_fmt(est_pose.t_m, 3)}")
+    print(f"  truth     phi_rad {_fmt(true_pose.phi_rad)}  t_m {_fmt(true_pose.t_m, 3)}")
+    print(f"  error     rot {rotation_angle_rad(est_pose.R, true_pose.R):.4f} rad, "
+          f"t {np.linalg.norm(err[:3]):.4f} m; chi2(6 dof) {chi2:.2f}")
+    print(f"  std (CRLB) x y z {_fmt(std[:3])} m, rot X Y Z {_fmt(std[3:])} rad")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the exit code."""
     prepare_environment()
@@ -62,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.parameter import Parameter
 
     from .. import pipeline
-    from ..geometry import rotation_angle_rad
-    from .conversions import covariance_from_msg, pose_error_ros, pose_from_msg, stamp_to_ns
+    from .conversions import stamp_to_ns
     from .estimator import EstimatorNode
     from .simulator import SimulatorNode
 
@@ -103,37 +120,32 @@ def main(argv: list[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         for n in nodes:
             executor.add_node(n)
-        print(f"relloc_ros demo: {args.trajectory} ({sim.run.trajectory}), {args.method}, N = {args.window}, "
+        print(f"relloc_ros demo: {args.trajectory}, {args.method}, N = {args.window}, "
               f"{args.noise_db:+.0f} dB, eta {args.eta}, seed {args.seed}, "
               f"ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']} (LOCALHOST)")
         deadline = time.monotonic() + args.timeout
-        printed = 0
-        while time.monotonic() < deadline and printed < args.windows:
+        done = 0  # windows reported by the estimator (published or withheld)
+        while time.monotonic() < deadline and done < args.windows:
             executor.spin_once(timeout_sec=0.05)
-            while printed < len(poses):
-                msg = poses[printed]
-                stamp = stamp_to_ns(msg.header.stamp)
-                if stamp not in truth:
-                    break
-                printed += 1
-                est_pose, true_pose = pose_from_msg(msg.pose.pose), pose_from_msg(truth[stamp].pose)
-                cov = covariance_from_msg(msg.pose.covariance)
-                err = pose_error_ros(true_pose, est_pose)
-                chi2 = float(err @ np.linalg.solve(cov, err))
-                std = np.sqrt(np.diag(cov))
-                print(f"window {printed} (stamp {stamp} ns, frame {msg.header.frame_id}):")
-                print(f"  estimate  phi_rad {_fmt(est_pose.phi_rad)}  t_m {_fmt(est_pose.t_m, 3)}")
-                print(f"  truth     phi_rad {_fmt(true_pose.phi_rad)}  t_m {_fmt(true_pose.t_m, 3)}")
-                print(f"  error     rot {rotation_angle_rad(est_pose.R, true_pose.R):.4f} rad, "
-                      f"t {np.linalg.norm(err[:3]):.4f} m; chi2(6 dof) {chi2:.2f}")
-                print(f"  std (CRLB) x y z {_fmt(std[:3])} m, rot X Y Z {_fmt(std[3:])} rad")
+            reports = list(est.reports)
+            while done < min(len(reports), args.windows):
+                rep = reports[done]
+                if rep.published:
+                    msg = next((m for m in poses if stamp_to_ns(m.header.stamp) == rep.last_stamp_ns), None)
+                    if msg is None or rep.last_stamp_ns not in truth:
+                        break  # not delivered to the listener yet
+                    _print_pose(done + 1, msg, truth[rep.last_stamp_ns])
+                else:
+                    print(f"window {done + 1} (stamp {rep.last_stamp_ns} ns): not published, "
+                          f"{rep.status}: {rep.message}")
+                done += 1
         st = est.diagnostic_status()
         values = {kv.key: kv.value for kv in st.values}
         print(f"diagnostics: level {int.from_bytes(st.level, 'little')} ({st.message}); "
               f"solve {float(values['solve_time_s']) * 1e3:.1f} ms, rejected {values['rejected_total']}, "
               f"tightness {values['tightness_eig_ratio']}, Fisher cond {values['fisher_cond']}")
-        if printed < args.windows:
-            print(f"timeout: {printed}/{args.windows} windows estimated in {args.timeout} s", file=sys.stderr)
+        if done < args.windows:
+            print(f"timeout: {done}/{args.windows} windows estimated in {args.timeout} s", file=sys.stderr)
             return 1
         return 0
     finally:

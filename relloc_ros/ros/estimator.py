@@ -55,7 +55,7 @@ from .conversions import (
     vector3_to_array,
 )
 
-__all__ = ["EstimatorNode", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
+__all__ = ["EstimatorNode", "WindowReport", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
 
 
 def _int_at_least(lo: int):
@@ -126,6 +126,16 @@ def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: floa
     return NoiseModel.from_db(noise_db, mu, d_ref_m, eta)
 
 
+@dataclass(frozen=True)
+class WindowReport:
+    """What happened to one window: its last stamp, status ("ok", ..., "error"), message, published or not."""
+
+    last_stamp_ns: int
+    status: str
+    message: str
+    published: bool
+
+
 @dataclass
 class _Pending:
     window: StampedWindow
@@ -140,6 +150,7 @@ class EstimatorNode(Node):
         stats: counters shown in diagnostics.
         latencies_s: recent latencies, last sample's arrival -> pose published (s).
         last_result: the last :class:`~relloc_ros.pipeline.WindowResult` (or None).
+        reports: the last 1000 :class:`WindowReport` (one per solved or failed window), oldest first.
     """
 
     def __init__(self, node_name: str = "relloc_estimator", **kwargs):
@@ -171,6 +182,7 @@ class EstimatorNode(Node):
         self._unwarned: dict[str, int] = {}
         self.latencies_s: deque[float] = deque(maxlen=10_000)
         self.last_result: pipeline.WindowResult | None = None
+        self.reports: deque[WindowReport] = deque(maxlen=1000)
         self.stats: dict[str, object] = {
             "windows_queued": 0,
             "windows_solved": 0,
@@ -283,6 +295,7 @@ class EstimatorNode(Node):
                 self.stats["last_status"] = "error"
                 self.stats["last_message"] = f"{type(exc).__name__}: {exc}"
                 self.stats["samples_used"] = w.n
+                self.reports.append(WindowReport(w.last_stamp_ns, "error", str(self.stats["last_message"]), False))
             self.get_logger().error(f"window ending at {w.last_stamp_ns} ns: solver raised {type(exc).__name__}: {exc}")
             self.publish_diagnostics()
             return
@@ -313,6 +326,8 @@ class EstimatorNode(Node):
                 status = res.status if res.status != "ok" else "failed"
                 message = res.message or ("covariance not finite" if not cov_ok else "not published")
                 self.stats["last_status"], self.stats["last_message"] = status, message
+            self.reports.append(WindowReport(w.last_stamp_ns, str(self.stats["last_status"]),
+                                             str(self.stats["last_message"]), published))
         if not published and (not res.confident or not cov_ok):
             self._warn("not_confident", f"window ending at {w.last_stamp_ns} ns not published: {res.status}: "
                                         f"{self.stats['last_message']}")
