@@ -57,7 +57,8 @@ DEFAULTS: dict[str, Any] = {
     "d_ref_m": 1.0,
     "eta": 0.3,
     "sync_tolerance_s": 0.02,
-    "match_timeout_s": 1.0,
+    "match_timeout_s": 0.0,
+    "max_waiting_ranges": 200,
     "bearing_unit_tolerance": 1e-3,
     "bearing_frame": "",
     "constraints": "tight",
@@ -90,6 +91,7 @@ class EvalSettings:
     eta: float = DEFAULTS["eta"]
     sync_tolerance_s: float = DEFAULTS["sync_tolerance_s"]
     match_timeout_s: float = DEFAULTS["match_timeout_s"]
+    max_waiting_ranges: int = DEFAULTS["max_waiting_ranges"]
     bearing_unit_tolerance: float = DEFAULTS["bearing_unit_tolerance"]
     bearing_frame: str = DEFAULTS["bearing_frame"]
     constraints: str = DEFAULTS["constraints"]
@@ -99,7 +101,7 @@ class EvalSettings:
     @property
     def need_bearing(self) -> bool:
         """The method uses bearings."""
-        return self.method == "sdr_toa_aoa"
+        return self.method in getattr(pipeline, "BEARING_METHODS", ("sdr_toa_aoa",))
 
     def noise(self) -> NoiseModel:
         """The noise model: ``kappa_m2`` when > 0, else ``10^(noise_db/10)`` (as the node)."""
@@ -117,6 +119,7 @@ class EvalSettings:
             p2_initial_m=self.p2_initial_m,
             sync_tolerance_ns=int(round(float(self.sync_tolerance_s) * NS_PER_S)),
             match_timeout_ns=int(round(float(self.match_timeout_s) * NS_PER_S)),
+            max_waiting=int(self.max_waiting_ranges),
             bearing_unit_tol=float(self.bearing_unit_tolerance),
             expected_bearing_frame=str(self.bearing_frame),
         )
@@ -398,6 +401,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--eta", type=float)
     ap.add_argument("--sync-tolerance-s", type=float)
     ap.add_argument("--match-timeout-s", type=float)
+    ap.add_argument("--max-waiting-ranges", type=int)
     ap.add_argument("--constraints", choices=("tight", "paper"))
     ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None)
     ap.add_argument("-q", "--quiet", action="store_true", help="only the summary")

@@ -215,6 +215,24 @@ def test_evaluate_defaults_are_the_estimator_node_defaults():
         assert node[k] == v, k
 
 
+@pytest.mark.ros
+def test_evaluate_builds_the_same_assembler_as_the_node(ros_context):
+    from rclpy.parameter import Parameter
+
+    from relloc_ros.ros.estimator import EstimatorNode
+
+    params = {"method": "sdr_toa_aoa", "window_size": 12, "window_stride": 3, "p1_initial_m": [1.0, 2.0, 3.0],
+              "p2_initial_m": [4.0, 5.0, 6.0], "sync_tolerance_s": 0.03, "match_timeout_s": 2.0,
+              "max_waiting_ranges": 50, "bearing_unit_tolerance": 2e-3, "bearing_frame": "uav2"}  # fmt: skip
+    est = EstimatorNode(
+        "cmp", context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()]
+    )
+    try:
+        assert est.assembler.config == evaluate.settings_from(params, {}).assembler_config()
+    finally:
+        est.destroy_node()
+
+
 def test_sqlite3_bags_dir_and_bare_db3(tmp_path):
     _synthetic_bag(tmp_path / "m", storage="mcap")
     _synthetic_bag(tmp_path / "q", storage="sqlite3")
