@@ -49,8 +49,8 @@ __all__ = [
 
 #: Condition number of the length-scaled Fisher information above which the pose is unobservable.
 COND_LIMIT = 1e8
-#: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 20).
-AMBIGUITY_NATS = 3.0
+#: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 400).
+AMBIGUITY_NATS = 6.0
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
 CERT_TOL = 1e-7
 
