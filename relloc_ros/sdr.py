@@ -47,7 +47,7 @@ MIN_SAMPLES = 6
 #: Clarabel tolerances (weight pass, polished final pass, unpolished final pass). The TOA
 #: problem is ill-conditioned (the lifted rows of a 5 s smooth window span few directions):
 #: a loose tolerance there lands the polish in another basin, so TOA stays tight.
-TOA_TOLS = (1e-6, 1e-9, 1e-9)
+TOA_TOLS = (1e-4, 1e-9, 1e-9)
 #: The reduced 10 x 10 TOA-AOA problem is well conditioned: the polish absorbs 1e-6.
 AOA_TOLS = (1e-3, 1e-5, 1e-9)
 
