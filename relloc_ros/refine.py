@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import project_to_so3
+from .geometry import hat_batch, project_to_so3
 from .noise import NoiseModel
 from .scenario import Pose, Window
 
@@ -56,13 +56,7 @@ class RefineError(ValueError):
     """Invalid input to the refinement (window without bearings, bad start pose...)."""
 
 
-def hat_rows(v: np.ndarray) -> np.ndarray:
-    """Skew matrices ``[v_n]x`` of the rows of ``v`` (N, 3) -> (N, 3, 3)."""
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
+hat_rows = hat_batch  # skew matrices of the rows of (N, 3): one implementation, in geometry
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

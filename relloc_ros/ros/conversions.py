@@ -232,6 +232,21 @@ class ParamSpec:
     read_only: bool = True
 
 
+def int_at_least(lo: int) -> Callable[[object], str | None]:
+    """Validator: an integer >= ``lo`` (bools are not integers here)."""
+
+    def _check(v: object) -> str | None:
+        ok = isinstance(v, int) and not isinstance(v, bool) and v >= lo
+        return None if ok else f"{v!r} must be an integer >= {lo}"
+
+    return _check
+
+
+def is_bool(v: object) -> str | None:
+    """Validator: a bool."""
+    return None if isinstance(v, bool) else f"{v!r} must be a bool"
+
+
 def one_of(choices: Sequence[str] | Callable[[], Sequence[str]]) -> Callable[[object], str | None]:
     """Check: the value is one of ``choices`` (a sequence, or a callable giving it at run time)."""
 

@@ -46,6 +46,8 @@ from .conversions import (
     ParamSpec,
     declare_validated,
     in_range,
+    int_at_least,
+    is_bool,
     one_of,
     param_values,
     pose_with_covariance_msg,
@@ -58,13 +60,6 @@ from .conversions import (
 __all__ = ["EstimatorNode", "WindowReport", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
 
 
-def _int_at_least(lo: int):
-    def _check(v: object) -> str | None:
-        return None if isinstance(v, int) and v >= lo else f"{v!r} must be an integer >= {lo}"
-
-    return _check
-
-
 def _window_stride(v: object) -> str | None:
     return None if isinstance(v, int) and v >= 0 else f"{v!r} must be an integer >= 0 (0 = window_size)"
 
@@ -75,9 +70,9 @@ def _frame(v: object) -> str | None:
 
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("method", "sdr_toa", "estimator, one of relloc_ros.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, "
-              "sdr_toa_aoa (needs bearings; so do the other BEARING_METHODS)",
+              "sdr_toa_aoa, joint_toa_aoa (these two need bearings: BEARING_METHODS)",
               one_of(lambda: pipeline.PIPELINE_METHODS)),
-    ParamSpec("window_size", 25, "samples per window N (>= 6)", _int_at_least(6)),
+    ParamSpec("window_size", 25, "samples per window N (>= 6)", int_at_least(6)),
     ParamSpec("window_stride", 0, "samples between window starts: 0 = N (batches), 1 = sliding window", _window_stride),
     ParamSpec("noise_db", -20.0, "range noise level L dB: kappa = 10^(L/10) m^2 (-20 dB = 0.1 m std)",
               in_range(-120.0, 40.0), read_only=False),
@@ -95,7 +90,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("match_timeout_s", 0.0, "if > 0: give up on a range's twists / bearing once a range this much newer "
               "(stamp time) arrived; 0 = off (safe for fast bag replay)", in_range(0.0, 3600.0)),
     ParamSpec("max_waiting_ranges", 200, "ranges that may wait for their twists / bearing; beyond, the oldest is "
-              "decided with what has arrived", _int_at_least(1)),
+              "decided with what has arrived", int_at_least(1)),
     ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
               in_range(0.0, 0.5, lo_open=True)),
     ParamSpec("bearing_frame", "", "required bearing header.frame_id (UAV 2's frame); empty = any",
@@ -103,16 +98,15 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("global_frame", "map", "frame_id of relative_pose (UAV 1's global frame)", _frame),
     ParamSpec("constraints", "tight", "SDP constraint set: tight (redundant, default) or paper",
               one_of(("tight", "paper")), read_only=False),
-    ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer",
-              lambda v: None if isinstance(v, bool) else f"{v!r} must be a bool", read_only=False),
+    ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer", is_bool, read_only=False),
     ParamSpec("qos_reliability", "best_effort",
               "input QoS reliability: best_effort (default: receives from reliable and best-effort publishers), "
               "reliable (lossless replay of a bag at full speed, with keep_all or a deep history), best_available",
               one_of(QOS_RELIABILITY)),
     ParamSpec("qos_history", "keep_last", "input QoS history: keep_last (qos_depth) or keep_all", one_of(QOS_HISTORY)),
-    ParamSpec("qos_depth", 200, "input QoS depth (messages kept per topic)", _int_at_least(1)),
+    ParamSpec("qos_depth", 200, "input QoS depth (messages kept per topic)", int_at_least(1)),
     ParamSpec("queue_size", 2, "windows waiting for the solver; when full the oldest is dropped and counted",
-              _int_at_least(1)),
+              int_at_least(1)),
     ParamSpec("diagnostics_period_s", 1.0, "period of the /diagnostics heartbeat (s)", in_range(0.01, 3600.0)),
     ParamSpec("warn_throttle_s", 5.0, "min time between two warnings of the same rejection reason (s)",
               in_range(0.0, 3600.0), read_only=False),

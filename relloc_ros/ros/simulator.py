@@ -39,6 +39,8 @@ from .conversions import (
     bearing_msg,
     declare_validated,
     in_range,
+    int_at_least,
+    is_bool,
     one_of,
     param_values,
     pose_stamped_msg,
@@ -52,17 +54,6 @@ from .estimator import noise_from_params
 __all__ = ["SimulatorNode", "SimulatedRun", "SimChunk", "SIMULATOR_PARAMS", "main"]
 
 
-def _int_at_least(lo: int):
-    def _check(v: object) -> str | None:
-        return None if isinstance(v, int) and v >= lo else f"{v!r} must be an integer >= {lo}"
-
-    return _check
-
-
-def _bool(v: object) -> str | None:
-    return None if isinstance(v, bool) else f"{v!r} must be a bool"
-
-
 def _frame(v: object) -> str | None:
     return None if isinstance(v, str) and v.strip() and " " not in v else f"{v!r} must be a non-empty frame id"
 
@@ -73,21 +64,21 @@ SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("rate_hz", 5.0, "sample rate of the measurements (stamps n / rate_hz)", in_range(0.0, 1000.0, True)),
     ParamSpec("speedup", 1.0, "publish this many times faster than rate_hz (stamps unchanged)",
               in_range(0.0, 1000.0, True)),
-    ParamSpec("samples", 50, "samples per run (with loop: per chunk)", _int_at_least(2)),
-    ParamSpec("loop", False, "continue the trajectory forever (True) or stop after `samples` (False)", _bool),
+    ParamSpec("samples", 50, "samples per run (with loop: per chunk)", int_at_least(2)),
+    ParamSpec("loop", False, "continue the trajectory forever (True) or stop after `samples` (False)", is_bool),
     ParamSpec("noise_db", -20.0, "range noise level L dB: kappa = 10^(L/10) m^2", in_range(-120.0, 40.0)),
     ParamSpec("kappa_m2", 0.0, "range variance at d_ref (m^2); > 0 overrides noise_db", in_range(0.0)),
     ParamSpec("mu", 0.0, "exponent of the range variance in distance", in_range(0.0, 10.0)),
     ParamSpec("d_ref_m", 1.0, "reference distance of the noise model (m)", in_range(0.0, lo_open=True)),
     ParamSpec("eta", 0.3, "bearing std / range std (rad per m)", in_range(0.0)),
-    ParamSpec("noise_free", False, "publish exact measurements", _bool),
-    ParamSpec("seed", 0, "seed of numpy.random.default_rng", _int_at_least(0)),
+    ParamSpec("noise_free", False, "publish exact measurements", is_bool),
+    ParamSpec("seed", 0, "seed of numpy.random.default_rng", int_at_least(0)),
     ParamSpec("phi_rad", [float(x) for x in DEFAULT_PHI_RAD], "truth rotation vector (rad)", vec3()),
     ParamSpec("t_m", [float("nan")] * 3, "truth translation (m); NaN = UAV 2's global start", vec3(allow_nan=True)),
-    ParamSpec("with_bearings", True, "publish bearings", _bool),
-    ParamSpec("start_stamp_ns", 0, "stamp of sample 0 (ns); 0 = the node clock at the first sample", _int_at_least(0)),
+    ParamSpec("with_bearings", True, "publish bearings", is_bool),
+    ParamSpec("start_stamp_ns", 0, "stamp of sample 0 (ns); 0 = the node clock at the first sample", int_at_least(0)),
     ParamSpec("wait_for_subscribers", 0, "hold sample 0 until range and both twists have this many subscribers",
-              _int_at_least(0)),
+              int_at_least(0)),
     ParamSpec("global_frame", "map", "frame_id of UAV 1's twist and of ground_truth", _frame),
     ParamSpec("uav2_frame", "uav2", "frame_id of UAV 2's twist and of the bearing", _frame),
     ParamSpec("range_frame", "uav1", "frame_id of the range", _frame),
@@ -95,7 +86,7 @@ SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("max_range_m", 500.0, "Range.max_range (m)", in_range(0.0, lo_open=True)),
     ParamSpec("qos_reliability", "reliable", "publisher QoS reliability", one_of(QOS_RELIABILITY[:2])),
     ParamSpec("qos_history", "keep_last", "publisher QoS history", one_of(QOS_HISTORY)),
-    ParamSpec("qos_depth", 200, "publisher QoS depth", _int_at_least(1)),
+    ParamSpec("qos_depth", 200, "publisher QoS depth", int_at_least(1)),
 )
 
 
