@@ -57,14 +57,16 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from .scenario import Window
 
 __all__ = [
+    "config_from_params",
     "AssemblerConfig",
     "AssemblerError",
     "Rejection",
@@ -446,3 +448,22 @@ class SampleAssembler:
         if len(self._bearing_stamps) > keep:
             k = len(self._bearing_stamps) - keep
             del self._bearing_stamps[:k], self._bearings[:k]
+
+
+def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> AssemblerConfig:
+    """The assembler configuration from the estimator node's parameter names (seconds, metres).
+
+    Shared by the estimator node and the offline bag evaluation so they cannot drift.
+    """
+    return AssemblerConfig(
+        window_size=int(params["window_size"]),
+        window_stride=int(params["window_stride"]),
+        need_bearing=need_bearing,
+        p1_initial_m=tuple(float(x) for x in params["p1_initial_m"]),
+        p2_initial_m=tuple(float(x) for x in params["p2_initial_m"]),
+        sync_tolerance_ns=int(round(float(params["sync_tolerance_s"]) * NS_PER_S)),
+        match_timeout_ns=int(round(float(params["match_timeout_s"]) * NS_PER_S)),
+        max_waiting=int(params["max_waiting_ranges"]),
+        bearing_unit_tol=float(params["bearing_unit_tolerance"]),
+        expected_bearing_frame=str(params["bearing_frame"]),
+    )

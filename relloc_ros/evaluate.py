@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import os
 import sys
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from . import bagio, pipeline
-from .assembler import NS_PER_S, AssemblerConfig, AssemblerError, SampleAssembler, StampedWindow
+from .assembler import NS_PER_S, AssemblerConfig, AssemblerError, SampleAssembler, StampedWindow, config_from_params
 from .bagio import BagError, resolve_topic, stamp_ns_of
 from .geometry import matrix_from_quat, project_to_so3, rotation_angle_rad
 from .noise import NoiseModel
@@ -111,18 +112,7 @@ class EvalSettings:
 
     def assembler_config(self) -> AssemblerConfig:
         """The assembler configuration the node would build from these parameters."""
-        return AssemblerConfig(
-            window_size=int(self.window_size),
-            window_stride=int(self.window_stride),
-            need_bearing=self.need_bearing,
-            p1_initial_m=self.p1_initial_m,
-            p2_initial_m=self.p2_initial_m,
-            sync_tolerance_ns=int(round(float(self.sync_tolerance_s) * NS_PER_S)),
-            match_timeout_ns=int(round(float(self.match_timeout_s) * NS_PER_S)),
-            max_waiting=int(self.max_waiting_ranges),
-            bearing_unit_tol=float(self.bearing_unit_tolerance),
-            expected_bearing_frame=str(self.bearing_frame),
-        )
+        return config_from_params(dataclasses.asdict(self), self.need_bearing)
 
 
 def _vec3(name: str, v: Any) -> tuple[float, float, float]:

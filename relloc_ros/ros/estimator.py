@@ -38,7 +38,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Range
 
 from .. import pipeline
-from ..assembler import NS_PER_S, REASONS, AssemblerConfig, Rejection, SampleAssembler, StampedWindow
+from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
     QOS_HISTORY,
@@ -153,18 +153,7 @@ class EstimatorNode(Node):
         p = param_values(self, ESTIMATOR_PARAMS)
         self._method = str(p["method"])
         self._need_bearing = self._method in getattr(pipeline, "BEARING_METHODS", ("sdr_toa_aoa",))
-        cfg = AssemblerConfig(
-            window_size=int(p["window_size"]),
-            window_stride=int(p["window_stride"]),
-            need_bearing=self._need_bearing,
-            p1_initial_m=tuple(p["p1_initial_m"]),
-            p2_initial_m=tuple(p["p2_initial_m"]),
-            sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
-            match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),
-            max_waiting=int(p["max_waiting_ranges"]),
-            bearing_unit_tol=float(p["bearing_unit_tolerance"]),
-            expected_bearing_frame=str(p["bearing_frame"]),
-        )
+        cfg = config_from_params(p, self._need_bearing)
         self._lock = threading.Lock()
         self.assembler = SampleAssembler(cfg, on_reject=self._on_reject)
         self._global_frame = str(p["global_frame"])
