@@ -118,6 +118,11 @@ def matrix_from_quat(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_rad(r_a: np.ndarray, r_b: np.ndarray) -> float:
-    """Geodesic angle (rad) between two rotations, ``|log(R_a^T R_b)|`` (accurate near 0)."""
-    rel = project_to_so3(_as_mat3(r_a, "r_a").T @ _as_mat3(r_b, "r_b"))
-    return float(Rotation.from_matrix(rel).magnitude())
+    """Geodesic angle (rad) between two rotations, ``|log(R_a^T R_b)|``.
+
+    ``atan2(sin, cos)`` from the skew part and the trace: accurate near 0 and near pi.
+    """
+    m = _as_mat3(r_a, "r_a").T @ _as_mat3(r_b, "r_b")
+    sin = 0.5 * np.sqrt((m[2, 1] - m[1, 2]) ** 2 + (m[0, 2] - m[2, 0]) ** 2 + (m[1, 0] - m[0, 1]) ** 2)
+    cos = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)
+    return float(np.arctan2(sin, cos))
