@@ -42,7 +42,7 @@ def _top_vector(X: np.ndarray) -> np.ndarray:
 
 def baseline_toa(w: Window, noise: NoiseModel, passes: int) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 1 via cvxpy, rebuilt per pass, unscaled."""
-    cons = sdr._rotation_constraints(16, "tight") + sdr._toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
+    cons = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
     A, b = sdr.toa_rows(w.p1_m, w.p2_m, w.d_m)
     weights = np.ones(w.n)
     for k in range(passes):
@@ -56,7 +56,7 @@ def baseline_toa(w: Window, noise: NoiseModel, passes: int) -> tuple[np.ndarray,
 
 def baseline_aoa(w: Window, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 2 via cvxpy, rebuilt per pass, unscaled, full 13 x 13."""
-    cons = sdr._rotation_constraints(12, "tight") + [({(12, 12): 1.0}, 1.0)]
+    cons = sdr.rotation_constraints(12, "tight") + [({(12, 12): 1.0}, 1.0)]
     A, b = sdr.aoa_rows(w.p1_m, w.p2_m, w.d_m, w.u)
     W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
     for k in range(2):

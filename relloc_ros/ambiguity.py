@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from .geometry import rotation_angle_rad
 from .refine import Likelihood, Refined, refine
 from .scenario import Pose
+from .sdr import rotation_constraints, toa_lifting_constraints
 
 __all__ = [
     "COND_LIMIT",
@@ -119,47 +120,16 @@ def _monomial_matrix(n: int, terms: dict[tuple[int, int], float]) -> np.ndarray:
     return C
 
 
-_RI = np.arange(9).reshape(3, 3, order="F")  # index of R_ij in vec(R), column-major
-
-
 def rotation_constraint_matrices(n: int, one: int) -> tuple[list[np.ndarray], list[float]]:
-    """``R^T R = I``, ``R R^T = I`` and the det = +1 cross products as symmetric ``n x n`` matrices."""
-    mats, rhs = [], []
-    for a in range(3):
-        for b in range(a, 3):
-            mats.append(_monomial_matrix(n, {(_RI[i, a], _RI[i, b]): 1.0 for i in range(3)}))
-            rhs.append(float(a == b))
-            mats.append(_monomial_matrix(n, {(_RI[a, j], _RI[b, j]): 1.0 for j in range(3)}))
-            rhs.append(float(a == b))
-    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        for k in range(3):
-            i, j = (k + 1) % 3, (k + 2) % 3
-            cols = {(_RI[i, a], _RI[j, b]): 1.0, (_RI[j, a], _RI[i, b]): -1.0, (_RI[k, c], one): -1.0}
-            rows = {(_RI[a, i], _RI[b, j]): 1.0, (_RI[a, j], _RI[b, i]): -1.0, (_RI[c, k], one): -1.0}
-            mats += [_monomial_matrix(n, cols), _monomial_matrix(n, rows)]
-            rhs += [0.0, 0.0]
-    return mats, rhs
+    """The tight rotation constraints of :mod:`relloc_ros.sdr` as symmetric ``n x n`` matrices and right sides."""
+    cons = rotation_constraints(one, "tight")
+    return [_monomial_matrix(n, terms) for terms, _ in cons], [float(rhs) for _, rhs in cons]
 
 
 def toa_lifting_constraint_matrices() -> tuple[list[np.ndarray], list[float]]:
-    """``s = R^T t``, ``t = R s``, ``tau = |t|^2 = |s|^2`` for ``y = [vec R, t, s, tau, 1]`` (17)."""
-    n, one = 17, 16
-    T, S, TAU = np.arange(9, 12), np.arange(12, 15), 15
-    mats, rhs = [], []
-    for j in range(3):
-        terms = {(_RI[i, j], T[i]): -1.0 for i in range(3)}
-        terms[(S[j], one)] = 1.0
-        mats.append(_monomial_matrix(n, terms))
-        terms = {(_RI[j, i], S[i]): -1.0 for i in range(3)}
-        terms[(T[j], one)] = 1.0
-        mats.append(_monomial_matrix(n, terms))
-        rhs += [0.0, 0.0]
-    for V in (T, S):
-        terms = {(V[i], V[i]): 1.0 for i in range(3)}
-        terms[(TAU, one)] = -1.0
-        mats.append(_monomial_matrix(n, terms))
-        rhs.append(0.0)
-    return mats, rhs
+    """``s = R^T t``, ``t = R s``, ``tau = |t|^2 = |s|^2`` for ``y = [vec R, t, s, tau, 1]`` (17), from sdr."""
+    cons = toa_lifting_constraints("tight")
+    return [_monomial_matrix(17, terms) for terms, _ in cons], [float(rhs) for _, rhs in cons]
 
 
 def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_iter: int = 12) -> Certificate:

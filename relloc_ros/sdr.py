@@ -40,6 +40,8 @@ __all__ = [
     "estimate",
     "toa_structure",
     "aoa_structure",
+    "rotation_constraints",
+    "toa_lifting_constraints",
 ]
 
 CONSTRAINT_SETS = ("tight", "paper")
@@ -98,7 +100,8 @@ class Estimate:
 
 
 # ---------------------------------------------------------------- constraints
-def _rotation_constraints(one: int, kind: str) -> list[Monomials]:
+def rotation_constraints(one: int, kind: str = "tight") -> list[Monomials]:
+    """Rotation constraints on ``vec(R)`` (indices 0-8) with the homogenising index ``one``."""
     cons: list[Monomials] = []
     for a in range(3):
         for b in range(a, 3):
@@ -118,7 +121,8 @@ def _rotation_constraints(one: int, kind: str) -> list[Monomials]:
     return cons
 
 
-def _toa_lifting_constraints(kind: str) -> list[Monomials]:
+def toa_lifting_constraints(kind: str = "tight") -> list[Monomials]:
+    """Ties of ``t`` (9-11), ``s = R^T t`` (12-14) and ``tau`` (15) in the 17-dim TOA lifting."""
     one = 16
     cons: list[Monomials] = []
     for j in range(3):  # s_j = sum_i R_ij t_i
@@ -150,7 +154,7 @@ def toa_structure(kind: str = "tight") -> SdpStructure:
     """The cached 17 x 17 TOA SDP for a constraint set."""
     _check_kind(kind)
     one = 16
-    cons = _rotation_constraints(one, kind) + _toa_lifting_constraints(kind)
+    cons = rotation_constraints(one, kind) + toa_lifting_constraints(kind)
     cons.append(({(one, one): 1.0}, 1.0))
     return SdpStructure(17, cons)
 
@@ -160,7 +164,7 @@ def aoa_structure(kind: str = "tight") -> SdpStructure:
     """The cached 10 x 10 rotation SDP of TOA-AOA (``t`` eliminated) for a constraint set."""
     _check_kind(kind)
     one = 9
-    cons = _rotation_constraints(one, kind)
+    cons = rotation_constraints(one, kind)
     cons.append(({(one, one): 1.0}, 1.0))
     return SdpStructure(10, cons)
 
