@@ -320,3 +320,34 @@ def param_values(node: Node, specs: Sequence[ParamSpec]) -> dict[str, object]:
         v = node.get_parameter(s.name).value
         out[s.name] = list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else v
     return out
+
+
+def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None],
+             args: list[str] | None = None) -> int:
+    """The ``main`` of a node executable: init, build, spin, clean shutdown.
+
+    Returns 0, or 2 with the reason on stderr when the node refuses its parameters.
+    """
+    import sys
+
+    import rclpy
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin(executor, node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterException, ValueError) as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

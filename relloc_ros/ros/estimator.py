@@ -29,11 +29,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3Stamped
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
@@ -52,6 +49,7 @@ from .conversions import (
     param_values,
     pose_with_covariance_msg,
     qos_profile,
+    run_node,
     stamp_to_ns,
     vec3,
     vector3_to_array,
@@ -392,23 +390,7 @@ def _level(status: str, message: str, new_rej: int, new_drop: int, new_err: int)
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros estimator [--ros-args -p method:=sdr_toa_aoa ...]``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = EstimatorNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterException, ValueError) as exc:
-        print(f"estimator: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("estimator", EstimatorNode, lambda executor, node: executor.spin(), args)
 
 
 if __name__ == "__main__":

@@ -24,8 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
@@ -46,6 +44,7 @@ from .conversions import (
     pose_stamped_msg,
     qos_profile,
     range_msg,
+    run_node,
     twist_msg,
     vec3,
 )
@@ -230,29 +229,17 @@ class SimulatorNode(Node):
         self._pubs["truth"].publish(pose_stamped_msg(c.pose, str(p["global_frame"]), stamp))
 
 
+def _spin_until_done(executor, node: SimulatorNode) -> None:
+    while rclpy.ok() and not node.done:
+        executor.spin_once(timeout_sec=0.1)
+    linger_end = node.get_clock().now().nanoseconds + NS_PER_S // 2  # let the last messages go out
+    while rclpy.ok() and node.get_clock().now().nanoseconds < linger_end:
+        executor.spin_once(timeout_sec=0.1)
+
+
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros simulator [--ros-args -p trajectory:=s3 ...]``; exits after a ``loop=False`` run."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimulatorNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.done:
-            executor.spin_once(timeout_sec=0.1)
-        linger_end = node.get_clock().now().nanoseconds + NS_PER_S // 2  # let the last messages go out
-        while rclpy.ok() and node.get_clock().now().nanoseconds < linger_end:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterException, ValueError) as exc:
-        print(f"simulator: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("simulator", SimulatorNode, _spin_until_done, args)
 
 
 if __name__ == "__main__":
