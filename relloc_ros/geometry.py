@@ -83,11 +83,28 @@ def is_so3(r: np.ndarray, atol: float = 1e-6) -> bool:
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad, angle in [0, pi]) of a rotation matrix."""
+    """Rotation vector (rad, angle in [0, pi]) of a rotation matrix.
+
+    ``atan2`` of the skew part and the trace (accurate at 0); at pi the axis comes
+    from the symmetric part ``(R + I) / 2 = a a^T``.
+    """
     a = _as_mat3(r, "r")
     if not is_so3(a, atol=1e-5):
         raise GeometryError("r is not a rotation matrix (R^T R != I or det != +1)")
-    return Rotation.from_matrix(a).as_rotvec()
+    w = 0.5 * np.array([a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1]])
+    sin = float(np.linalg.norm(w))
+    cos = 0.5 * (a[0, 0] + a[1, 1] + a[2, 2] - 1.0)
+    angle = float(np.arctan2(sin, cos))
+    if sin > 1e-9:
+        return w * (angle / sin)
+    if cos > 0:  # angle ~ 0
+        return w
+    B = 0.5 * (a + np.eye(3))  # angle ~ pi: R = 2 a a^T - I
+    k = int(np.argmax(np.diag(B)))
+    axis = B[:, k] / np.sqrt(B[k, k])
+    if axis @ w < 0:  # just below pi the skew part still tells the sign
+        axis = -axis
+    return axis * angle
 
 
 def project_to_so3(m: np.ndarray) -> np.ndarray:

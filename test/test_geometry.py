@@ -26,7 +26,7 @@ def test_hat_is_cross_product_and_vee_inverts_it():
     assert np.allclose(hat_batch(np.stack([a, b])), np.stack([hat(a), hat(b)]))
 
 
-@pytest.mark.parametrize("angle", [1e-9, 1e-3, 0.5, 2.0, 3.1])
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-3, 0.5, 2.0, 3.1, np.pi - 1e-7, np.pi - 1e-10])
 def test_exp_log_round_trip(angle):
     axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
     phi = axis * angle
@@ -74,3 +74,20 @@ def test_bad_input_raises_value_error(call, match):
     assert issubclass(GeometryError, ValueError)
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_log_at_pi_returns_the_axis_up_to_sign():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        phi = so3_log(so3_exp(axis * np.pi))
+        assert np.linalg.norm(phi) == pytest.approx(np.pi, abs=1e-9)
+        assert np.allclose(so3_exp(phi), so3_exp(axis * np.pi), atol=1e-9)
+
+
+def test_log_matches_scipy_on_random_rotations():
+    from scipy.spatial.transform import Rotation
+
+    for R in Rotation.random(50, random_state=3).as_matrix():
+        assert np.allclose(so3_log(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-10)
