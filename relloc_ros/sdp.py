@@ -91,7 +91,7 @@ class SdpStructure:
         self._tol = tol
         self._local = threading.local()
 
-    def _settings(self, tol: float) -> clarabel.DefaultSettings:
+    def _settings(self, tol: float, precise: bool) -> clarabel.DefaultSettings:
         s = clarabel.DefaultSettings()
         s.verbose = False
         s.presolve_enable = False
@@ -100,6 +100,11 @@ class SdpStructure:
         s.tol_gap_rel = tol
         s.tol_feas = tol
         s.max_iter = 100
+        # Iterative refinement of the KKT solves: off halves the time of the 17 x 17 TOA SDP.
+        # Measured over 80 windows x {-40, -20} dB on s2/s3 with the polish: same answers (same basin
+        # in 94-100 %, identical RMSE and median error), noise-free recovery unchanged (~1e-15 rad).
+        # Unpolished answers (the paper's algorithm) sit on the solver's precision: keep it on there.
+        s.iterative_refinement_enable = precise
         return s
 
     def cost_vector(self, D: np.ndarray) -> np.ndarray:
@@ -115,7 +120,9 @@ class SdpStructure:
         X[self._ju, self._iu] = z
         return X
 
-    def solve(self, D: np.ndarray, cached: bool = True, tol: float | None = None) -> SdpSolution:
+    def solve(
+        self, D: np.ndarray, cached: bool = True, tol: float | None = None, precise: bool = True
+    ) -> SdpSolution:
         """Solve for symmetric cost ``D``.
 
         Args:
@@ -123,6 +130,7 @@ class SdpStructure:
             cached: reuse this thread's solver for this tolerance, updating only
                 the cost; ``False`` builds a new Clarabel solver (the baseline).
             tol: gap and feasibility tolerance (default: the structure's).
+            precise: iterative refinement of the KKT solves (slower; off when the caller polishes).
 
         Raises:
             SdpError: when Clarabel does not report Solved or AlmostSolved.
@@ -131,11 +139,12 @@ class SdpStructure:
         scale = float(np.max(np.abs(D))) or 1.0
         q = self.cost_vector(D / scale)
         solvers = self._local.__dict__.setdefault("solvers", {})
-        solver = solvers.get(tol) if cached else None
+        key = (tol, precise)
+        solver = solvers.get(key) if cached else None
         if solver is None:
-            solver = clarabel.DefaultSolver(self._P, q, self._A, self._b, self._cones, self._settings(tol))
+            solver = clarabel.DefaultSolver(self._P, q, self._A, self._b, self._cones, self._settings(tol, precise))
             if cached:
-                solvers[tol] = solver
+                solvers[key] = solver
         else:
             solver.update(q=q)
         t0 = time.perf_counter()

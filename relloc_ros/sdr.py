@@ -352,7 +352,7 @@ def _solve_toa(
         if k > 0:
             weights = _toa_weights(sc, R, t, noise or NoiseModel())
         tol = _pass_tol(TOA_TOLS, k == passes - 1, polish)
-        sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached, tol=tol)
+        sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached, tol=tol, precise=not polish)
         solver_time += sol.solve_time_s
         R, t, ratio = _extract(sol)
     if polish:  # on the last pass only: earlier passes only set the weights
@@ -416,7 +416,7 @@ def sdr_toa_aoa(
         if k > 0:
             W = aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
         D_red, G = eliminate_translation(_cost_matrix_blocks(A, b, W))
-        sol = structure.solve(D_red, cached=cached, tol=_pass_tol(AOA_TOLS, k == 1, polish))
+        sol = structure.solve(D_red, cached=cached, tol=_pass_tol(AOA_TOLS, k == 1, polish), precise=not polish)
         solver_time += sol.solve_time_s
         R, _, ratio = _extract(sol)
         t = G @ np.append(R.flatten(order="F"), 1.0)
