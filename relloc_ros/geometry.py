@@ -77,9 +77,9 @@ def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
 def is_so3(r: np.ndarray, atol: float = 1e-6) -> bool:
     """True when ``r`` is orthonormal with determinant +1 within ``atol``."""
     a = np.asarray(r, dtype=float)
-    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+    if a.shape != (3, 3) or not np.isfinite(a).all():
         return False
-    return bool(np.allclose(a.T @ a, np.eye(3), atol=atol) and abs(np.linalg.det(a) - 1.0) < atol)
+    return bool(np.abs(a.T @ a - np.eye(3)).max() <= atol and abs(np.linalg.det(a) - 1.0) < atol)
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:

@@ -236,7 +236,8 @@ def _cost_matrix_rows(A: np.ndarray, b: np.ndarray, weights: np.ndarray) -> np.n
 
 def _cost_matrix_blocks(A: np.ndarray, b: np.ndarray, W: np.ndarray) -> np.ndarray:
     M = np.concatenate([A, -b[:, :, None]], axis=2)  # (N, 3, 13)
-    return np.einsum("nki,nkl,nlj->ij", M, W, M)
+    WM = (W @ M).reshape(-1, M.shape[2])  # stacked W_n M_n
+    return M.reshape(-1, M.shape[2]).T @ WM
 
 
 def _extract(sol: SdpSolution) -> tuple[np.ndarray, np.ndarray, float]:
@@ -288,7 +289,7 @@ def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tu
         r_new, J_new = residual(R_new, t_new)
         cost_new = float(r_new @ r_new)
         if cost_new <= cost:
-            converged = cost - cost_new <= 1e-12 * cost or np.linalg.norm(step) < 1e-10
+            converged = cost - cost_new <= 1e-12 * cost or np.linalg.norm(step) < 1e-9
             R, t, r, J, cost = R_new, t_new, r_new, J_new, cost_new
             lam = max(lam / 10, 1e-12)
             if converged:
@@ -313,16 +314,14 @@ def polish_toa(A: np.ndarray, b: np.ndarray, weights: np.ndarray, R: np.ndarray,
 
 def polish_aoa(wv: np.ndarray, p1: np.ndarray, W: np.ndarray, R: np.ndarray, t: np.ndarray):
     """Local minimum of ``sum (R w_n - t + p1_n)^T W_n (...)`` with ``w_n = d_n u_n - p2_n``."""
-    L = np.linalg.cholesky(W)  # W_n = L L^T, so r^T W r = |L^T r|^2
+    Lt = np.ascontiguousarray(np.transpose(np.linalg.cholesky(W), (0, 2, 1)))  # r^T W r = |L^T r|^2
+    J = np.empty((wv.shape[0], 3, 6))
+    J[:, :, 3:] = -Lt  # d/dt of L^T (R w - t + p1)
 
     def residual(R_: np.ndarray, t_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Rw = wv @ R_.T
-        r = Rw - t_ + p1
-        J = np.zeros((r.shape[0], 3, 6))
-        J[:, :, :3] = -hat_batch(Rw)
-        J[:, :, 3:] = -np.eye(3)
-        Lt = np.transpose(L, (0, 2, 1))
-        return np.einsum("nij,nj->ni", Lt, r).ravel(), np.einsum("nij,njk->nik", Lt, J).reshape(-1, 6)
+        J[:, :, :3] = Lt @ -hat_batch(Rw)
+        return (Lt @ (Rw - t_ + p1)[:, :, None]).ravel(), J.reshape(-1, 6).copy()
 
     return _gauss_newton(residual, R, t)
 
@@ -391,7 +390,7 @@ def aoa_weights(sc_p1: np.ndarray, sc_p2: np.ndarray, u: np.ndarray, R: np.ndarr
     eye = np.eye(3)[None]
     # inverse of s_d^2 uu + d^2 s_q^2 (I - uu) is uu / s_d^2 + (I - uu) / (d^2 s_q^2)
     inv_local = uu / var_d[:, None, None] + (eye - uu) / (dist**2 * var_q)[:, None, None]
-    W = np.einsum("ij,njk,lk->nil", R, inv_local, R)
+    W = R @ inv_local @ R.T
     return W / np.max(np.abs(W))
 
 
