@@ -265,6 +265,10 @@ def test_every_bad_input_is_counted_and_the_node_keeps_estimating(rig, spin_unti
         assert diag["method"] == "sdr_toa_aoa" and diag["samples_used"] == "20" and diag["samples_accepted"] == "23"
         for key in ("solve_time_s", "tightness_eig_ratio", "fisher_cond", "latency_s"):
             assert math.isfinite(float(diag[key])), key
+        # the raw SDR answer stays visible next to the refined, published pose
+        sdr_t = np.array([float(x) for x in diag["sdr_t_m"].strip("[]").split(",")])
+        np.testing.assert_allclose(sdr_t, sc.pose.t_m, atol=2e-2)
+        assert diag["refined"] == "True" and diag["path"] in ("certified", "sdp") and diag["candidates"] == ""
         assert any(s.level == DiagnosticStatus.WARN for s in col.diags)
     finally:
         for n in (feed, col):
@@ -303,6 +307,31 @@ def test_solver_exception_is_counted_and_survived(rig, spin_until, monkeypatch):
         for n in (feed, col):
             executor.remove_node(n)
             n.destroy_node()
+
+
+def test_ambiguous_window_publishes_no_pose_and_lists_candidates(rig, spin_until):
+    """s4 TOA-only is a mirror by nature: nothing on relative_pose, both candidates in diagnostics."""
+    executor, make = rig
+    ns = _namespace()
+    sim = make(SimulatorNode, namespace=ns, parameter_overrides=_params(
+        trajectory="s4", samples=25, speedup=20.0, wait_for_subscribers=1, with_bearings=False))
+    p1_0, p2_0 = sim.initial_positions_m
+    est = make(EstimatorNode, namespace=ns, parameter_overrides=_params(
+        window_size=25, method="sdr_toa", p1_initial_m=[float(x) for x in p1_0],
+        p2_initial_m=[float(x) for x in p2_0]))
+    col = Collector(executor.context, ns)
+    executor.add_node(col)
+    try:
+        assert spin_until(executor, lambda: est.stats["windows_solved"] >= 1, 30.0), est.stats
+        executor.spin_once(timeout_sec=0.2)
+        assert col.poses == [] and est.stats["last_status"] == "ambiguous", est.stats
+        diag = {kv.key: kv.value for kv in est.diagnostic_status().values}
+        cands = diag["candidates"].split("; ")
+        assert len(cands) >= 2 and all(c.startswith("phi_rad [") and " t_m [" in c for c in cands), cands
+        assert float(diag["ambiguity_gap_nats"]) < 6.0
+    finally:
+        executor.remove_node(col)
+        col.destroy_node()
 
 
 def test_unobservable_window_publishes_no_pose(rig, spin_until):

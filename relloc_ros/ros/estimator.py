@@ -178,6 +178,13 @@ class EstimatorNode(Node):
             "tightness_eig_ratio": float("nan"),
             "fisher_cond": float("nan"),
             "latency_s": float("nan"),
+            "sdr_phi_rad": "",
+            "sdr_t_m": "",
+            "path": "",
+            "certified": False,
+            "refined": False,
+            "ambiguity_gap_nats": float("inf"),
+            "candidates": "",
         }
         self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
 
@@ -297,6 +304,7 @@ class EstimatorNode(Node):
             self.stats["solve_time_s"] = res.solve_time_s
             self.stats["tightness_eig_ratio"] = res.sdr.eig_ratio
             self.stats["fisher_cond"] = res.bound.cond
+            self.stats.update(_answer_details(res))
             if published:
                 self.stats["windows_published"] += 1
                 self.stats["latency_s"] = latency
@@ -347,6 +355,8 @@ class EstimatorNode(Node):
             "tightness_eig_ratio": f"{st['tightness_eig_ratio']:.3e}",
             "fisher_cond": f"{st['fisher_cond']:.3e}",
             "latency_s": f"{st['latency_s']:.6f}",
+            **{k: st[k] for k in ("sdr_phi_rad", "sdr_t_m", "path", "certified", "refined", "candidates")},
+            "ambiguity_gap_nats": f"{st['ambiguity_gap_nats']:.3g}",
         }
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s
@@ -386,6 +396,28 @@ def _level(status: str, message: str, new_rej: int, new_drop: int, new_err: int)
     if status == "waiting":
         return DiagnosticStatus.OK, "waiting for a complete window"
     return DiagnosticStatus.OK, "ok"
+
+
+def _vec_text(v: np.ndarray, digits: int) -> str:
+    return "[" + ", ".join(f"{x:.{digits}f}" for x in v) + "]"
+
+
+def _answer_details(res: pipeline.WindowResult) -> dict[str, object]:
+    """Diagnostics of one answer: the raw SDR pose, how it was obtained, and the ambiguity candidates.
+
+    ``candidates`` lists every likelihood minimum kept for an ambiguous window,
+    ``"phi_rad [...] t_m [...]"`` separated by ``"; "``, best first.
+    """
+    cands = "; ".join(f"phi_rad {_vec_text(c.phi_rad, 4)} t_m {_vec_text(c.t_m, 3)}" for c in res.candidates)
+    return {
+        "sdr_phi_rad": _vec_text(res.sdr.phi_rad, 4),
+        "sdr_t_m": _vec_text(res.sdr.t_m, 3),
+        "path": res.path,
+        "certified": bool(res.certificate.certified),
+        "refined": bool(res.refined),
+        "ambiguity_gap_nats": float(res.ambiguity_gap_nats),
+        "candidates": cands,
+    }
 
 
 def main(args: list[str] | None = None) -> int:
