@@ -47,8 +47,10 @@ __all__ = [
 #: Bearings whose std (rad, at the measured range) exceeds this are left out of the likelihood: the
 #: tangent-plane Gaussian of ``u = exp([dq]x) u0`` no longer describes them (the noise wraps round the sphere).
 BEARING_STD_LIMIT_RAD = 0.5
-#: LM stops when the Newton decrement ``g^T F^-1 g`` falls below this (nats).
-DECREMENT_TOL = 1e-10
+#: LM stops when the Newton decrement ``g^T F^-1 g`` falls below this (nats): the remaining step is
+#: then ~1e-3 standard deviations (measured: NLL within 1e-9 nats of the 1e-10 setting, one LM
+#: iteration less, 0.2 ms less per window).
+DECREMENT_TOL = 1e-6
 MAX_ITER = 40
 
 
