@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from .geometry import rotation_angle_rad
 from .refine import Likelihood, Refined, refine
 from .scenario import Pose
-from .sdr import rotation_constraints, toa_lifting_constraints
+from .sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
 
 __all__ = [
     "COND_LIMIT",
@@ -69,13 +69,6 @@ class Observability:
     def observable(self) -> bool:
         """Full rank and condition below :data:`COND_LIMIT`."""
         return self.rank == 6 and self.cond < COND_LIMIT
-
-
-def length_scale_m(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray) -> float:
-    """The window's length scale: the largest RMS of the ranges and of the centred tracks (m)."""
-    q1 = p1_m - p1_m.mean(0)
-    q2 = p2_m - p2_m.mean(0)
-    return float(max(np.sqrt(np.mean(d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
 
 
 def observability(fisher_left: np.ndarray, length_m: float) -> Observability:

@@ -38,7 +38,16 @@ from .geometry import project_to_so3, so3_log
 from .noise import NoiseModel
 from .refine import BEARING_STD_LIMIT_RAD, exp_left, hat_rows
 from .scenario import Window, validate_window
-from .sdr import Estimate, aoa_rows, toa_rows, toa_structure
+from .sdr import (
+    Estimate,
+    aoa_rows,
+    aoa_weights,
+    lift_jacobian,
+    scale_window,
+    toa_rows,
+    toa_structure,
+    toa_weights,
+)
 
 __all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "FastSdr", "fast_sdr", "JOINT_METHOD"]
 
@@ -59,16 +68,9 @@ def lift(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def _lift_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """d y / d(dtheta, dt) for the left perturbation ``R <- exp([dtheta]x) R`` (17, 6)."""
+    """d y / d(dtheta, dt) for the left perturbation ``R <- exp([dtheta]x) R`` (17, 6; the last row is 0)."""
     J = np.zeros((17, 6))
-    for j in range(3):
-        c = R[:, j]
-        # d(col_j) = dtheta x col_j = -[col_j]x dtheta
-        J[3 * j : 3 * j + 3, :3] = [[0.0, c[2], -c[1]], [-c[2], 0.0, c[0]], [c[1], -c[0], 0.0]]
-    J[9:12, 3:] = np.eye(3)
-    J[12:15, :3] = R.T @ np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    J[12:15, 3:] = R.T
-    J[15, 3:] = 2.0 * t
+    J[:16] = lift_jacobian(R, t)[1]
     return J
 
 
@@ -269,46 +271,22 @@ def _aoa_constraint_mats() -> tuple[np.ndarray, ...]:
     return tuple(rot)
 
 
-def _scaled(w: Window) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
-    c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
-    return (w.p1_m - c1) / L_m, (w.p2_m - c2) / L_m, w.d_m / L_m, c1, c2, L_m
-
-
 def _toa_problem(w: Window, weights: np.ndarray) -> _Problem:
-    p1, p2, d, c1, c2, L_m = _scaled(w)
-    A, b = toa_rows(p1, p2, d)
+    sc = scale_window(w)
+    A, b = toa_rows(sc.p1, sc.p2, sc.d)
     rows = np.hstack([A, -b[:, None]]) * np.sqrt(weights / np.max(weights))[:, None]
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
-    return _Problem(rows.T @ rows, rows, c1, c2, L_m, 17)
+    return _Problem(rows.T @ rows, rows, sc.c1, sc.c2, sc.length_m, 17)
 
 
 def _aoa_problem(w: Window, W: np.ndarray) -> _Problem:
-    p1, p2, d, c1, c2, L_m = _scaled(w)
-    A, b = aoa_rows(p1, p2, d, np.asarray(w.u, float))
+    sc = scale_window(w)
+    A, b = aoa_rows(sc.p1, sc.p2, sc.d, np.asarray(w.u, float))
     M = np.concatenate([A, -b[:, :, None]], axis=2)  # (N, 3, 13)
     Lc = np.linalg.cholesky(W)  # W = Lc Lc^T: r^T W r = |Lc^T r|^2
     rows = (np.transpose(Lc, (0, 2, 1)) @ M).reshape(-1, 13)
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
-    return _Problem(rows.T @ rows, rows, c1, c2, L_m, 13)
-
-
-def _toa_pass_weights(w: Window, noise: NoiseModel, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
-    """``(B Sigma B)^-1`` of Algorithm 1 at the distances of the estimate."""
-    dist = np.maximum(np.linalg.norm(w.p2_m @ R.T + t_m - w.p1_m, axis=1), 1e-9)
-    return 1.0 / (4.0 * dist**2 * noise.range_var_m2(dist))
-
-
-def _aoa_pass_weights(w: Window, noise: NoiseModel, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
-    """``W_n = (R Sigma_n R^T)^-1`` of Algorithm 2 at the distances of the estimate (scale-free)."""
-    dist = np.maximum(np.linalg.norm(w.p2_m @ R.T + t_m - w.p1_m, axis=1), 1e-9)
-    var_d = noise.range_var_m2(dist)
-    var_q = np.maximum(noise.bearing_var_rad2(dist), 1e-300)
-    u = np.asarray(w.u, float)
-    uu = u[:, :, None] * u[:, None, :]
-    inv_local = uu / var_d[:, None, None] + (np.eye(3)[None] - uu) / (dist**2 * var_q)[:, None, None]
-    W = R[None] @ inv_local @ R.T[None]
-    return W / np.max(np.abs(W))
+    return _Problem(rows.T @ rows, rows, sc.c1, sc.c2, sc.length_m, 13)
 
 
 @dataclass(frozen=True)
@@ -339,10 +317,13 @@ def fast_sdr(method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray,
     cert = Certificate("none", False)
     for k in range(passes):
         if aoa:
-            W = np.broadcast_to(np.eye(3), (w.n, 3, 3)) if k == 0 else _aoa_pass_weights(w, noise, R_m, t_m)
+            if k == 0:
+                W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
+            else:
+                W = aoa_weights(w.p1_m, w.p2_m, np.asarray(w.u, float), R_m, t_m, noise, 1.0)
             prob, mats = _aoa_problem(w, np.ascontiguousarray(W)), list(_aoa_constraint_mats())
         else:
-            wts = np.ones(w.n) if k == 0 else _toa_pass_weights(w, noise, R_m, t_m)
+            wts = np.ones(w.n) if k == 0 else toa_weights(w.p1_m, w.p2_m, R_m, t_m, noise)
             prob, mats = _toa_problem(w, wts), list(_constraint_mats())
         R, t, _ = _polish(prob, R_m, prob.scaled_t(R_m, t_m))
         cert = dual_certificate(prob.D, prob.lift(R, t), mats)

@@ -42,6 +42,11 @@ __all__ = [
     "aoa_structure",
     "rotation_constraints",
     "toa_lifting_constraints",
+    "length_scale_m",
+    "scale_window",
+    "lift_jacobian",
+    "toa_weights",
+    "aoa_weights",
 ]
 
 CONSTRAINT_SETS = ("tight", "paper")
@@ -197,12 +202,18 @@ class _Scaled:
         return R, self.length_m * t_scaled - R @ self.c2 + self.c1
 
 
-def _scale(w: Window) -> _Scaled:
+def length_scale_m(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray) -> float:
+    """The window's length scale: the largest RMS of the ranges and of the centred tracks (m)."""
+    q1 = p1_m - p1_m.mean(0)
+    q2 = p2_m - p2_m.mean(0)
+    return float(max(np.sqrt(np.mean(d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
+
+
+def scale_window(w: Window) -> _Scaled:
+    """Centre both tracks and divide positions and ranges by :func:`length_scale_m`."""
     c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
-    q1, q2 = w.p1_m - c1, w.p2_m - c2
-    rms = [np.sqrt(np.mean(w.d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))]
-    length = float(max(rms))
-    return _Scaled(q1 / length, q2 / length, w.d_m / length, c1, c2, length)
+    length = length_scale_m(w.p1_m, w.p2_m, w.d_m)
+    return _Scaled((w.p1_m - c1) / length, (w.p2_m - c2) / length, w.d_m / length, c1, c2, length)
 
 
 # --------------------------------------------------------------- data rows
@@ -254,7 +265,7 @@ def _extract(sol: SdpSolution) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 # ------------------------------------------------------------------ polish
-def _lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lifted ``y = [vec R, t, R^T t, |t|^2]`` and dy/d(dtheta, dt) (left perturbation)."""
     y = np.concatenate([R.flatten(order="F"), t, R.T @ t, [t @ t]])
     J = np.zeros((16, 6))
@@ -306,7 +317,7 @@ def polish_toa(A: np.ndarray, b: np.ndarray, weights: np.ndarray, R: np.ndarray,
     sw = np.sqrt(weights)
 
     def residual(R_: np.ndarray, t_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        y, Jy = _lift_jacobian(R_, t_)
+        y, Jy = lift_jacobian(R_, t_)
         return sw * (A @ y - b), (A @ Jy) * sw[:, None]
 
     return _gauss_newton(residual, R, t)
@@ -327,11 +338,16 @@ def polish_aoa(wv: np.ndarray, p1: np.ndarray, W: np.ndarray, R: np.ndarray, t: 
 
 
 # --------------------------------------------------------------- estimators
-def _toa_weights(sc: _Scaled, R: np.ndarray, t: np.ndarray, noise: NoiseModel) -> np.ndarray:
-    """``W = (B Sigma B)^-1`` with ``B = 2 diag(d)`` at the distances of the estimate."""
-    dist = np.linalg.norm(sc.p2 @ R.T + t - sc.p1, axis=1)
+def toa_weights(
+    p1: np.ndarray, p2: np.ndarray, R: np.ndarray, t: np.ndarray, noise: NoiseModel, length_m: float = 1.0
+) -> np.ndarray:
+    """``W = (B Sigma B)^-1``, ``B = 2 diag(d)``, at the distances of the estimate, scaled to max 1.
+
+    Positions and ``t`` in units of ``length_m`` (1.0: metres).
+    """
+    dist = np.linalg.norm(p2 @ R.T + t - p1, axis=1)
     dist = np.maximum(dist, 1e-6)
-    var = noise.range_var_m2(dist * sc.length_m) / sc.length_m**2
+    var = noise.range_var_m2(dist * length_m) / length_m**2
     w = 1.0 / (4.0 * dist**2 * var)
     return w / w.max()
 
@@ -341,7 +357,7 @@ def _solve_toa(
 ) -> Estimate:
     t_start = time.perf_counter()
     validate_window(w, MIN_SAMPLES)
-    sc = _scale(w)
+    sc = scale_window(w)
     A, b = toa_rows(sc.p1, sc.p2, sc.d)
     structure = toa_structure(kind)
     weights = np.ones(w.n)
@@ -349,7 +365,7 @@ def _solve_toa(
     R, t = np.eye(3), np.zeros(3)
     for k in range(passes):
         if k > 0:
-            weights = _toa_weights(sc, R, t, noise or NoiseModel())
+            weights = toa_weights(sc.p1, sc.p2, R, t, noise or NoiseModel(), sc.length_m)
         tol = _pass_tol(TOA_TOLS, k == passes - 1, polish)
         sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached, tol=tol, precise=not polish)
         solver_time += sol.solve_time_s
@@ -404,7 +420,7 @@ def sdr_toa_aoa(
     """SDR-TOA-AOA (Algorithm 2): ``W_H = I``, then reweighted with the first estimate."""
     t_start = time.perf_counter()
     validate_window(w, MIN_SAMPLES, need_bearings=True)
-    sc = _scale(w)
+    sc = scale_window(w)
     u = np.asarray(w.u, float)
     A, b = aoa_rows(sc.p1, sc.p2, sc.d, u)
     structure = aoa_structure(constraints)
