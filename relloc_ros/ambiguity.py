@@ -39,6 +39,8 @@ __all__ = [
     "observability",
     "length_scale_m",
     "dual_certificate",
+    "certify",
+    "stack_constraints",
     "rotation_constraint_matrices",
     "toa_lifting_constraint_matrices",
     "fit_plane",
@@ -125,49 +127,75 @@ def toa_lifting_constraint_matrices() -> tuple[list[np.ndarray], list[float]]:
     return [_monomial_matrix(17, terms) for terms, _ in cons], [float(rhs) for _, rhs in cons]
 
 
+def stack_constraints(mats: list[np.ndarray]) -> np.ndarray:
+    """The constraint matrices stacked (m + 1, n, n), with the homogenising ``y_last^2 = 1`` appended."""
+    n = mats[0].shape[0]
+    E = np.zeros((n, n))
+    E[-1, -1] = 1.0
+    return np.stack([*mats, E])
+
+
 def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_iter: int = 12) -> Certificate:
     """Lagrangian certificate that the feasible ``y`` minimises ``y^T D y`` under the constraints ``mats``.
 
-    The homogenising constraint ``y_last^2 = 1`` is added here. Multipliers solve
-    ``sum lambda_k C_k y = D y``; with redundant constraints they form an affine
-    family ``lambda0 + N z``. ``z`` is then moved (a few linearised steps on the
-    negative eigenvalues of ``S`` restricted to the complement of ``y``) to make
-    ``S`` positive semidefinite; any PSD member certifies global optimality.
+    The homogenising constraint ``y_last^2 = 1`` is added here; see :func:`certify`.
     """
-    n = D.shape[0]
-    E = np.zeros((n, n))
-    E[-1, -1] = 1.0
-    Cs = np.stack([*mats, E])
+    return certify(D, y, stack_constraints(mats), max_iter)
+
+
+def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) -> Certificate:
+    """:func:`dual_certificate` on prestacked constraints ``Cs`` (:func:`stack_constraints`; hot path).
+
+    Multipliers solve ``sum lambda_k C_k y = D y`` (least squares); with redundant
+    constraints they form an affine family ``lambda0 + N z``. When ``S(lambda0)`` is
+    already positive semidefinite on the complement of ``y`` the answer is certified;
+    otherwise ``z`` is moved (a few linearised steps on the negative eigenvalues of
+    ``S`` restricted to the complement of ``y``); any PSD member certifies global optimality.
+    """
     scale = float(np.max(np.abs(D))) or 1.0
     Dn = D / scale
     A = Cs @ y  # (m, n): row k is C_k y
     target = Dn @ y
-    lam, *_ = np.linalg.lstsq(A.T, target, rcond=None)
+    # one SVD of A^T gives the least-squares multipliers and the null space of lambda -> A^T lambda
+    u, sv, vt = np.linalg.svd(A.T)
+    rank = int(np.sum(sv > 1e-10 * sv[0]))
+    lam = vt[:rank].T @ ((u[:, :rank].T @ target) / sv[:rank])
     S = Dn - np.tensordot(lam, Cs, axes=1)
     res = float(np.linalg.norm(S @ y) / (np.linalg.norm(Dn, 2) * np.linalg.norm(y)))
-    # null space of lambda -> sum lambda_k C_k y, and the complement of y
-    _, sv, vt = np.linalg.svd(A.T)
-    rank = int(np.sum(sv > 1e-10 * sv[0]))
-    N = vt[rank:].T
+    ev = np.linalg.eigvalsh(S)
+    # with S y = 0, the spectrum on the complement of y is the spectrum of S without its eigenvalue nearest 0
+    ev = np.delete(ev, int(np.argmin(np.abs(ev))))
+    norm = float(max(np.max(np.abs(ev)), 1e-300))
+    if ev[0] <= -CERT_TOL * norm and rank < Cs.shape[0]:
+        ev, norm = _push_psd(S, y, Cs, vt[rank:].T, max_iter)
+    min_rel = float(ev[0] / norm)
+    ok = bool(min_rel > -CERT_TOL and res < 1e-6)
+    return Certificate("dual", ok, min_rel, float("nan"), res)
+
+
+def _push_psd(S: np.ndarray, y: np.ndarray, Cs: np.ndarray, N: np.ndarray, max_iter: int) -> tuple[np.ndarray, float]:
+    """Move along the multiplier null space ``N`` to lift the negative eigenvalues of ``S`` off ``y``.
+
+    Returns the final spectrum of ``S`` restricted to the complement of ``y`` and its scale.
+    """
+    n = S.shape[0]
     yq, _ = np.linalg.qr(np.column_stack([y / np.linalg.norm(y), np.eye(n)]))
     Q = yq[:, 1:n]
     Sr = Q.T @ S @ Q
-    Gr = Q.T[None] @ np.tensordot(N.T, Cs, axes=1) @ Q[None] if N.shape[1] else np.zeros((0, n - 1, n - 1))
+    Gr = Q.T[None] @ np.tensordot(N.T, Cs, axes=1) @ Q[None]
     norm = float(max(np.max(np.abs(np.linalg.eigvalsh(Sr))), 1e-300))
     goal = 1e-6 * norm
     ev = np.linalg.eigvalsh(Sr)
     for _ in range(max_iter):
         ev, V = np.linalg.eigh(Sr)
-        if ev[0] > -CERT_TOL * norm or Gr.shape[0] == 0:
+        if ev[0] > -CERT_TOL * norm:
             break
         low = ev < goal
         Vl = V[:, low]
         M = np.sum(Vl[None] * (Gr @ Vl[None]), axis=1).T  # d eig_k / d z_j = -v_k^T G_j v_k
         dz, *_ = np.linalg.lstsq(M, ev[low] - 2.0 * goal, rcond=None)
         Sr = Sr - np.tensordot(dz, Gr, axes=1)
-    min_rel = float(ev[0] / norm)
-    ok = bool(min_rel > -CERT_TOL and res < 1e-6)
-    return Certificate("dual", ok, min_rel, float("nan"), res)
+    return ev, norm
 
 
 # ---------------------------------------------------------------- mirrors

@@ -29,19 +29,22 @@ import numpy as np
 
 from .ambiguity import (
     Certificate,
-    dual_certificate,
+    certify,
     length_scale_m,
     rotation_constraint_matrices,
+    stack_constraints,
     toa_lifting_constraint_matrices,
 )
-from .geometry import project_to_so3, so3_log
+from .geometry import hat_batch, project_to_so3, so3_log
 from .noise import NoiseModel
 from .refine import BEARING_STD_LIMIT_RAD, exp_left, hat_rows
 from .scenario import Window, validate_window
 from .sdr import (
     Estimate,
+    ScaledWindow,
     aoa_rows,
     aoa_weights,
+    eliminate_translation,
     lift_jacobian,
     scale_window,
     toa_rows,
@@ -56,10 +59,11 @@ MIN_SAMPLES = 6
 
 
 @cache
-def _constraint_mats() -> tuple[np.ndarray, ...]:
+def _constraint_stack() -> np.ndarray:
+    """The TOA lifting's constraints (17 x 17), stacked with the homogeniser, for :func:`certify`."""
     rot, _ = rotation_constraint_matrices(17, 16)
     lif, _ = toa_lifting_constraint_matrices()
-    return tuple(rot + lif)
+    return stack_constraints(rot + lif)
 
 
 def lift(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -85,6 +89,13 @@ def _lift_jacobian_aoa(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return J
 
 
+def _rotation_jacobian(R: np.ndarray) -> np.ndarray:
+    """d [vec R; 1] / d dtheta for the left perturbation (10, 3; the last row is 0): column j moves by ``-[R_j]x``."""
+    J = np.zeros((10, 3))
+    J[:9] = -hat_batch(R.T).reshape(9, 3)
+    return J
+
+
 @dataclass(frozen=True)
 class _Problem:
     D: np.ndarray  # cost matrix (scaled units), y^T D y
@@ -92,15 +103,22 @@ class _Problem:
     c1: np.ndarray
     c2: np.ndarray
     length_m: float
-    size: int = 17  # 17: TOA lifting, 13: TOA-AOA lifting
+    size: int = 17  # 17: TOA lifting, 13: TOA-AOA lifting, 10: TOA-AOA with t eliminated
+    G: np.ndarray | None = None  # size 10: t*(R) = G [vec R; 1] (scaled units)
 
     def lift(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        if self.size == 10:
+            return np.append(R.flatten(order="F"), 1.0)
         return lift(R, t) if self.size == 17 else lift_aoa(R, t)
 
     def jac(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        if self.size == 10:
+            return _rotation_jacobian(R)
         return _lift_jacobian(R, t) if self.size == 17 else _lift_jacobian_aoa(R, t)
 
     def pose_m(self, R: np.ndarray, t_scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.G is not None:
+            t_scaled = self.G @ np.append(R.flatten(order="F"), 1.0)
         return R, self.length_m * t_scaled - R @ self.c2 + self.c1
 
     def scaled_t(self, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
@@ -169,7 +187,7 @@ def _curvature(R: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
     """
     G = z[:9].reshape(3, 3, order="F")  # column j pairs with R[:, j]
     A = G @ R.T  # sum_j g_j c_j^T
-    H = np.zeros((6, 6))
+    H = np.zeros((6, 6) if z.shape[0] != 10 else (3, 3))
     H[:3, :3] = 0.5 * (A + A.T) - np.trace(A) * _EYE3
     if z.shape[0] == 17:
         h = R @ z[12:15]
@@ -184,6 +202,8 @@ def _curvature(R: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
     """Riemannian Newton (Gauss-Newton + LM fallback) on ``y(R, t)^T D y(R, t)`` over SO(3) x R^3.
+
+    Over SO(3) alone for the reduced problem (``size`` 10, ``t`` eliminated).
 
     Stops when the step is below 1e-10 (rad / scaled length): the first-order
     conditions then hold to the precision the certificate needs.
@@ -206,7 +226,7 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
         size = float(np.linalg.norm(step))
         if size < 1e-10:
             break
-        R_new, t_new = exp_left(step[:3]) @ R, t + step[3:]
+        R_new, t_new = exp_left(step[:3]) @ R, (t + step[3:] if step.shape[0] == 6 else t)
         y_new = prob.lift(R_new, t_new)
         cost_new = float(y_new @ prob.D @ y_new)
         if cost_new <= cost * (1 + 1e-12):
@@ -242,11 +262,10 @@ def joint_cwls(w: Window, noise: NoiseModel, force_sdp: bool = False) -> JointCw
     if noise.eta <= 0:
         raise ValueError(f"the joint TOA+AOA method needs eta > 0, got {noise.eta}")
     prob = _problem(w, noise)
-    mats = list(_constraint_mats())
     if not force_sdp:
         R0, t0_m = linear_aoa_start(w)
         R, t, _ = _polish(prob, R0, prob.scaled_t(R0, t0_m))
-        cert = dual_certificate(prob.D, lift(R, t), mats)
+        cert = certify(prob.D, lift(R, t), _constraint_stack())
         if cert.certified:
             R_m, t_m = prob.pose_m(R, t)
             e = Estimate(JOINT_METHOD, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
@@ -266,27 +285,44 @@ def joint_cwls(w: Window, noise: NoiseModel, force_sdp: bool = False) -> JointCw
 
 # ------------------------------------------------ the paper's CWLS, fast path
 @cache
-def _aoa_constraint_mats() -> tuple[np.ndarray, ...]:
-    rot, _ = rotation_constraint_matrices(13, 12)
-    return tuple(rot)
+def _rotation_stack() -> np.ndarray:
+    """The rotation constraints on ``[vec R; 1]`` (10 x 10), stacked with the homogeniser."""
+    rot, _ = rotation_constraint_matrices(10, 9)
+    return stack_constraints(rot)
 
 
-def _toa_problem(w: Window, weights: np.ndarray) -> _Problem:
-    sc = scale_window(w)
+def _toa_base_rows(sc: ScaledWindow) -> np.ndarray:
+    """Rows ``[A, -b]`` (N, 17) of the squared-range model in scaled units."""
     A, b = toa_rows(sc.p1, sc.p2, sc.d)
-    rows = np.hstack([A, -b[:, None]]) * np.sqrt(weights / np.max(weights))[:, None]
+    return np.hstack([A, -b[:, None]])
+
+
+def _toa_problem(sc: ScaledWindow, base: np.ndarray, weights: np.ndarray) -> _Problem:
+    """The SDR-TOA CWLS (17 x 17) with the pass weights."""
+    rows = base * np.sqrt(weights / np.max(weights))[:, None]
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
     return _Problem(rows.T @ rows, rows, sc.c1, sc.c2, sc.length_m, 17)
 
 
-def _aoa_problem(w: Window, W: np.ndarray) -> _Problem:
-    sc = scale_window(w)
-    A, b = aoa_rows(sc.p1, sc.p2, sc.d, np.asarray(w.u, float))
-    M = np.concatenate([A, -b[:, :, None]], axis=2)  # (N, 3, 13)
-    Lc = np.linalg.cholesky(W)  # W = Lc Lc^T: r^T W r = |Lc^T r|^2
-    rows = (np.transpose(Lc, (0, 2, 1)) @ M).reshape(-1, 13)
+def _aoa_base_rows(sc: ScaledWindow, u: np.ndarray) -> np.ndarray:
+    """Blocks ``[A, -b]`` (N, 3, 13) of ``R (d u - p2) - t = -p1`` in scaled units."""
+    A, b = aoa_rows(sc.p1, sc.p2, sc.d, u)
+    return np.concatenate([A, -b[:, :, None]], axis=2)
+
+
+def _aoa_problem(sc: ScaledWindow, base: np.ndarray, W: np.ndarray | None) -> _Problem:
+    """The SDR-TOA-AOA CWLS with ``t`` eliminated: 10 x 10 over ``[vec R; 1]`` (the SDP's reduction).
+
+    ``W`` (N, 3, 3) are the pass weights; ``None`` is ``W = I``.
+    """
+    if W is None:
+        rows = base.reshape(-1, 13)
+    else:
+        Lc = np.linalg.cholesky(W)  # W = Lc Lc^T: r^T W r = |Lc^T r|^2
+        rows = (np.transpose(Lc, (0, 2, 1)) @ base).reshape(-1, 13)
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
-    return _Problem(rows.T @ rows, rows, sc.c1, sc.c2, sc.length_m, 13)
+    D_red, G = eliminate_translation(rows.T @ rows)
+    return _Problem(D_red, rows, sc.c1, sc.c2, sc.length_m, 10, G)
 
 
 @dataclass(frozen=True)
@@ -315,18 +351,18 @@ def fast_sdr(method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray,
     R_m, t_m = start
     passes = 1 if method == "sdr_toa_raw" else 2
     cert = Certificate("none", False)
+    sc = scale_window(w)
+    u = np.asarray(w.u, float) if aoa else None
+    base = _aoa_base_rows(sc, u) if aoa else _toa_base_rows(sc)
     for k in range(passes):
         if aoa:
-            if k == 0:
-                W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
-            else:
-                W = aoa_weights(w.p1_m, w.p2_m, np.asarray(w.u, float), R_m, t_m, noise, 1.0)
-            prob, mats = _aoa_problem(w, np.ascontiguousarray(W)), list(_aoa_constraint_mats())
+            W = None if k == 0 else aoa_weights(w.p1_m, w.p2_m, u, R_m, t_m, noise, 1.0)
+            prob, Cs = _aoa_problem(sc, base, W), _rotation_stack()
         else:
             wts = np.ones(w.n) if k == 0 else toa_weights(w.p1_m, w.p2_m, R_m, t_m, noise)
-            prob, mats = _toa_problem(w, wts), list(_constraint_mats())
+            prob, Cs = _toa_problem(sc, base, wts), _constraint_stack()
         R, t, _ = _polish(prob, R_m, prob.scaled_t(R_m, t_m))
-        cert = dual_certificate(prob.D, prob.lift(R, t), mats)
+        cert = certify(prob.D, prob.lift(R, t), Cs)
         if not cert.certified:
             return FastSdr(None, cert)
         R_m, t_m = prob.pose_m(R, t)

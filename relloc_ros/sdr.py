@@ -189,7 +189,9 @@ def eliminate_translation(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # ------------------------------------------------------------------ scaling
 @dataclass(frozen=True)
-class _Scaled:
+class ScaledWindow:
+    """A window centred (``c1``, ``c2``, m) and divided by its length scale (``length_m``): unitless tracks and ranges."""
+
     p1: np.ndarray
     p2: np.ndarray
     d: np.ndarray
@@ -209,11 +211,11 @@ def length_scale_m(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray) -> float
     return float(max(np.sqrt(np.mean(d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
 
 
-def scale_window(w: Window) -> _Scaled:
+def scale_window(w: Window) -> ScaledWindow:
     """Centre both tracks and divide positions and ranges by :func:`length_scale_m`."""
     c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
     length = length_scale_m(w.p1_m, w.p2_m, w.d_m)
-    return _Scaled((w.p1_m - c1) / length, (w.p2_m - c2) / length, w.d_m / length, c1, c2, length)
+    return ScaledWindow((w.p1_m - c1) / length, (w.p2_m - c2) / length, w.d_m / length, c1, c2, length)
 
 
 # --------------------------------------------------------------- data rows
