@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .geometry import rotation_angle_rad
-from .refine import Likelihood, Refined, refine
+from .refine import Likelihood, Refined, refine, refine_batch
 from .scenario import Pose
 from .sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
 
@@ -54,6 +54,11 @@ __all__ = [
 COND_LIMIT = 1e8
 #: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 400).
 AMBIGUITY_NATS = 6.0
+#: LM iterations per start in the candidate search (measured on 108 s2-s4 windows, TOA-only and eta 0.3 / 3:
+#: 15 and 25 give the statuses and best NLL of a 400-iteration search, together with the extension below).
+SEARCH_ITER = 25
+#: Unconverged starts within AMBIGUITY_NATS of the best get this many times max_iter more iterations.
+EXTRA_ITER_FACTOR = 4
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
 CERT_TOL = 1e-7
 
@@ -247,32 +252,38 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     """
     Rs = _rotation_grid(k)
     p1, p2, d = lik.p1, lik.p2, lik.d
-    q = np.einsum("kij,nj->kni", Rs, p2) - p1[None]  # (k, n, 3)
+    q = p2 @ np.transpose(Rs, (0, 2, 1)) - p1  # (k, n, 3): R p2_n - p1_n
     var = lik.noise.range_var_m2(d)
     wgt = 1.0 / (4.0 * d**2 * var)
     A = np.concatenate([2.0 * q, np.ones(q.shape[:2] + (1,))], axis=2)  # (k, n, 4)
-    b = d[None] ** 2 - np.einsum("kni,kni->kn", q, q)
-    Aw = A * wgt[None, :, None]
-    H = np.einsum("kni,knj->kij", Aw, A)
+    b = d**2 - np.sum(q * q, axis=2)
+    AwT = np.transpose(A * wgt[:, None], (0, 2, 1))
+    H = AwT @ A
     H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
-    x = np.linalg.solve(H, np.einsum("kni,kn->ki", Aw, b)[..., None])[..., 0]
+    x = np.linalg.solve(H, AwT @ b[..., None])[..., 0]
     ts = x[:, :3]
     g = q + ts[:, None, :]
-    r = np.linalg.norm(g, axis=2)
-    cost = 0.5 * np.sum((d[None] - r) ** 2 / var[None], axis=1)  # range part of the NLL (variance at d)
+    r = np.sqrt(np.sum(g * g, axis=2))
+    cost = 0.5 * np.sum((d - r) ** 2 / var, axis=1)  # range part of the NLL (variance at d)
     if lik.with_bearings:
         gh = g / r[..., None]
-        ug = np.einsum("kij,nj->kni", Rs, lik.u)
+        ug = lik.u @ np.transpose(Rs, (0, 2, 1))
         c = np.cross(gh, ug)
-        cost += 0.5 * np.sum(lik.bw * np.einsum("kni,kni->kn", c, c) / (lik.eta2 * var[None]), axis=1)
-    order = np.argsort(cost)
-    out: list[Pose] = []
-    for i in order:
-        if len(out) >= top:
-            break
-        if all(rotation_angle_rad(Rs[i], p.R) > 0.5 for p in out):
-            out.append(Pose(Rs[i], ts[i]))
-    return out
+        cost += 0.5 * np.sum(lik.bw * np.sum(c * c, axis=2) / (lik.eta2 * var), axis=1)
+    return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+
+
+def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) -> list[int]:
+    """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart."""
+    Ro = Rs[order]
+    free = np.ones(order.shape[0], dtype=bool)
+    cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
+    picked: list[int] = []
+    while len(picked) < top and free.any():
+        i = int(np.argmax(free))
+        picked.append(int(order[i]))
+        free &= np.einsum("kij,ij->k", Ro, Ro[i]) < cos_limit
+    return picked
 
 
 # -------------------------------------------------------------- candidates
@@ -302,14 +313,36 @@ def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
     return rotation_angle_rad(a.R, b.R) > 0.05 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
 
 
+def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refined]:
+    """Refine every start: one scalar LM for a single start, else vectorised over the starts.
+
+    A start still unconverged after ``max_iter`` whose NLL is within :data:`AMBIGUITY_NATS`
+    of the best gets up to :data:`EXTRA_ITER_FACTOR` x ``max_iter`` more iterations: an
+    unconverged point on a slope is not a minimum, and counting it as one made
+    false "ambiguous" verdicts (seen at eta = 3: a "second minimum" 3.2 nats up with
+    Newton decrement 5.5 that descends to the best one).
+    """
+    if len(starts) == 1:
+        p = starts[0]
+        out = [refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)]  # type: ignore[arg-type]
+    else:
+        out = refine_batch(lik, starts, max_iter)
+    best = min((r.nll for r in out if np.isfinite(r.nll)), default=np.inf)
+    again = [i for i, r in enumerate(out) if not r.converged and r.nll - best < AMBIGUITY_NATS]
+    if again:
+        more = refine_batch(lik, [out[i].pose for i in again], EXTRA_ITER_FACTOR * max_iter)
+        for i, r in zip(again, more, strict=True):
+            out[i] = r
+    return out
+
+
 def search_candidates(
-    lik: Likelihood, starts: list[Pose], length_m: float, mirrors: bool = True, max_iter: int = 40
+    lik: Likelihood, starts: list[Pose], length_m: float, mirrors: bool = True, max_iter: int = SEARCH_ITER
 ) -> Candidates:
-    """Refine every start (and the mirror images of the best minimum); keep the distinct minima, best first."""
+    """Refine every start (and the mirror images of the two best minima); keep the distinct minima, best first."""
     found: list[Refined] = []
 
-    def add(p: Pose) -> None:
-        r = refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)  # type: ignore[arg-type]
+    def add(r: Refined) -> None:
         if not np.isfinite(r.nll):
             return
         for i, f in enumerate(found):
@@ -319,12 +352,13 @@ def search_candidates(
                 return
         found.append(r)
 
-    for p in starts:
-        add(p)
+    for r in _refine_all(lik, starts, max_iter):
+        add(r)
     if mirrors and found:
-        for f in sorted(found, key=lambda f: f.nll)[:2]:
-            for m in mirror_poses(f.pose, lik.p1, lik.p2, length_m):
-                add(m)
+        best_two = sorted(found, key=lambda f: f.nll)[:2]
+        images = [m for f in best_two for m in mirror_poses(f.pose, lik.p1, lik.p2, length_m)]
+        for r in _refine_all(lik, images, max_iter):
+            add(r)
     # exact ties (the planar mirror) are broken the same way by every method: by NLL to 1e-6 nats, then t
     found.sort(key=lambda f: (round(f.nll, 6), *np.round(f.t_m, 3)))
     return Candidates(tuple(found))

@@ -39,8 +39,10 @@ __all__ = [
     "Refined",
     "Likelihood",
     "refine",
+    "refine_batch",
     "hat_rows",
     "exp_left",
+    "exp_left_batch",
     "BEARING_STD_LIMIT_RAD",
 ]
 
@@ -52,6 +54,9 @@ BEARING_STD_LIMIT_RAD = 0.5
 #: iteration less, 0.2 ms less per window).
 DECREMENT_TOL = 1e-6
 MAX_ITER = 40
+#: Initial and smallest Levenberg-Marquardt damping (relative to the diagonal of the Fisher information).
+LAMBDA0 = 1e-6
+LAMBDA_MIN = 1e-9
 
 
 class RefineError(ValueError):
@@ -62,7 +67,7 @@ hat_rows = hat_batch  # skew matrices of the rows of (N, 3): one implementation,
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (N, 3) arrays (faster than ``np.cross`` for small N)."""
+    """Row-wise cross product of (M, 3) arrays (faster than ``np.cross`` for small M)."""
     out = np.empty_like(a)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
@@ -77,6 +82,17 @@ def exp_left(w_rad: np.ndarray) -> np.ndarray:
     if th < 1e-8:
         return np.eye(3) + K + 0.5 * K @ K
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
+def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
+    """Rodrigues ``exp([w_k]x)`` of the rows of (K, 3) -> (K, 3, 3), no validation."""
+    th = np.sqrt(np.einsum("ki,ki->k", w_rad, w_rad))
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    K = hat_batch(w_rad)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 @dataclass(frozen=True)
@@ -143,55 +159,76 @@ class Likelihood:
 
     def nll(self, R: np.ndarray, t: np.ndarray) -> float:
         """Negative log-likelihood at ``(R, t)`` (constants dropped)."""
-        g = self.p2 @ R.T + t - self.p1
-        r = np.sqrt(np.einsum("ni,ni->n", g, g))
+        return float(self.nll_batch(R[None], t[None])[0])
+
+    def _rows(self, Rs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``R p2_n`` and ``g_n = R p2_n + t - p1_n`` for K poses, stacked (K N, 3), and ``|g_n|`` (K N,)."""
+        Rp2 = (self.p2 @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3)
+        g = (Rp2.reshape(Rs.shape[0], -1, 3) + (ts[:, None, :] - self.p1)).reshape(-1, 3)
+        return Rp2, g, np.sqrt(np.einsum("ni,ni->n", g, g))
+
+    def _tile(self, a: np.ndarray, k: int) -> np.ndarray:
+        return a if k == 1 else np.tile(a, k)
+
+    def nll_batch(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """NLL at ``K`` poses: ``Rs`` (K, 3, 3), ``ts`` (K, 3) in m -> (K,)."""
+        k = Rs.shape[0]
+        _, g, r = self._rows(Rs, ts)
         v, _ = self._var(r)
-        e = self.d - r
-        total = 0.5 * np.sum(e * e / v) + 0.5 * np.sum(np.log(v))
+        e = self._tile(self.d, k) - r
+        per = 0.5 * (e * e / v + np.log(v))
         if self.with_bearings:
-            c = _cross(g / r[:, None], self.u @ R.T)
+            c = _cross(g / r[:, None], (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3))
             vq = self.eta2 * v
-            total += np.sum(self.bw * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq)))
-        return float(total)
+            per += self._tile(self.bw, k) * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq))
+        return per.reshape(k, -1).sum(1)
 
     def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """NLL, its gradient (6,) and the Fisher information (6, 6) over ``(dtheta left, t)``."""
-        Rp2 = self.p2 @ R.T
-        g = Rp2 + t - self.p1
-        r = np.sqrt(np.einsum("ni,ni->n", g, g))
+        f, g, F = self.evaluate_batch(R[None], t[None])
+        return float(f[0]), g[0], F[0]
+
+    def evaluate_batch(self, Rs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at ``K`` poses: NLL (K,), gradients (K, 6), Fisher informations (K, 6, 6).
+
+        The K windows' samples are stacked (K N rows) and summed per pose.
+        """
+        k = Rs.shape[0]
+        Rp2, g, r = self._rows(Rs, ts)
         gh = g / r[:, None]
         v, rel = self._var(r)
-        n = r.shape[0]
-        Jd = np.empty((n, 6))
+        m = r.shape[0]
+        Jd = np.empty((m, 6))
         Jd[:, :3] = _cross(Rp2, gh)  # gh^T (-[Rp2]x) = (Rp2 x gh)^T
         Jd[:, 3:] = gh
-        e = self.d - r
-        total = 0.5 * np.sum(e * e / v) + 0.5 * np.sum(np.log(v))
+        e = self._tile(self.d, k) - r
+        per = 0.5 * (e * e / v + np.log(v))
         dnll_dr = -e / v - 0.5 * e * e / v * rel + 0.5 * rel
         wd = 1.0 / v + 0.5 * rel * rel
-        if not self.with_bearings:
-            grad = Jd.T @ dnll_dr
-            F = (Jd * wd[:, None]).T @ Jd
-            return float(total), grad, 0.5 * (F + F.T)
-        # bearing residual in global axes: c = gh x (R u) = R (u0 x u); |c| is the same
-        ug = self.u @ R.T
-        c = _cross(gh, ug)
-        vq = self.eta2 * v
-        cc = np.einsum("ni,ni->n", c, c)
-        bw = self.bw
-        total += np.sum(bw * (0.5 * cc / vq + np.log(vq)))
-        # R du0 = J dparam with J = [[gh]x - P_g [Rp2]x / r, P_g / r], P_g = I - gh gh^T
-        ghx = gh[:, :, None] * gh[:, None, :]
-        J = np.empty((n, 3, 6))
-        J[:, :, :3] = hat_rows(gh) - (hat_rows(Rp2) - gh[:, :, None] * _cross(gh, Rp2)[:, None, :]) / r[:, None, None]
-        J[:, :, 3:] = (np.eye(3)[None] - ghx) / r[:, None, None]
-        # d(|c|^2 / 2) = -(R (c_local x u))^T R du0 = -(c x ug)^T J
-        grad = Jd.T @ (dnll_dr + bw * (1.0 - 0.5 * cc / vq) * rel)
-        grad -= np.einsum("ni,nik->k", _cross(c, ug) * (bw / vq)[:, None], J)
-        F = (Jd * (wd + bw * rel * rel)[:, None]).T @ Jd
-        Js = (J * np.sqrt(bw / vq)[:, None, None]).reshape(3 * n, 6)
-        F += Js.T @ Js  # J already lies in the tangent plane of gh: P J = J
-        return float(total), grad, 0.5 * (F + F.T)
+        if self.with_bearings:
+            # bearing residual in global axes: c = gh x (R u) = R (u0 x u); |c| is the same
+            ug = (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3)
+            c = _cross(gh, ug)
+            vq = self.eta2 * v
+            cc = np.einsum("ni,ni->n", c, c)
+            bw = self._tile(self.bw, k)
+            per += bw * (0.5 * cc / vq + np.log(vq))
+            dnll_dr = dnll_dr + bw * (1.0 - 0.5 * cc / vq) * rel
+            wd = wd + bw * rel * rel
+        grad = (Jd * dnll_dr[:, None]).reshape(k, -1, 6).sum(1)
+        Jk = Jd.reshape(k, -1, 6)
+        F = np.transpose((Jd * wd[:, None]).reshape(k, -1, 6), (0, 2, 1)) @ Jk
+        if self.with_bearings:
+            # R du0 = J dparam with J = [[gh]x - P_g [Rp2]x / r, P_g / r], P_g = I - gh gh^T
+            J = np.empty((m, 3, 6))
+            ri = (1.0 / r)[:, None, None]
+            J[:, :, :3] = hat_rows(gh) - (hat_rows(Rp2) - gh[:, :, None] * _cross(gh, Rp2)[:, None, :]) * ri
+            J[:, :, 3:] = (np.eye(3)[None] - gh[:, :, None] * gh[:, None, :]) * ri
+            # d(|c|^2 / 2) = -(R (c_local x u))^T R du0 = -(c x ug)^T J
+            grad -= np.einsum("ni,nik->nk", _cross(c, ug) * (bw / vq)[:, None], J).reshape(k, -1, 6).sum(1)
+            Js = (J * np.sqrt(bw / vq)[:, None, None]).reshape(k, -1, 6)
+            F += np.transpose(Js, (0, 2, 1)) @ Js  # J already lies in the tangent plane of gh: P J = J
+        return per.reshape(k, -1).sum(1), grad, 0.5 * (F + np.transpose(F, (0, 2, 1)))
 
 
 def refine(
@@ -217,16 +254,17 @@ def refine(
     Raises:
         RefineError: non-finite start or bearings missing.
     """
-    R = np.asarray(R0, float)
-    t = np.asarray(t0_m, float).copy()
+    R, t = np.asarray(R0, float), np.asarray(t0_m, float)
     if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise RefineError(f"start pose must be a finite 3x3 R and 3-vector t, got shapes {R.shape}, {t.shape}")
     R = project_to_so3(R)
+    t = t.copy()
     lik = likelihood or Likelihood(w, noise, with_bearings)
     f, g, F = lik.evaluate(R, t)
     lam = 1e-6
     accepted = 0
     dec = float("inf")
+    # one start near a minimum (the convex answer): plain Fisher scoring, ~0.15 ms faster than refine_batch
     for _ in range(max_iter):
         diag = np.diag(F).copy()
         try:
@@ -249,3 +287,107 @@ def refine(
             if lam > 1e8:
                 break
     return Refined(R, t, f, accepted, dec < DECREMENT_TOL, dec, F)
+
+
+def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A_k x_k = b_k``; rows whose matrix is singular get ``inf``."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(b.shape, np.inf)
+        for k in range(A.shape[0]):
+            try:
+                out[k] = np.linalg.solve(A[k], b[k])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def _pivot_jacobian(Rs: np.ndarray, c2: np.ndarray) -> np.ndarray:
+    """d(dtheta, dt) / d(dtheta, dT) for ``T = t + R c2`` (rotation about UAV 2's track centroid), (K, 6, 6)."""
+    Tm = np.broadcast_to(np.eye(6), (Rs.shape[0], 6, 6)).copy()
+    Tm[:, 3:, :3] = hat_batch(Rs @ c2)
+    return Tm
+
+
+def _moved(Rs: np.ndarray, ts: np.ndarray, step: np.ndarray, c2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply ``(dtheta, dT)`` about the pivot: ``R' = exp([dtheta]x) R``, ``t' = t + dT + (R - R') c2``."""
+    R_new = exp_left_batch(step[:, :3]) @ Rs
+    return R_new, ts + step[:, 3:] + (Rs - R_new) @ c2
+
+
+def _evaluate_pivot(
+    lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """NLL, gradient and Fisher information at K poses in pivot coordinates, and F in ``(dtheta, t)``.
+
+    Pivot coordinates ``(dtheta, dT)``: rotation about UAV 2's track centroid ``c2``
+    (local frame) and the translation of that centroid. Far from a minimum they
+    follow the likelihood's valleys better than ``(dtheta, dt)`` (a rotation about
+    the global origin swings the whole track): measured on 45 s2-s4 TOA-only windows
+    x 13 starts, 79 instead of 128 starts unconverged after 40 iterations.
+    """
+    f, g, F = lik.evaluate_batch(Rs, ts)
+    Tm = _pivot_jacobian(Rs, c2)
+    TmT = np.transpose(Tm, (0, 2, 1))
+    return f, (TmT @ g[..., None])[..., 0], TmT @ F @ Tm, F
+
+
+def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
+    """Levenberg-Marquardt (Fisher scoring) from several starts at once, vectorised over the starts.
+
+    Starts far from a minimum (grid starts, mirrors) need many steps along curved
+    valleys, so the steps are taken in pivot coordinates (:func:`_evaluate_pivot`)
+    and each start's damping follows Nielsen's rule (gain ratio; fewer rejected
+    steps than :func:`refine`'s x10 / 10). A step is accepted only if it lowers the
+    NLL; a start stops when its Newton decrement ``g^T F^-1 g`` falls below
+    :data:`DECREMENT_TOL` (the same test as :func:`refine`, so both end at the same
+    minimum to that precision), its damping exceeds 1e8, or after ``max_iter``.
+    """
+    Rs = np.stack([project_to_so3(p.R) for p in starts])
+    ts = np.stack([np.array(p.t_m, float) for p in starts])
+    k = Rs.shape[0]
+    c2 = lik.p2.mean(0)
+    f, g, F, F_left = _evaluate_pivot(lik, Rs, ts, c2)
+    lam = np.full(k, LAMBDA0)
+    nu = np.full(k, 2.0)
+    accepted = np.zeros(k, dtype=int)
+    dec = np.full(k, np.inf)
+    active = np.ones(k, dtype=bool)
+    eye = np.eye(6)
+    # every start is computed every iteration (vectorised); masks keep finished starts unchanged
+    for _ in range(max_iter):
+        diag = np.diagonal(F, axis1=1, axis2=2)
+        dmax = np.max(diag, axis=1)
+        ridge = F + (1e-12 * dmax)[:, None, None] * eye
+        damped = F + (lam[:, None] * (diag + 1e-12 * np.maximum(dmax, 1.0)[:, None]))[:, :, None] * eye
+        sol = _solve_each(np.concatenate([ridge, damped]), np.concatenate([g, g]))
+        dec_now = np.einsum("ki,ki->k", g, sol[:k])
+        dec = np.where(active, np.where(np.isfinite(dec_now), dec_now, np.inf), dec)
+        active &= dec >= DECREMENT_TOL
+        if not active.any():
+            break
+        step = -sol[k:]
+        finite = np.all(np.isfinite(step), axis=1)
+        step = np.where(finite[:, None], step, 0.0)
+        R_new, t_new = _moved(Rs, ts, step, c2)
+        f_new, g_new, F_new, F_left_new = _evaluate_pivot(lik, R_new, t_new, c2)
+        ok = active & finite & (f_new <= f)  # nan / inf steps are rejected
+        pred = -(np.einsum("ki,ki->k", g, step) + 0.5 * np.einsum("ki,kij,kj->k", step, F, step))
+        rho = (f - f_new) / np.where(pred > 0, pred, np.inf)
+        Rs = np.where(ok[:, None, None], R_new, Rs)
+        ts = np.where(ok[:, None], t_new, ts)
+        f, g = np.where(ok, f_new, f), np.where(ok[:, None], g_new, g)
+        F = np.where(ok[:, None, None], F_new, F)
+        F_left = np.where(ok[:, None, None], F_left_new, F_left)
+        accepted += ok
+        rejected = active & ~ok
+        # Nielsen's damping update: shrink by the gain ratio on success, grow geometrically on failure
+        shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
+        lam = np.where(ok, np.maximum(lam * shrink, LAMBDA_MIN), np.where(rejected, lam * nu, lam))
+        nu = np.where(ok, 2.0, np.where(rejected, nu * 2.0, nu))
+        active &= ~(rejected & (lam > 1e8))
+    return [
+        Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F_left[i])
+        for i in range(k)
+    ]

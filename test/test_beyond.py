@@ -191,3 +191,32 @@ def test_pipeline_result_fields_and_errors() -> None:
         solve_window("nope", w, NOISE)
     with pytest.raises(ValueError, match="bearings"):
         solve_window(JOINT_METHOD, _toa_only(w), NOISE)
+
+
+def test_unconverged_start_is_not_a_second_minimum() -> None:
+    """Regression: an unconverged point 3.2 nats above the best (Newton decrement 5.5) was called a minimum.
+
+    s4, eta = 3: that "second minimum" descends to the best one; the window is unambiguous.
+    """
+    noise = NoiseModel.from_db(-20, eta=3.0)
+    rng = np.random.default_rng(11)
+    sc = make_scenario("s4", n_samples=N)
+    simulate(sc, noise, rng)
+    w = simulate(sc, noise, rng)
+    r = solve_window(JOINT_METHOD, w, noise)
+    assert r.status == "ok" and r.ambiguity_gap_nats > 6.0
+
+
+def test_diverse_grid_picks_are_apart() -> None:
+    from relloc_ros.ambiguity import _diverse, _rotation_grid
+
+    Rs = _rotation_grid(512)
+    picked = _diverse(Rs, np.arange(512), 12, 0.5)
+    assert len(picked) == 12 and picked[0] == 0
+    for i, a in enumerate(picked):
+        for b in picked[:i]:
+            assert rotation_angle_rad(Rs[a], Rs[b]) > 0.5
+    # greedy: every skipped rotation before the last pick is within 0.5 rad of an earlier pick
+    for j in range(picked[-1]):
+        if j not in picked:
+            assert min(rotation_angle_rad(Rs[j], Rs[p]) for p in picked if p < j) <= 0.5

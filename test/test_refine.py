@@ -8,8 +8,8 @@ import pytest
 from relloc_ros.crlb import fisher_information
 from relloc_ros.geometry import rotation_angle_rad, so3_exp
 from relloc_ros.noise import NoiseModel
-from relloc_ros.refine import Likelihood, RefineError, exp_left, hat_rows, refine
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.refine import Likelihood, RefineError, exp_left, exp_left_batch, hat_rows, refine, refine_batch
+from relloc_ros.scenario import Pose, Window, make_scenario, simulate
 
 N = 25
 
@@ -98,3 +98,45 @@ def test_helpers_match_geometry() -> None:
     assert np.allclose(hat_rows(v) @ b[:, :, None], np.cross(v, b)[:, :, None])
     for w in (np.array([0.3, -1.2, 2.0]), np.array([1e-10, 0.0, 0.0])):
         assert np.allclose(exp_left(w), so3_exp(w), atol=1e-12)
+
+
+@pytest.mark.parametrize("with_bearings", [False, True])
+def test_batch_evaluation_equals_one_pose_at_a_time(with_bearings: bool) -> None:
+    noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, noise, np.random.default_rng(4))
+    lik = Likelihood(w, noise, with_bearings)
+    poses = [_perturbed(sc.pose, d, 3 * np.asarray(d)) for d in ([0, 0, 0], [0.2, -0.1, 0.3], [1.0, 0.5, -2.0])]
+    f, g, F = lik.evaluate_batch(np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses]))
+    nll = lik.nll_batch(np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses]))
+    for k, (R, t) in enumerate(poses):
+        f1, g1, F1 = lik.evaluate(R, t)
+        assert np.isclose(f[k], f1, rtol=1e-12) and np.isclose(nll[k], f1, rtol=1e-12)
+        assert np.allclose(g[k], g1, rtol=1e-10, atol=1e-10 * np.max(np.abs(g1)))
+        assert np.allclose(F[k], F1, rtol=1e-10, atol=1e-10 * np.max(np.abs(F1)))
+
+
+def test_batch_refinement_reaches_the_scalar_minima() -> None:
+    """Noise-free far starts converge to the truth; a noisy near start ends where refine ends."""
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    sc = make_scenario("s3", n_samples=N)
+    clean = simulate(sc, None)
+    starts = [Pose(*_perturbed(sc.pose, d, 10 * np.asarray(d))) for d in ([0.3, -0.2, 0.25], [-0.4, 0.1, 0.2])]
+    for r in refine_batch(Likelihood(clean, noise, True), starts):
+        assert r.converged
+        assert rotation_angle_rad(r.R, sc.pose.R) < 1e-6 and np.linalg.norm(r.t_m - sc.pose.t_m) < 1e-5
+    w = simulate(sc, noise, np.random.default_rng(8))
+    lik = Likelihood(w, noise, False)
+    near = Pose(*_perturbed(sc.pose, [0.02, 0.01, -0.02], [0.5, -0.3, 0.2]))
+    one = refine(w, noise, near.R, near.t_m, False)
+    two = refine_batch(lik, [near, near])
+    for r in two:
+        assert r.converged and abs(r.nll - one.nll) < 1e-5
+        assert rotation_angle_rad(r.R, one.R) < 1e-4
+        assert np.allclose(r.fisher_left, one.fisher_left, rtol=1e-3)
+
+
+def test_batch_exp_matches_single() -> None:
+    w = np.array([[0.3, -1.2, 2.0], [1e-10, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    for k, R in enumerate(exp_left_batch(w)):
+        assert np.allclose(R, so3_exp(w[k]), atol=1e-12)
