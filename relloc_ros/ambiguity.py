@@ -172,35 +172,46 @@ def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) ->
     ev = np.delete(ev, int(np.argmin(np.abs(ev))))
     norm = float(max(np.max(np.abs(ev)), 1e-300))
     if ev[0] <= -CERT_TOL * norm and rank < Cs.shape[0]:
-        ev, norm = _push_psd(S, y, Cs, vt[rank:].T, max_iter)
+        ev = _push_psd(S, y, Cs, vt[rank:].T, norm, max_iter)
     min_rel = float(ev[0] / norm)
     ok = bool(min_rel > -CERT_TOL and res < 1e-6)
     return Certificate("dual", ok, min_rel, float("nan"), res)
 
 
-def _push_psd(S: np.ndarray, y: np.ndarray, Cs: np.ndarray, N: np.ndarray, max_iter: int) -> tuple[np.ndarray, float]:
+def _push_psd(
+    S: np.ndarray, y: np.ndarray, Cs: np.ndarray, N: np.ndarray, norm: float, max_iter: int
+) -> np.ndarray:
     """Move along the multiplier null space ``N`` to lift the negative eigenvalues of ``S`` off ``y``.
 
-    Returns the final spectrum of ``S`` restricted to the complement of ``y`` and its scale.
+    Every member of the family keeps ``S y = 0`` (``N`` spans the multipliers with
+    ``sum z_k C_k y = 0``), so ``y`` stays an eigenvector with eigenvalue ~0 and the
+    other eigenpairs are the spectrum on the complement of ``y``. ``norm`` is the
+    scale of the spectrum. Returns that spectrum at the end.
     """
-    n = S.shape[0]
-    yq, _ = np.linalg.qr(np.column_stack([y / np.linalg.norm(y), np.eye(n)]))
-    Q = yq[:, 1:n]
-    Sr = Q.T @ S @ Q
-    Gr = Q.T[None] @ np.tensordot(N.T, Cs, axes=1) @ Q[None]
-    norm = float(max(np.max(np.abs(np.linalg.eigvalsh(Sr))), 1e-300))
+    G = np.tensordot(N.T, Cs, axes=1)  # (nz, n, n)
+    yh = y / np.linalg.norm(y)
     goal = 1e-6 * norm
-    ev = np.linalg.eigvalsh(Sr)
+    ev, V = _off_y(S, yh)
     for _ in range(max_iter):
-        ev, V = np.linalg.eigh(Sr)
         if ev[0] > -CERT_TOL * norm:
             break
         low = ev < goal
         Vl = V[:, low]
-        M = np.sum(Vl[None] * (Gr @ Vl[None]), axis=1).T  # d eig_k / d z_j = -v_k^T G_j v_k
-        dz, *_ = np.linalg.lstsq(M, ev[low] - 2.0 * goal, rcond=None)
-        Sr = Sr - np.tensordot(dz, Gr, axes=1)
-    return ev, norm
+        M = np.sum(Vl[None] * (G @ Vl[None]), axis=1).T  # d eig_k / d z_j = -v_k^T G_j v_k
+        # minimum-norm dz with M dz = ev_low - 2 goal (a few rows: solve the small Gram system)
+        gram = M @ M.T
+        gram[np.diag_indices_from(gram)] += 1e-12 * (np.trace(gram) or 1.0)
+        S = S - np.tensordot(M.T @ np.linalg.solve(gram, ev[low] - 2.0 * goal), G, axes=1)
+        ev, V = _off_y(S, yh)
+    return ev
+
+
+def _off_y(S: np.ndarray, yh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenpairs of ``S`` without the one along the unit vector ``yh`` (ascending)."""
+    ev, V = np.linalg.eigh(S)
+    keep = np.ones(ev.shape[0], dtype=bool)
+    keep[int(np.argmax(np.abs(yh @ V)))] = False
+    return ev[keep], V[:, keep]
 
 
 # ---------------------------------------------------------------- mirrors

@@ -5,8 +5,8 @@ never imports rclpy.
 
 Steps of :func:`solve_window` (``refine=True``, the default):
 
-1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw``/
-   ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
+1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw`` the
+   paper's SDP; for ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
    (:func:`relloc_ros.joint.fast_sdr`), the SDP only when the certificate fails;
    for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.joint.joint_cwls`);
 2. maximum-likelihood refinement (:mod:`relloc_ros.refine`) from that answer;
@@ -179,12 +179,13 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
         return j.estimate, j.certificate, j.path, [Pose(R0, t0), *grid_starts_toa(lik, top=GRID_STARTS_JOINT)]
     extra: list[Pose] = []
     fast = None
-    if constraints == "tight":
-        if method == "sdr_toa_aoa":
-            fast = fast_sdr(method, w, noise)
-        else:
-            extra = grid_starts_toa(lik, top=GRID_STARTS_TOA)
-            fast = fast_sdr(method, w, noise, (extra[0].R, extra[0].t_m))
+    if method == "sdr_toa_aoa" and constraints == "tight":
+        fast = fast_sdr(method, w, noise)
+    elif method != "sdr_toa_aoa":
+        # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
+        # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP
+        # in few: measured 31.9 -> 28.0 ms median per s3 window without it.
+        extra = grid_starts_toa(lik, top=GRID_STARTS_TOA)
     if fast is not None and fast.estimate is not None:
         if method == "sdr_toa_aoa" and not _quick(True, "certified", w, noise):
             extra = grid_starts_toa(lik, top=GRID_STARTS_JOINT)

@@ -25,7 +25,7 @@ from functools import cache
 
 import numpy as np
 
-from .geometry import hat, hat_batch, project_to_so3, so3_log
+from .geometry import hat_batch, project_to_so3, so3_log
 from .noise import NoiseModel
 from .scenario import Window, validate_window
 from .sdp import Monomials, SdpSolution, SdpStructure
@@ -190,7 +190,7 @@ def eliminate_translation(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------ scaling
 @dataclass(frozen=True)
 class ScaledWindow:
-    """A window centred (``c1``, ``c2``, m) and divided by its length scale (``length_m``): unitless tracks and ranges."""
+    """A window centred (``c1``, ``c2``, m) and divided by its length scale ``length_m``: unitless tracks, ranges."""
 
     p1: np.ndarray
     p2: np.ndarray
@@ -271,10 +271,9 @@ def lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """Lifted ``y = [vec R, t, R^T t, |t|^2]`` and dy/d(dtheta, dt) (left perturbation)."""
     y = np.concatenate([R.flatten(order="F"), t, R.T @ t, [t @ t]])
     J = np.zeros((16, 6))
-    for j in range(3):
-        J[3 * j : 3 * j + 3, :3] = -hat(R[:, j])
+    J[:9, :3] = -hat_batch(R.T).reshape(9, 3)  # column j of R moves by -[R_j]x dtheta
     J[9:12, 3:] = np.eye(3)
-    J[12:15, :3] = R.T @ hat(t)
+    J[12:15, :3] = R.T @ hat_batch(t)
     J[12:15, 3:] = R.T
     J[15, 3:] = 2 * t
     return y, J
