@@ -350,7 +350,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refi
 def search_candidates(
     lik: Likelihood, starts: list[Pose], length_m: float, mirrors: bool = True, max_iter: int = SEARCH_ITER
 ) -> Candidates:
-    """Refine every start (and the mirror images of the two best minima); keep the distinct minima, best first."""
+    """Refine every start (and the mirror images of the first two); keep the distinct minima, best first."""
     found: list[Refined] = []
 
     def add(r: Refined) -> None:
@@ -363,13 +363,13 @@ def search_candidates(
                 return
         found.append(r)
 
+    if mirrors:
+        # mirror images of the first two starts (the convex answer, the best grid start), refined in the same
+        # batch: on 108 s2-s4 windows the same statuses and best NLL as mirroring the two best minima
+        # afterwards, one batch instead of two (TOA-only 32 -> 25 ms median)
+        starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m)]]
     for r in _refine_all(lik, starts, max_iter):
         add(r)
-    if mirrors and found:
-        best_two = sorted(found, key=lambda f: f.nll)[:2]
-        images = [m for f in best_two for m in mirror_poses(f.pose, lik.p1, lik.p2, length_m)]
-        for r in _refine_all(lik, images, max_iter):
-            add(r)
     # exact ties (the planar mirror) are broken the same way by every method: by NLL to 1e-6 nats, then t
     found.sort(key=lambda f: (round(f.nll, 6), *np.round(f.t_m, 3)))
     return Candidates(tuple(found))

@@ -12,7 +12,7 @@ Steps of :func:`solve_window` (``refine=True``, the default):
 2. maximum-likelihood refinement (:mod:`relloc_ros.refine`) from that answer;
    unless a method with bearings got a certified convex answer, also from extra
    starts (rotation-grid starts; joint: also the linear AOA start) and from the
-   mirror images of the two best minima in the tracks' planes;
+   mirror images of the first two starts in the tracks' planes, all refined in one batch;
 3. status: ``unobservable`` (length-scaled Fisher information rank < 6 or
    condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
    ``AMBIGUITY_NATS`` of the best), else ``ok``.
