@@ -26,6 +26,7 @@ from functools import cache
 import numpy as np
 
 from .geometry import hat_batch, project_to_so3, so3_log
+from .ipm import DenseSdp
 from .noise import NoiseModel
 from .scenario import Window, validate_window
 from .sdp import Monomials, SdpSolution, SdpStructure
@@ -154,23 +155,40 @@ def _check_kind(kind: str) -> None:
         raise ValueError(f"constraints must be one of {CONSTRAINT_SETS}, got {kind!r}")
 
 
+#: SDP back ends: the dense interior-point method (default) and Clarabel (the reference).
+SOLVERS = ("dense", "clarabel")
+
+
+def _check_solver(solver: str) -> None:
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+
+
 @cache
-def toa_structure(kind: str = "tight") -> SdpStructure:
-    """The cached 17 x 17 TOA SDP for a constraint set."""
+def toa_structure(kind: str = "tight", solver: str = "dense") -> DenseSdp | SdpStructure:
+    """The cached 17 x 17 TOA SDP for a constraint set.
+
+    ``solver="dense"``: :class:`relloc_ros.ipm.DenseSdp` (5-6x faster than Clarabel on this
+    problem, ``benchmarks/bench_ipm.py``); ``"clarabel"``: :class:`relloc_ros.sdp.SdpStructure`.
+    """
     _check_kind(kind)
+    _check_solver(solver)
     one = 16
     cons = rotation_constraints(one, kind) + toa_lifting_constraints(kind)
     cons.append(({(one, one): 1.0}, 1.0))
-    return SdpStructure(17, cons)
+    return DenseSdp(17, cons) if solver == "dense" else SdpStructure(17, cons)
 
 
 @cache
-def aoa_structure(kind: str = "tight") -> SdpStructure:
-    """The cached 10 x 10 rotation SDP of TOA-AOA (``t`` eliminated) for a constraint set."""
+def aoa_structure(kind: str = "tight", solver: str = "dense") -> DenseSdp | SdpStructure:
+    """The cached 10 x 10 rotation SDP of TOA-AOA (``t`` eliminated) for a constraint set; see :func:`toa_structure`."""
     _check_kind(kind)
+    _check_solver(solver)
     one = 9
     cons = rotation_constraints(one, kind)
     cons.append(({(one, one): 1.0}, 1.0))
+    if solver == "dense":
+        return DenseSdp(10, cons, start=1.0, step_fraction=0.98)
     return SdpStructure(10, cons)
 
 
