@@ -55,10 +55,11 @@ COND_LIMIT = 1e8
 #: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 400).
 AMBIGUITY_NATS = 6.0
 #: LM iterations per start in the candidate search (measured on 108 s2-s4 windows, TOA-only and eta 0.3 / 3:
-#: 15 and 25 give the statuses and best NLL of a 400-iteration search, together with the extension below).
-SEARCH_ITER = 25
-#: Unconverged starts within AMBIGUITY_NATS of the best get this many times max_iter more iterations.
-EXTRA_ITER_FACTOR = 4
+#: 8, 12, 15 and 25 all give the statuses and best NLL of a 400-iteration search, with the extension below;
+#: the batch runs every start to this limit, s3 TOA-only 13.2 ms at 25, 9.5 ms at 8).
+SEARCH_ITER = 10
+#: Unconverged starts within AMBIGUITY_NATS of the best get up to this many more iterations.
+EXTRA_ITER = 100
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
 CERT_TOL = 1e-7
 
@@ -328,7 +329,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refi
     """Refine every start: one scalar LM for a single start, else vectorised over the starts.
 
     A start still unconverged after ``max_iter`` whose NLL is within :data:`AMBIGUITY_NATS`
-    of the best gets up to :data:`EXTRA_ITER_FACTOR` x ``max_iter`` more iterations: an
+    of the best gets up to :data:`EXTRA_ITER` more iterations: an
     unconverged point on a slope is not a minimum, and counting it as one made
     false "ambiguous" verdicts (seen at eta = 3: a "second minimum" 3.2 nats up with
     Newton decrement 5.5 that descends to the best one).
@@ -341,7 +342,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refi
     best = min((r.nll for r in out if np.isfinite(r.nll)), default=np.inf)
     again = [i for i, r in enumerate(out) if not r.converged and r.nll - best < AMBIGUITY_NATS]
     if again:
-        more = refine_batch(lik, [out[i].pose for i in again], EXTRA_ITER_FACTOR * max_iter)
+        more = refine_batch(lik, [out[i].pose for i in again], EXTRA_ITER)
         for i, r in zip(again, more, strict=True):
             out[i] = r
     return out
