@@ -1,14 +1,17 @@
 """Latency of one estimate (N = 25) per method: ours vs a cvxpy rebuild-per-solve baseline.
 
-Ours: the cached Clarabel problem (only the cost vector changes), data centred and
-scaled, TOA-AOA translation eliminated (10 x 10 SDP), Gauss-Newton polish.
+Ours: the dense interior-point SDP solver (``relloc_ros.ipm.DenseSdp``, all structure
+built once), data centred and scaled, TOA-AOA translation eliminated (10 x 10 SDP),
+Gauss-Newton polish. Also timed: the same with the cached Clarabel problem (only the
+cost vector changes; ``solver="clarabel"``), the previous design.
 Baseline: the same algorithms (two passes, same weights, tight constraint set)
 written the obvious way: a cvxpy problem built and solved with Clarabel per pass,
 positions in metres (only the cost divided by its largest entry), the 17 x 17 /
 13 x 13 lifted matrices, no polish. Baseline solver failures are counted.
 
-Prints median and p95 latency, the median time inside Clarabel, the speed-up and
-the RMSE of both over the same windows (accuracy must not be lost).
+Prints median and p95 latency, the median time inside the SDP solver, the Clarabel
+variant, the speed-up over the baseline and the RMSE of ours and the baseline over
+the same windows (accuracy must not be lost).
 
     python benchmarks/bench_core.py [--runs 40] [--trajectory s3]
 """
@@ -93,17 +96,22 @@ def main() -> None:
     windows = [simulate(sc, noise, rng).head(25) for _ in range(a.runs)]
     print(f"trajectory {a.trajectory}, N = 25, {a.noise_db:+.0f} dB, {a.runs} windows", end="")
     print(f" (baseline: first {a.baseline_runs})")
-    hdr = f"{'method':12s} {'ours med':>9s} {'p95':>7s} {'clarabel':>9s} {'base med':>9s} {'speed-up':>8s}"
+    hdr = (f"{'method':12s} {'ours med':>9s} {'p95':>7s} {'in SDP':>9s} {'clarabel':>9s} {'base med':>9s}"
+           f" {'speed-up':>8s}")
     print(hdr + f" {'goal':>6s}  RMSE ours rot/t   RMSE base rot/t (same windows)")
     for method in sdr.METHODS:
-        sdr.estimate(method, windows[0], noise)  # build the cached solver once
-        lat, inner, errs = [], [], []
+        for solver in sdr.SOLVERS:
+            sdr.estimate(method, windows[0], noise, solver=solver)  # build the cached solvers once
+        lat, inner, errs, lat_cl = [], [], [], []
         for w in windows:
             t0 = time.perf_counter()
             e = sdr.estimate(method, w, noise)
             lat.append(time.perf_counter() - t0)
             inner.append(e.solver_time_s)
             errs.append((rotation_angle_rad(e.R, sc.pose.R), float(np.linalg.norm(e.t_m - sc.pose.t_m))))
+            t0 = time.perf_counter()
+            sdr.estimate(method, w, noise, solver="clarabel")
+            lat_cl.append(time.perf_counter() - t0)
         blat, berrs, fails = [], [], 0
         for w in windows[: a.baseline_runs]:
             t0 = time.perf_counter()
@@ -118,11 +126,13 @@ def main() -> None:
         ours_sub = _rmse(errs[: a.baseline_runs])
         goal = GOALS_MS[method]
         print(
-            f"{method:12s} {med:8.2f}ms {p95:6.2f}ms {np.median(inner) * 1e3:8.2f}ms {base:8.2f}ms {base / med:7.1f}x"
+            f"{method:12s} {med:8.2f}ms {p95:6.2f}ms {np.median(inner) * 1e3:8.2f}ms {np.median(lat_cl) * 1e3:8.2f}ms"
+            f" {base:8.2f}ms {base / med:7.1f}x"
             f" {'-' if goal is None else f'{goal:.0f}ms':>6s}  {ours_sub[0]:.4f}/{ours_sub[1]:.3f}"
             f"       {_rmse(berrs)[0]:.4f}/{_rmse(berrs)[1]:.3f}  (baseline failures {fails}/{a.baseline_runs})"
         )
-    print("clarabel = median time inside Clarabel's solve() summed over the passes: the floor of this design.")
+    print("in SDP = median time inside the SDP solver summed over the passes; clarabel = median latency of the same")
+    print("estimate with the cached Clarabel problem instead of the dense solver (solver='clarabel').")
 
 
 if __name__ == "__main__":

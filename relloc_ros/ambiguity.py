@@ -4,7 +4,9 @@
   scaled by the window's length scale ``L`` (so rotation in rad and
   translation in units of ``L`` weigh alike): ``unobservable`` when its
   numerical rank is below 6 or its condition number exceeds :data:`COND_LIMIT`.
-* Ambiguity: several local minima of the exact likelihood. Candidate starts
+* Ambiguity: several local minima of the exact likelihood, or a long valley (poses far
+  outside the best minimum's covariance ellipsoid that fit almost as well; see
+  :func:`search_candidates`). Candidate starts
   are the SDR / CWLS answer, the best points of a rotation grid (the
   translation solved linearly for each rotation), and the mirror images of
   the best pose in the planes fitted to the tracks (the s4 TOA mirror). Each
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .geometry import rotation_angle_rad
+from .geometry import rotation_angle_rad, so3_log
 from .refine import Likelihood, Refined, refine, refine_batch
 from .scenario import Pose
 from .sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
@@ -54,10 +56,13 @@ __all__ = [
 COND_LIMIT = 1e8
 #: Two local minima within this NLL difference (nats) make the window ambiguous (likelihood ratio ~ 400).
 AMBIGUITY_NATS = 6.0
-#: LM iterations per start in the candidate search (measured on 108 s2-s4 windows, TOA-only and eta 0.3 / 3:
-#: 8, 12, 15 and 25 all give the statuses and best NLL of a 400-iteration search, with the extension below;
-#: the batch runs every start to this limit, s3 TOA-only 13.2 ms at 25, 9.5 ms at 8).
-SEARCH_ITER = 10
+#: LM iterations per start in the candidate search. The best NLL and the minima need fewer (8-15 gave the
+#: statuses of a 400-iteration search on 108 windows), but the valley evidence (search_candidates) needs the
+#: far starts to have descended into the 6-nat region: at 10, s2 TOA-only `ok` windows had mean NEES 75
+#: (confident and wrong), at 25 they have 8 (60 runs). The batch runs every start to this limit.
+SEARCH_ITER = 25
+#: Minima whose NLLs differ by less than this (nats) are ties (the exact mirror of planar tracks).
+TIE_NATS = 1e-4
 #: Unconverged starts within AMBIGUITY_NATS of the best get up to this many more iterations.
 EXTRA_ITER = 100
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
@@ -325,7 +330,7 @@ def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
     return rotation_angle_rad(a.R, b.R) > 0.05 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
 
 
-def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refined]:
+def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:
     """Refine every start: one scalar LM for a single start, else vectorised over the starts.
 
     A start still unconverged after ``max_iter`` whose NLL is within :data:`AMBIGUITY_NATS`
@@ -339,19 +344,40 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> list[Refi
         out = [refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)]  # type: ignore[arg-type]
     else:
         out = refine_batch(lik, starts, max_iter)
+    first = list(out)
     best = min((r.nll for r in out if np.isfinite(r.nll)), default=np.inf)
     again = [i for i, r in enumerate(out) if not r.converged and r.nll - best < AMBIGUITY_NATS]
     if again:
         more = refine_batch(lik, [out[i].pose for i in again], EXTRA_ITER)
         for i, r in zip(again, more, strict=True):
             out[i] = r
-    return out
+    return out, first
+
+
+def gaussian_excess_nats(point: Refined, best: Refined) -> float:
+    """How much less likely the Gaussian at ``best`` says ``point`` is than the likelihood does (nats).
+
+    ``e^T F e / 2 - (NLL(point) - NLL(best))`` with ``e`` the left-perturbation offset
+    ``(log(R_p R_b^T), t_p - t_b)`` and ``F`` the Fisher information at ``best``. Near 0 (or
+    negative) inside the region where the likelihood is Gaussian; large when a pose many
+    standard deviations away explains the data almost as well (a long curved valley).
+    """
+    e = np.concatenate([so3_log(point.R @ best.R.T), point.t_m - best.t_m])
+    return float(0.5 * e @ best.fisher_left @ e - (point.nll - best.nll))
 
 
 def search_candidates(
     lik: Likelihood, starts: list[Pose], length_m: float, mirrors: bool = True, max_iter: int = SEARCH_ITER
 ) -> Candidates:
-    """Refine every start (and the mirror images of the first two); keep the distinct minima, best first."""
+    """Refine every start (and the mirror images of the first two); keep the distinct minima, best first.
+
+    Valley evidence: a start's point after the first ``max_iter`` iterations (converged or
+    not) that lies within :data:`AMBIGUITY_NATS` of the best minimum, is distinct from it,
+    and is more than :data:`AMBIGUITY_NATS` less likely under the best minimum's Gaussian
+    than under the likelihood (:func:`gaussian_excess_nats`) is kept as a candidate too:
+    the likelihood then has a long curved valley, poses many standard deviations away fit
+    the data as well, and the CRLB at the best minimum would be a dishonest covariance.
+    """
     found: list[Refined] = []
 
     def add(r: Refined) -> None:
@@ -369,8 +395,27 @@ def search_candidates(
         # batch: on 108 s2-s4 windows the same statuses and best NLL as mirroring the two best minima
         # afterwards, one batch instead of two (TOA-only 32 -> 25 ms median)
         starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m)]]
-    for r in _refine_all(lik, starts, max_iter):
+    refined, first = _refine_all(lik, starts, max_iter)
+    for r in refined:
         add(r)
-    # exact ties (the planar mirror) are broken the same way by every method: by NLL to 1e-6 nats, then t
-    found.sort(key=lambda f: (round(f.nll, 6), *np.round(f.t_m, 3)))
-    return Candidates(tuple(found))
+    if found:
+        best = min(found, key=lambda f: f.nll)
+        valley = [p for p in first if np.isfinite(p.nll) and p.nll - best.nll < AMBIGUITY_NATS
+                  and _distinct(p, best, length_m) and gaussian_excess_nats(p, best) > AMBIGUITY_NATS]
+        for p in valley:
+            add(p)
+    return Candidates(tuple(_ranked(found)))
+
+
+def _ranked(found: list[Refined]) -> list[Refined]:
+    """Minima by NLL; exact ties (within :data:`TIE_NATS`, e.g. the planar mirror) broken by ``t`` rounded to 1 mm.
+
+    Every method then publishes the same one of two mirror-equal minima, whatever the
+    convergence noise in their NLLs (rounding the NLL itself split such ties at random).
+    """
+    found = sorted(found, key=lambda f: f.nll)
+    if len(found) < 2:
+        return found
+    tied = [f for f in found if f.nll - found[0].nll < TIE_NATS]
+    first = min(tied, key=lambda f: tuple(np.round(f.t_m, 3)))
+    return [first, *[f for f in found if f is not first]]

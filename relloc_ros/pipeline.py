@@ -171,6 +171,10 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     bearings that break the TOA mirror); otherwise rotation-grid starts (and for
     the joint method the linear AOA start).
     """
+    if method == JOINT_METHOD and not np.any(lik.bw):
+        # every bearing is gated out (too noisy): the likelihood is TOA-only's, so are the starts,
+        # and the joint method gives exactly the TOA-only answer
+        return _convex_answer("sdr_toa", Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise, constraints, lik)
     if method == JOINT_METHOD:
         j = joint_cwls(w, noise)
         if _quick(True, j.path, w, noise):

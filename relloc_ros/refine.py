@@ -54,9 +54,6 @@ BEARING_STD_LIMIT_RAD = 0.5
 #: iteration less, 0.2 ms less per window).
 DECREMENT_TOL = 1e-6
 MAX_ITER = 40
-#: Initial and smallest Levenberg-Marquardt damping (relative to the diagonal of the Fisher information).
-LAMBDA0 = 1e-6
-LAMBDA_MIN = 1e-9
 
 
 class RefineError(ValueError):
@@ -264,7 +261,7 @@ def refine(
     lam = 1e-6
     accepted = 0
     dec = float("inf")
-    # one start near a minimum (the convex answer): plain Fisher scoring, ~0.15 ms faster than refine_batch
+    # the scalar twin of refine_batch (same steps; ~0.15 ms faster for one start)
     for _ in range(max_iter):
         diag = np.diag(F).copy()
         try:
@@ -303,59 +300,30 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
         return out
 
 
-def _pivot_jacobian(Rs: np.ndarray, c2: np.ndarray) -> np.ndarray:
-    """d(dtheta, dt) / d(dtheta, dT) for ``T = t + R c2`` (rotation about UAV 2's track centroid), (K, 6, 6)."""
-    Tm = np.broadcast_to(np.eye(6), (Rs.shape[0], 6, 6)).copy()
-    Tm[:, 3:, :3] = hat_batch(Rs @ c2)
-    return Tm
-
-
-def _moved(Rs: np.ndarray, ts: np.ndarray, step: np.ndarray, c2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Apply ``(dtheta, dT)`` about the pivot: ``R' = exp([dtheta]x) R``, ``t' = t + dT + (R - R') c2``."""
-    R_new = exp_left_batch(step[:, :3]) @ Rs
-    return R_new, ts + step[:, 3:] + (Rs - R_new) @ c2
-
-
-def _evaluate_pivot(
-    lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, c2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """NLL, gradient and Fisher information at K poses in pivot coordinates, and F in ``(dtheta, t)``.
-
-    Pivot coordinates ``(dtheta, dT)``: rotation about UAV 2's track centroid ``c2``
-    (local frame) and the translation of that centroid. Far from a minimum they
-    follow the likelihood's valleys better than ``(dtheta, dt)`` (a rotation about
-    the global origin swings the whole track): measured on 45 s2-s4 TOA-only windows
-    x 13 starts, 79 instead of 128 starts unconverged after 40 iterations.
-    """
-    f, g, F = lik.evaluate_batch(Rs, ts)
-    Tm = _pivot_jacobian(Rs, c2)
-    TmT = np.transpose(Tm, (0, 2, 1))
-    return f, (TmT @ g[..., None])[..., 0], TmT @ F @ Tm, F
-
-
 def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
-    """Levenberg-Marquardt (Fisher scoring) from several starts at once, vectorised over the starts.
+    """:func:`refine` from several starts at once, vectorised over the starts.
 
-    Starts far from a minimum (grid starts, mirrors) need many steps along curved
-    valleys, so the steps are taken in pivot coordinates (:func:`_evaluate_pivot`)
-    and each start's damping follows Nielsen's rule (gain ratio; fewer rejected
-    steps than :func:`refine`'s x10 / 10). A step is accepted only if it lowers the
-    NLL; a start stops when its Newton decrement ``g^T F^-1 g`` falls below
-    :data:`DECREMENT_TOL` (the same test as :func:`refine`, so both end at the same
-    minimum to that precision), its damping exceeds 1e8, or after ``max_iter``.
+    Every start follows the iteration of :func:`refine` (its own damping, x10 on a
+    rejected step, /10 on an accepted one): a step is accepted only if it lowers the
+    NLL; a start stops when its Newton decrement falls below :data:`DECREMENT_TOL`, its
+    damping exceeds 1e8, or after ``max_iter``. All starts are computed every iteration
+    (masks keep finished ones unchanged), so the cost is that of the slowest start.
+
+    Kept identical to :func:`refine` on purpose: which minimum a far start reaches depends
+    on the optimiser, and the ambiguity threshold was calibrated with this one (a variant
+    with steps about UAV 2's centroid and Nielsen's damping converged faster but slid past
+    shallow minima 0.2-2 nats from the best on s2 TOA-only, turning ambiguous windows into
+    confident wrong ones, NEES ~400).
     """
     Rs = np.stack([project_to_so3(p.R) for p in starts])
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     k = Rs.shape[0]
-    c2 = lik.p2.mean(0)
-    f, g, F, F_left = _evaluate_pivot(lik, Rs, ts, c2)
-    lam = np.full(k, LAMBDA0)
-    nu = np.full(k, 2.0)
+    f, g, F = lik.evaluate_batch(Rs, ts)
+    lam = np.full(k, 1e-6)
     accepted = np.zeros(k, dtype=int)
     dec = np.full(k, np.inf)
     active = np.ones(k, dtype=bool)
     eye = np.eye(6)
-    # every start is computed every iteration (vectorised); masks keep finished starts unchanged
     for _ in range(max_iter):
         diag = np.diagonal(F, axis1=1, axis2=2)
         dmax = np.max(diag, axis=1)
@@ -370,24 +338,18 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
         step = -sol[k:]
         finite = np.all(np.isfinite(step), axis=1)
         step = np.where(finite[:, None], step, 0.0)
-        R_new, t_new = _moved(Rs, ts, step, c2)
-        f_new, g_new, F_new, F_left_new = _evaluate_pivot(lik, R_new, t_new, c2)
+        R_new, t_new = exp_left_batch(step[:, :3]) @ Rs, ts + step[:, 3:]
+        f_new, g_new, F_new = lik.evaluate_batch(R_new, t_new)
         ok = active & finite & (f_new <= f)  # nan / inf steps are rejected
-        pred = -(np.einsum("ki,ki->k", g, step) + 0.5 * np.einsum("ki,kij,kj->k", step, F, step))
-        rho = (f - f_new) / np.where(pred > 0, pred, np.inf)
         Rs = np.where(ok[:, None, None], R_new, Rs)
         ts = np.where(ok[:, None], t_new, ts)
         f, g = np.where(ok, f_new, f), np.where(ok[:, None], g_new, g)
         F = np.where(ok[:, None, None], F_new, F)
-        F_left = np.where(ok[:, None, None], F_left_new, F_left)
         accepted += ok
         rejected = active & ~ok
-        # Nielsen's damping update: shrink by the gain ratio on success, grow geometrically on failure
-        shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
-        lam = np.where(ok, np.maximum(lam * shrink, LAMBDA_MIN), np.where(rejected, lam * nu, lam))
-        nu = np.where(ok, 2.0, np.where(rejected, nu * 2.0, nu))
+        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(rejected, lam * 10.0, lam))
         active &= ~(rejected & (lam > 1e8))
     return [
-        Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F_left[i])
+        Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
         for i in range(k)
     ]

@@ -35,6 +35,8 @@ __all__ = [
     "Estimate",
     "METHODS",
     "CONSTRAINT_SETS",
+    "SOLVERS",
+    "ScaledWindow",
     "sdr_toa_raw",
     "sdr_toa",
     "sdr_toa_aoa",
@@ -52,7 +54,7 @@ __all__ = [
 
 CONSTRAINT_SETS = ("tight", "paper")
 MIN_SAMPLES = 6
-#: Clarabel tolerances (weight pass, polished final pass, unpolished final pass). The TOA
+#: SDP tolerances (weight pass, polished final pass, unpolished final pass). The TOA
 #: problem is ill-conditioned (the lifted rows of a 5 s smooth window span few directions):
 #: a loose tolerance there lands the polish in another basin, so TOA stays tight.
 TOA_TOLS = (1e-4, 1e-9, 1e-9)
@@ -372,13 +374,14 @@ def toa_weights(
 
 
 def _solve_toa(
-    w: Window, noise: NoiseModel | None, passes: int, kind: str, method: str, cached: bool, polish: bool
+    w: Window, noise: NoiseModel | None, passes: int, kind: str, method: str, cached: bool, polish: bool,
+    solver: str = "dense",
 ) -> Estimate:
     t_start = time.perf_counter()
     validate_window(w, MIN_SAMPLES)
     sc = scale_window(w)
     A, b = toa_rows(sc.p1, sc.p2, sc.d)
-    structure = toa_structure(kind)
+    structure = toa_structure(kind, solver)
     weights = np.ones(w.n)
     solver_time = 0.0
     R, t = np.eye(3), np.zeros(3)
@@ -395,13 +398,15 @@ def _solve_toa(
     return Estimate(method, R, t_m, so3_log(R), sol.status, ratio, time.perf_counter() - t_start, solver_time, passes)
 
 
-def sdr_toa_raw(w: Window, constraints: str = "tight", cached: bool = True, polish: bool = True) -> Estimate:
+def sdr_toa_raw(
+    w: Window, constraints: str = "tight", cached: bool = True, polish: bool = True, solver: str = "dense"
+) -> Estimate:
     """SDR-TOA-RAW: the TOA SDP with ``W = I``, one pass (the paper's baseline).
 
     ``polish`` runs Gauss-Newton on the same CWLS cost from the SDR answer (it
     removes the solver's precision floor; ``False`` is the paper's algorithm).
     """
-    return _solve_toa(w, None, 1, constraints, "sdr_toa_raw", cached, polish)
+    return _solve_toa(w, None, 1, constraints, "sdr_toa_raw", cached, polish, solver)
 
 
 def sdr_toa(
@@ -410,9 +415,10 @@ def sdr_toa(
     constraints: str = "tight",
     cached: bool = True,
     polish: bool = True,
+    solver: str = "dense",
 ) -> Estimate:
     """SDR-TOA (Algorithm 1): ``W = I``, then reweighted with distances of the first estimate."""
-    return _solve_toa(w, noise, 2, constraints, "sdr_toa", cached, polish)
+    return _solve_toa(w, noise, 2, constraints, "sdr_toa", cached, polish, solver)
 
 
 def aoa_weights(sc_p1: np.ndarray, sc_p2: np.ndarray, u: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -435,6 +441,7 @@ def sdr_toa_aoa(
     constraints: str = "tight",
     cached: bool = True,
     polish: bool = True,
+    solver: str = "dense",
 ) -> Estimate:
     """SDR-TOA-AOA (Algorithm 2): ``W_H = I``, then reweighted with the first estimate."""
     t_start = time.perf_counter()
@@ -442,7 +449,7 @@ def sdr_toa_aoa(
     sc = scale_window(w)
     u = np.asarray(w.u, float)
     A, b = aoa_rows(sc.p1, sc.p2, sc.d, u)
-    structure = aoa_structure(constraints)
+    structure = aoa_structure(constraints, solver)
     W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
     solver_time = 0.0
     R, t = np.eye(3), np.zeros(3)
@@ -470,14 +477,18 @@ def estimate(
     constraints: str = "tight",
     cached: bool = True,
     polish: bool = True,
+    solver: str = "dense",
 ) -> Estimate:
-    """Dispatch by method name (one of :data:`METHODS`); see the functions for the options."""
+    """Dispatch by method name (one of :data:`METHODS`); see the functions for the options.
+
+    ``solver``: the SDP back end, "dense" (:class:`relloc_ros.ipm.DenseSdp`) or "clarabel".
+    """
     if method == "sdr_toa_raw":
-        return sdr_toa_raw(w, constraints, cached, polish)
+        return sdr_toa_raw(w, constraints, cached, polish, solver)
     if method == "sdr_toa":
-        return sdr_toa(w, noise, constraints, cached, polish)
+        return sdr_toa(w, noise, constraints, cached, polish, solver)
     if method == "sdr_toa_aoa":
-        return sdr_toa_aoa(w, noise, constraints, cached, polish)
+        return sdr_toa_aoa(w, noise, constraints, cached, polish, solver)
     raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
 
 

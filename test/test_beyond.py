@@ -220,3 +220,25 @@ def test_diverse_grid_picks_are_apart() -> None:
     for j in range(picked[-1]):
         if j not in picked:
             assert min(rotation_angle_rad(Rs[j], Rs[p]) for p in picked if p < j) <= 0.5
+
+
+def test_long_valley_is_flagged_ambiguous() -> None:
+    """s2 TOA-only: the ML minimum is 0.31 rad off (NEES ~400 under its CRLB) and unimodal, but a far start
+    stops in a valley 2.4 nats above it, ~25 sigma away: the window must not be published as confident."""
+    from relloc_ros.ambiguity import gaussian_excess_nats
+    from relloc_ros.refine import Likelihood, refine_batch
+    from relloc_ros.scenario import Pose
+
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    sc = make_scenario("s2", n_samples=N)
+    rng = np.random.default_rng(100)
+    for _ in range(7):
+        simulate(sc, noise, rng)
+    w = simulate(sc, noise, rng)
+    wt = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+    r = solve_window("sdr_toa", wt, noise)
+    assert r.status == "ambiguous" and len(r.candidates) >= 2
+    lik = Likelihood(wt, noise, False)
+    best, other = refine_batch(lik, [r.candidates[0]], 0)[0], refine_batch(lik, [r.candidates[1]], 0)[0]
+    assert other.nll - best.nll < 6.0 and gaussian_excess_nats(other, best) > 6.0
+    assert isinstance(r.candidates[1], Pose)

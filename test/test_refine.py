@@ -117,7 +117,7 @@ def test_batch_evaluation_equals_one_pose_at_a_time(with_bearings: bool) -> None
 
 
 def test_batch_refinement_reaches_the_scalar_minima() -> None:
-    """Noise-free far starts converge to the truth; a noisy near start ends where refine ends."""
+    """Noise-free far starts converge to the truth; from noisy near and far starts every batch result is refine's."""
     noise = NoiseModel.from_db(-20, eta=0.3)
     sc = make_scenario("s3", n_samples=N)
     clean = simulate(sc, None)
@@ -126,14 +126,16 @@ def test_batch_refinement_reaches_the_scalar_minima() -> None:
         assert r.converged
         assert rotation_angle_rad(r.R, sc.pose.R) < 1e-6 and np.linalg.norm(r.t_m - sc.pose.t_m) < 1e-5
     w = simulate(sc, noise, np.random.default_rng(8))
-    lik = Likelihood(w, noise, False)
-    near = Pose(*_perturbed(sc.pose, [0.02, 0.01, -0.02], [0.5, -0.3, 0.2]))
-    one = refine(w, noise, near.R, near.t_m, False)
-    two = refine_batch(lik, [near, near])
-    for r in two:
-        assert r.converged and abs(r.nll - one.nll) < 1e-5
-        assert rotation_angle_rad(r.R, one.R) < 1e-4
-        assert np.allclose(r.fisher_left, one.fisher_left, rtol=1e-3)
+    for with_bearings in (False, True):
+        lik = Likelihood(w, noise, with_bearings)
+        starts = [Pose(*_perturbed(sc.pose, d, 20 * np.asarray(d))) for d in ([0.02, 0.01, -0.02], [0.5, -0.4, 0.3],
+                                                                               [-1.0, 0.8, 0.5])]
+        for b, p in zip(refine_batch(lik, starts, 15), starts, strict=True):
+            one = refine(w, noise, p.R, p.t_m, with_bearings, max_iter=15, likelihood=lik)
+            assert (b.iterations, b.converged) == (one.iterations, one.converged)
+            assert abs(b.nll - one.nll) < 1e-8 * max(1.0, abs(one.nll))
+            assert rotation_angle_rad(b.R, one.R) < 1e-8 and np.linalg.norm(b.t_m - one.t_m) < 1e-6
+            assert np.allclose(b.fisher_left, one.fisher_left, rtol=1e-8)
 
 
 def test_batch_exp_matches_single() -> None:
