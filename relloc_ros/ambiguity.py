@@ -105,7 +105,7 @@ class Certificate:
         certified: the CWLS answer is proven globally optimal (dual) or the SDP returned rank one.
         min_eig_rel: smallest eigenvalue of the certificate matrix / its norm (``nan`` if not computed).
         eig_ratio: second / first eigenvalue of the SDP matrix (``nan`` if no SDP ran).
-        residual_rel: relative residual of the first-order conditions ``|S y| / (|D| |y|)``.
+        residual_rel: relative residual of the first-order conditions ``|S y| / (|D|_F |y|)``.
     """
 
     kind: str
@@ -172,7 +172,7 @@ def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) ->
     rank = int(np.sum(sv > 1e-10 * sv[0]))
     lam = vt[:rank].T @ ((u[:, :rank].T @ target) / sv[:rank])
     S = Dn - np.tensordot(lam, Cs, axes=1)
-    res = float(np.linalg.norm(S @ y) / (np.linalg.norm(Dn, 2) * np.linalg.norm(y)))
+    res = float(np.linalg.norm(S @ y) / (np.linalg.norm(Dn) * np.linalg.norm(y)))  # Frobenius: no SVD
     ev = np.linalg.eigvalsh(S)
     # with S y = 0, the spectrum on the complement of y is the spectrum of S without its eigenvalue nearest 0
     ev = np.delete(ev, int(np.argmin(np.abs(ev))))

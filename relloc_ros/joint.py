@@ -333,17 +333,22 @@ class FastSdr:
     certificate: Certificate
 
 
-def fast_sdr(method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray, np.ndarray] | None = None) -> FastSdr:
+def fast_sdr(
+    method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray, np.ndarray] | None = None,
+    validated: bool = False,
+) -> FastSdr:
     """The paper's CWLS answer of ``method`` without an SDP, when a dual certificate proves it global.
 
     Each pass (``W = I``, then reweighted at the estimate; one pass for ``sdr_toa_raw``)
     is polished from the previous answer (first pass: ``start``, or for TOA-AOA the
     linear AOA start) and certified. A certified pass equals the SDR answer of a
     tight relaxation. Returns ``estimate=None`` as soon as one pass is not certified.
+    ``validated``: the caller has already run ``validate_window`` on ``w`` (skips it).
     """
     t0 = time.perf_counter()
     aoa = method == "sdr_toa_aoa"
-    validate_window(w, MIN_SAMPLES, need_bearings=aoa)
+    if not validated:
+        validate_window(w, MIN_SAMPLES, need_bearings=aoa)
     if start is None:
         if not aoa:
             raise ValueError("fast_sdr for TOA methods needs a start pose")

@@ -184,7 +184,7 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     extra: list[Pose] = []
     fast = None
     if method == "sdr_toa_aoa" and constraints == "tight":
-        fast = fast_sdr(method, w, noise)
+        fast = fast_sdr(method, w, noise, validated=True)  # solve_window validated w
     elif method != "sdr_toa_aoa":
         # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
         # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP
