@@ -15,7 +15,9 @@ Steps of :func:`solve_window` (``refine=True``, the default):
    mirror images of the first two starts in the tracks' planes, all refined in one batch;
 3. status: ``unobservable`` (length-scaled Fisher information rank < 6 or
    condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
-   ``AMBIGUITY_NATS`` of the best), else ``ok``.
+   ``AMBIGUITY_NATS`` of the best, or valley evidence: a distinct point that close in NLL but
+   far outside the best minimum's covariance, see :func:`relloc_ros.ambiguity.search_candidates`),
+   else ``ok``.
 
 ``refine=False`` returns the SDR answer as before (``sdr.estimate``, the paper's
 algorithm with the lead's polish) with the TOA statuses from the Fisher information only.
@@ -81,7 +83,8 @@ class WindowResult:
         sdr: the raw convex (SDR / CWLS) estimate, before refinement.
         status: "ok", "unobservable", "ambiguous" or "failed".
         message: human-readable reason for a status other than "ok".
-        candidates: the distinct likelihood minima within the ambiguity threshold, best first (when ambiguous).
+        candidates: the distinct likelihood minima (and valley points) within the ambiguity threshold, best
+            first (when ambiguous).
         solve_time_s: wall time of the whole call.
         certificate: tightness / optimality of the convex answer (dual certificate or SDP eigenvalue ratio).
         path: "certified" (no SDP needed) or "sdp".
@@ -254,7 +257,8 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     elif cands is not None and cands.ambiguous:
         keep = sum(1 for m in cands.minima if m.nll - cands.best.nll < AMBIGUITY_NATS)
         status = "ambiguous"
-        message = f"{keep} likelihood minima within {AMBIGUITY_NATS} nats (second-best gap {gap:.3g} nats)"
+        message = (f"{keep} likelihood minima or valley points within {AMBIGUITY_NATS} nats"
+                   f" (second-best gap {gap:.3g} nats)")
         candidates = tuple(m.pose for m in cands.minima[:keep])
         cov = _mixture_covariance(cands, keep)
     else:
