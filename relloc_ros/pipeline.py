@@ -122,18 +122,26 @@ def ros_covariance(bound: Crlb) -> np.ndarray:
     return 0.5 * (c + c.T)
 
 
-def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray) -> Crlb:
-    """The :class:`Crlb` from the left-perturbation Fisher information at ``pose``."""
+def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) -> Crlb:
+    """The :class:`Crlb` from the left-perturbation Fisher information at ``pose``.
+
+    Whether the bound is finite is decided by ``observable`` (the length-scaled rank and
+    condition of :func:`relloc_ros.ambiguity.observability`), not by the raw matrix: in
+    metres and radians a far-away lever arm gives condition numbers above 1e10 for
+    well-observed poses (s3, N = 50, windows late in the run), and a raw rank test made
+    their status ``ok`` with an infinite covariance. ``rank`` / ``cond`` report the raw
+    (phi-parametrised) matrix.
+    """
     T = np.eye(6)
     T[:3, :3] = left_jacobian(pose.phi_rad)
     F = 0.5 * (T.T @ fisher_left @ T + (T.T @ fisher_left @ T).T)
     ev = np.linalg.eigvalsh(F)
     rank = int(np.sum(ev > 1e-10 * ev[-1])) if ev[-1] > 0 else 0
     cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    if rank < 6:
+    if not observable:
         inf = np.full((6, 6), np.inf)
         return Crlb(F, inf, inf, rank, cond)
-    return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), rank, cond)
+    return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), 6, cond)
 
 
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
@@ -247,7 +255,7 @@ def solve_window(
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
             cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool) -> WindowResult:
     obs = observability(fisher_left, L_m)
-    bound = _bound_from_fisher(pose, fisher_left)
+    bound = _bound_from_fisher(pose, fisher_left, obs.observable)
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates = "ok", "", ()
     if not obs.observable:

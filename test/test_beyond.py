@@ -242,3 +242,22 @@ def test_long_valley_is_flagged_ambiguous() -> None:
     best, other = refine_batch(lik, [r.candidates[0]], 0)[0], refine_batch(lik, [r.candidates[1]], 0)[0]
     assert other.nll - best.nll < 6.0 and gaussian_excess_nats(other, best) > 6.0
     assert isinstance(r.candidates[1], Pose)
+
+
+def test_observable_far_lever_arm_gets_a_finite_covariance() -> None:
+    """Late 50-sample windows of a long s3 run: raw Fisher condition > 1e10 (m vs rad), yet observable."""
+    import dataclasses
+
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    big = make_scenario("s3", n_samples=751)
+    rng = np.random.default_rng(7)
+    conds = []
+    for k in (5, 8, 10, 13):
+        sl = slice(50 * k, 50 * (k + 1))
+        sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+        w = simulate(sub, noise, rng, with_bearings=False)
+        r = solve_window("sdr_toa", w, noise)
+        assert r.observability.observable
+        assert np.all(np.isfinite(r.cov_ros)) and np.all(np.isfinite(r.bound.cov))
+        conds.append(r.bound.cond)
+    assert max(conds) > 1e10  # the case a raw rank test called rank 5
