@@ -115,6 +115,15 @@ def project_to_so3(m: np.ndarray) -> np.ndarray:
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
+def project_to_so3_batch(m: np.ndarray) -> np.ndarray:
+    """:func:`project_to_so3` of a stack (K, 3, 3), one batched SVD, no validation (hot path)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
+    u = u.copy()
+    u[:, :, 2] *= d[:, None]
+    return u @ vt
+
+
 def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix."""
     a = _as_mat3(r, "r")

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import hat_batch, project_to_so3
+from .geometry import hat_batch, project_to_so3, project_to_so3_batch
 from .noise import NoiseModel
 from .scenario import Pose, Window
 
@@ -146,6 +146,7 @@ class Likelihood:
         self.eta2 = noise.eta**2
         # bearings too noisy for the tangent-plane Gaussian are left out (weight 0)
         self.bw = (noise.bearing_std_rad(self.d) <= BEARING_STD_LIMIT_RAD).astype(float) if with_bearings else None
+        self._tiles: dict[tuple[int, int], np.ndarray] = {}
 
     # ------------------------------------------------------------ pieces
     def _var(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +166,14 @@ class Likelihood:
         return Rp2, g, np.sqrt(np.einsum("ni,ni->n", g, g))
 
     def _tile(self, a: np.ndarray, k: int) -> np.ndarray:
-        return a if k == 1 else np.tile(a, k)
+        """``a`` repeated for ``k`` stacked poses (cached per array and ``k``)."""
+        if k == 1:
+            return a
+        key = (id(a), k)
+        out = self._tiles.get(key)
+        if out is None:
+            out = self._tiles[key] = np.tile(a, k)
+        return out
 
     def nll_batch(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """NLL at ``K`` poses: ``Rs`` (K, 3, 3), ``ts`` (K, 3) in m -> (K,)."""
@@ -273,10 +281,9 @@ def refine(
         step = -np.linalg.solve(F + lam * np.diag(diag + 1e-12 * max(np.max(diag), 1.0)), g)
         R_new = exp_left(step[:3]) @ R
         t_new = t + step[3:]
-        f_new = lik.nll(R_new, t_new)
+        f_new, g_new, F_new = lik.evaluate(R_new, t_new)  # near a minimum almost every step is accepted
         if f_new <= f:
-            R, t = R_new, t_new
-            f, g, F = lik.evaluate(R, t)
+            R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
             accepted += 1
             lam = max(lam * 0.1, 1e-9)
         else:
@@ -315,7 +322,7 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     shallow minima 0.2-2 nats from the best on s2 TOA-only, turning ambiguous windows into
     confident wrong ones, NEES ~400).
     """
-    Rs = np.stack([project_to_so3(p.R) for p in starts])
+    Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     k = Rs.shape[0]
     f, g, F = lik.evaluate_batch(Rs, ts)

@@ -10,6 +10,7 @@ from relloc_ros.geometry import (
     is_so3,
     matrix_from_quat,
     project_to_so3,
+    project_to_so3_batch,
     quat_from_matrix,
     rotation_angle_rad,
     so3_exp,
@@ -91,3 +92,13 @@ def test_log_matches_scipy_on_random_rotations():
 
     for R in Rotation.random(50, random_state=3).as_matrix():
         assert np.allclose(so3_log(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-10)
+
+
+def test_batched_projection_equals_single() -> None:
+    rng = np.random.default_rng(2)
+    m = rng.standard_normal((6, 3, 3))
+    m[0] = np.diag([1.0, 1.0, -1.0])  # a reflection: the det fix must flip it into SO(3)
+    out = project_to_so3_batch(m)
+    for k in range(6):
+        assert is_so3(out[k])
+        assert np.allclose(out[k], project_to_so3(m[k]), atol=1e-12)
