@@ -268,18 +268,15 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     likelihood has them). Kept starts differ by more than 0.5 rad in rotation.
     """
     Rs = _rotation_grid(k)
-    p1, p2, d = lik.p1, lik.p2, lik.d
-    q = p2 @ np.transpose(Rs, (0, 2, 1)) - p1  # (k, n, 3): R p2_n - p1_n
+    d = lik.d
     var = lik.noise.range_var_m2(d)
-    wgt = 1.0 / (4.0 * d**2 * var)
-    A = np.concatenate([2.0 * q, np.ones(q.shape[:2] + (1,))], axis=2)  # (k, n, 4)
-    b = d**2 - np.sum(q * q, axis=2)
-    AwT = np.transpose(A * wgt[:, None], (0, 2, 1))
-    H = AwT @ A
+    c1, c2 = lik.p1.mean(0), lik.p2.mean(0)
+    p1, p2 = lik.p1 - c1, lik.p2 - c2  # centred; T = t + R c2 - c1 is then the unknown
+    H, rhs = _grid_normal_equations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var))
     H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
-    x = np.linalg.solve(H, AwT @ b[..., None])[..., 0]
-    ts = x[:, :3]
-    g = q + ts[:, None, :]
+    T = np.linalg.solve(H, rhs[..., None])[..., 0][:, :3]
+    ts = T - Rs @ c2 + c1
+    g = p2 @ np.transpose(Rs, (0, 2, 1)) - p1 + T[:, None, :]  # (k, n, 3): R p2_n + t - p1_n
     r = np.sqrt(np.sum(g * g, axis=2))
     cost = 0.5 * np.sum((d - r) ** 2 / var, axis=1)  # range part of the NLL (variance at d)
     if lik.with_bearings:
@@ -288,6 +285,32 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
         c = np.cross(gh, ug)
         cost += 0.5 * np.sum(lik.bw * np.sum(c * c, axis=2) / (lik.eta2 * var), axis=1)
     return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+
+
+def _grid_normal_equations(
+    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted normal equations of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``, for every ``R`` (k, 4, 4 / 4).
+
+    Summed once over the samples into moments of the (centred) tracks, then contracted
+    with each rotation: O(k) work instead of O(k n). ``p1^T R p2 = <R, p1 p2^T>``.
+    """
+    c = d**2 - np.sum(p1 * p1, 1) - np.sum(p2 * p2, 1)  # b_n = c_n + 2 p1_n^T R p2_n
+    w1, w2 = w[:, None] * p1, w[:, None] * p2
+    S11, S21, P12 = p1.T @ w1, w2.T @ p1, w1.T @ p2  # sum w p1 p1^T, sum w p2 p1^T, sum w p1 p2^T
+    T2 = np.einsum("na,ni,nj->aij", w2, p1, p2)  # sum w p2_a p1_i p2_j
+    T1 = np.einsum("na,ni,nj->aij", w1, p1, p2)
+    RS21 = Rs @ S21
+    Sqq = Rs @ (p2.T @ w2) @ np.transpose(Rs, (0, 2, 1)) - RS21 - np.transpose(RS21, (0, 2, 1)) + S11
+    Sq = Rs @ w2.sum(0) - w1.sum(0)
+    Sb = float(w @ c) + 2.0 * np.einsum("kij,ij->k", Rs, P12)
+    Sqb = (Rs @ (w2.T @ c + 2.0 * np.einsum("aij,kij->ka", T2, Rs))[..., None])[..., 0] \
+        - (w1.T @ c + 2.0 * np.einsum("aij,kij->ka", T1, Rs))
+    H = np.empty((Rs.shape[0], 4, 4))
+    H[:, :3, :3] = 4.0 * Sqq
+    H[:, :3, 3] = H[:, 3, :3] = 2.0 * Sq
+    H[:, 3, 3] = w.sum()
+    return H, np.concatenate([2.0 * Sqb, Sb[:, None]], axis=1)
 
 
 def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) -> list[int]:

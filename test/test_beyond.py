@@ -193,18 +193,28 @@ def test_pipeline_result_fields_and_errors() -> None:
         solve_window(JOINT_METHOD, _toa_only(w), NOISE)
 
 
-def test_unconverged_start_is_not_a_second_minimum() -> None:
-    """Regression: an unconverged point 3.2 nats above the best (Newton decrement 5.5) was called a minimum.
+def test_unconverged_start_near_the_best_is_refined_to_its_minimum() -> None:
+    """An unconverged point 3.2 nats above the best (s4, eta = 3) is refined on, not taken for a minimum.
 
-    s4, eta = 3: that "second minimum" descends to the best one; the window is unambiguous.
+    It descends to the best minimum; the point itself stays valley evidence (0.19 rad away yet
+    only 3.2 nats worse: > 6 nats of Gaussian excess), so the window is not published as confident.
     """
+    from relloc_ros.ambiguity import _refine_all, gaussian_excess_nats
+    from relloc_ros.refine import Likelihood
+
     noise = NoiseModel.from_db(-20, eta=3.0)
     rng = np.random.default_rng(11)
     sc = make_scenario("s4", n_samples=N)
     simulate(sc, noise, rng)
     w = simulate(sc, noise, rng)
     r = solve_window(JOINT_METHOD, w, noise)
-    assert r.status == "ok" and r.ambiguity_gap_nats > 6.0
+    assert r.status == "ambiguous" and len(r.candidates) == 2
+    lik = Likelihood(w, noise, True)
+    out, first = _refine_all(lik, list(r.candidates), 1)
+    assert not first[1].converged and first[1].nll - first[0].nll < 6.0
+    assert all(o.converged for o in out)
+    assert abs(out[1].nll - out[0].nll) < 1e-6 and rotation_angle_rad(out[1].R, out[0].R) < 1e-4
+    assert gaussian_excess_nats(first[1], out[0]) > 6.0
 
 
 def test_diverse_grid_picks_are_apart() -> None:
