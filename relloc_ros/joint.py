@@ -47,6 +47,7 @@ from .sdr import (
     eliminate_translation,
     lift_jacobian,
     scale_window,
+    solve_sdp,
     toa_rows,
     toa_structure,
     toa_weights,
@@ -270,7 +271,7 @@ def joint_cwls(w: Window, noise: NoiseModel, force_sdp: bool = False) -> JointCw
             R_m, t_m = prob.pose_m(R, t)
             e = Estimate(JOINT_METHOD, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
             return JointCwls(e, cert, "certified")
-    sol = toa_structure("tight").solve(prob.D)
+    sol = solve_sdp(toa_structure, "tight", "dense", prob.D)
     evals, evecs = np.linalg.eigh(sol.X)
     v = evecs[:, -1]
     ratio = float(max(evals[-2], 0.0) / evals[-1]) if evals[-1] > 0 else 1.0

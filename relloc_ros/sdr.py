@@ -19,6 +19,7 @@ Data are centred and scaled to O(1) before solving; results are in metres.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from functools import cache
@@ -29,7 +30,7 @@ from .geometry import hat_batch, project_to_so3, so3_log
 from .ipm import DenseSdp
 from .noise import NoiseModel
 from .scenario import Window, validate_window
-from .sdp import Monomials, SdpSolution, SdpStructure
+from .sdp import Monomials, SdpError, SdpSolution, SdpStructure
 
 __all__ = [
     "Estimate",
@@ -43,6 +44,7 @@ __all__ = [
     "estimate",
     "toa_structure",
     "aoa_structure",
+    "solve_sdp",
     "rotation_constraints",
     "toa_lifting_constraints",
     "length_scale_m",
@@ -373,6 +375,25 @@ def toa_weights(
     return w / w.max()
 
 
+def solve_sdp(
+    structure_of, kind: str, solver: str, D: np.ndarray, cached: bool = True, tol: float | None = None,
+    precise: bool = True,
+) -> SdpSolution:
+    """Solve one SDP of ``structure_of(kind, solver)``; if the dense solver fails, solve it with Clarabel.
+
+    ``structure_of`` is :func:`toa_structure` or :func:`aoa_structure`. The dense solver raises
+    :class:`relloc_ros.sdp.SdpError` when its iterates stall (degenerate windows); the answer then
+    comes from Clarabel and its ``status`` says so (``"<status> (clarabel fallback)"``).
+    """
+    try:
+        return structure_of(kind, solver).solve(D, cached=cached, tol=tol, precise=precise)
+    except SdpError:
+        if solver != "dense":
+            raise
+    sol = structure_of(kind, "clarabel").solve(D, cached=cached, tol=tol, precise=precise)
+    return dataclasses.replace(sol, status=f"{sol.status} (clarabel fallback)")
+
+
 def _solve_toa(
     w: Window, noise: NoiseModel | None, passes: int, kind: str, method: str, cached: bool, polish: bool,
     solver: str = "dense",
@@ -381,7 +402,8 @@ def _solve_toa(
     validate_window(w, MIN_SAMPLES)
     sc = scale_window(w)
     A, b = toa_rows(sc.p1, sc.p2, sc.d)
-    structure = toa_structure(kind, solver)
+    _check_kind(kind)
+    _check_solver(solver)
     weights = np.ones(w.n)
     solver_time = 0.0
     R, t = np.eye(3), np.zeros(3)
@@ -389,7 +411,7 @@ def _solve_toa(
         if k > 0:
             weights = toa_weights(sc.p1, sc.p2, R, t, noise or NoiseModel(), sc.length_m)
         tol = _pass_tol(TOA_TOLS, k == passes - 1, polish)
-        sol = structure.solve(_cost_matrix_rows(A, b, weights), cached=cached, tol=tol, precise=not polish)
+        sol = solve_sdp(toa_structure, kind, solver, _cost_matrix_rows(A, b, weights), cached, tol, not polish)
         solver_time += sol.solve_time_s
         R, t, ratio = _extract(sol)
     if polish:  # on the last pass only: earlier passes only set the weights
@@ -449,7 +471,8 @@ def sdr_toa_aoa(
     sc = scale_window(w)
     u = np.asarray(w.u, float)
     A, b = aoa_rows(sc.p1, sc.p2, sc.d, u)
-    structure = aoa_structure(constraints, solver)
+    _check_kind(constraints)
+    _check_solver(solver)
     W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
     solver_time = 0.0
     R, t = np.eye(3), np.zeros(3)
@@ -457,7 +480,8 @@ def sdr_toa_aoa(
         if k > 0:
             W = aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
         D_red, G = eliminate_translation(_cost_matrix_blocks(A, b, W))
-        sol = structure.solve(D_red, cached=cached, tol=_pass_tol(AOA_TOLS, k == 1, polish), precise=not polish)
+        sol = solve_sdp(aoa_structure, constraints, solver, D_red, cached, _pass_tol(AOA_TOLS, k == 1, polish),
+                        not polish)
         solver_time += sol.solve_time_s
         R, _, ratio = _extract(sol)
         t = G @ np.append(R.flatten(order="F"), 1.0)

@@ -118,3 +118,24 @@ def test_aoa_without_bearings_and_unknown_names_are_refused():
         estimate("sdr_magic", w, NOISE)
     with pytest.raises(ValueError, match="constraints must be one of"):
         sdr_toa_raw(w, "loose")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_dense_solver_failure_falls_back_to_clarabel(method, monkeypatch):
+    from relloc_ros.ipm import DenseSdp
+    from relloc_ros.sdp import SdpError, SdpStructure
+
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    w = simulate(make_scenario("s3", n_samples=25), noise, np.random.default_rng(5))
+    ref = estimate(method, w, noise, solver="clarabel")
+
+    def fail(self, *args, **kwargs):
+        raise SdpError("stalled (test)")
+
+    monkeypatch.setattr(DenseSdp, "solve", fail)
+    e = estimate(method, w, noise)
+    assert e.status.endswith("(clarabel fallback)")
+    assert rotation_angle_rad(e.R, ref.R) < 1e-9 and np.allclose(e.t_m, ref.t_m, atol=1e-6)
+    monkeypatch.setattr(SdpStructure, "solve", fail)  # both fail: the error reaches the caller
+    with pytest.raises(SdpError, match="stalled"):
+        estimate(method, w, noise)
