@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .geometry import rotation_angle_rad, so3_log
+from . import fastlm
+from .geometry import so3_log
 from .refine import Likelihood, Refined, refine, refine_batch
 from .scenario import Pose
 from .sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
@@ -229,7 +230,10 @@ def fit_plane(points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return vt[-1], c, rms
 
 
-def mirror_poses(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray, length_m: float) -> list[Pose]:
+def mirror_poses(
+    pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray, length_m: float,
+    planes: tuple[tuple[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]] | None = None,
+) -> list[Pose]:
     """Mirror image of ``pose`` in the tracks' best-fit planes: equal ranges when both tracks are planar.
 
     Used as an extra start whatever the planarity (a near-planar pair, like s2, has
@@ -238,9 +242,9 @@ def mirror_poses(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray, length_m: float
     Reflect the global picture in UAV 1's plane (``M = I - 2 n n^T`` through
     ``c1``) and UAV 2's local track in its own plane (``S`` through ``c2``):
     ``R' = M R S``, ``t' = M t + 2 (n.c1) n - 2 (m.c2) M R m``. Exact for planar tracks.
+    ``planes``: the two :func:`fit_plane` results, when the caller has them already.
     """
-    n1, c1, _ = fit_plane(p1_m)
-    n2, c2, _ = fit_plane(p2_m)
+    (n1, c1, _), (n2, c2, _) = planes or (fit_plane(p1_m), fit_plane(p2_m))
     M = np.eye(3) - 2.0 * np.outer(n1, n1)
     S = np.eye(3) - 2.0 * np.outer(n2, n2)
     R = M @ pose.R @ S
@@ -276,6 +280,10 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
     T = np.linalg.solve(H, rhs[..., None])[..., 0][:, :3]
     ts = T - Rs @ c2 + c1
+    if not lik.with_bearings and fastlm.AVAILABLE:
+        cost = fastlm.grid_range_cost(Rs, np.ascontiguousarray(T), np.ascontiguousarray(p1), np.ascontiguousarray(p2),
+                                      np.ascontiguousarray(d), np.ascontiguousarray(var))
+        return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
     g = p2 @ np.transpose(Rs, (0, 2, 1)) - p1 + T[:, None, :]  # (k, n, 3): R p2_n + t - p1_n
     r = np.sqrt(np.sum(g * g, axis=2))
     cost = 0.5 * np.sum((d - r) ** 2 / var, axis=1)  # range part of the NLL (variance at d)
@@ -349,8 +357,13 @@ class Candidates:
         return self.gap_nats < AMBIGUITY_NATS
 
 
+#: cos(0.05 rad) in trace form: two rotations are more than 0.05 rad apart when trace(Ra^T Rb) < this.
+_TRACE_005 = 1.0 + 2.0 * float(np.cos(0.05))
+
+
 def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
-    return rotation_angle_rad(a.R, b.R) > 0.05 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
+    """More than 0.05 rad or 0.05 L apart (rotation compared by ``trace(Ra^T Rb)``: no validation, hot path)."""
+    return float(np.vdot(a.R, b.R)) < _TRACE_005 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
 
 
 def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:
@@ -417,7 +430,8 @@ def search_candidates(
         # mirror images of the first two starts (the convex answer, the best grid start), refined in the same
         # batch: on 108 s2-s4 windows the same statuses and best NLL as mirroring the two best minima
         # afterwards, one batch instead of two (TOA-only 32 -> 25 ms median)
-        starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m)]]
+        planes = (fit_plane(lik.p1), fit_plane(lik.p2))
+        starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m, planes)]]
     refined, first = _refine_all(lik, starts, max_iter)
     for r in refined:
         add(r)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import fastlm
 from .geometry import hat_batch, project_to_so3, project_to_so3_batch
 from .noise import NoiseModel
 from .scenario import Pose, Window
@@ -307,6 +308,17 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
         return out
 
 
+def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
+    """:func:`refine_batch` for a TOA-only likelihood through the compiled kernel (:mod:`relloc_ros.fastlm`)."""
+    nz = lik.noise
+    R, t, f, dec, acc, F = fastlm.lm_toa_batch(
+        np.ascontiguousarray(Rs), np.ascontiguousarray(ts), np.ascontiguousarray(lik.p1),
+        np.ascontiguousarray(lik.p2), np.ascontiguousarray(lik.d), float(nz.kappa_m2), float(nz.mu),
+        float(nz.d_ref_m), int(max_iter), DECREMENT_TOL)
+    return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
+            for i in range(R.shape[0])]
+
+
 def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
     """:func:`refine` from several starts at once, vectorised over the starts.
 
@@ -316,6 +328,9 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     damping exceeds 1e8, or after ``max_iter``. All starts are computed every iteration
     (masks keep finished ones unchanged), so the cost is that of the slowest start.
 
+    TOA-only likelihoods run through the compiled twin :func:`relloc_ros.fastlm.lm_toa_batch`
+    when numba is installed (same iteration, ~9x faster).
+
     Kept identical to :func:`refine` on purpose: which minimum a far start reaches depends
     on the optimiser, and the ambiguity threshold was calibrated with this one (a variant
     with steps about UAV 2's centroid and Nielsen's damping converged faster but slid past
@@ -324,6 +339,8 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     """
     Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
+    if not lik.with_bearings and fastlm.AVAILABLE:
+        return _refine_batch_compiled(lik, Rs, ts, max_iter)
     k = Rs.shape[0]
     f, g, F = lik.evaluate_batch(Rs, ts)
     lam = np.full(k, 1e-6)

@@ -1,0 +1,190 @@
+"""Compiled (numba) twin of :func:`relloc_ros.refine.refine_batch` for the TOA-only likelihood.
+
+The candidate search of a TOA-only window refines 17 starts for up to 25
+Levenberg-Marquardt iterations; vectorised numpy spends that time in call
+overhead (~0.2 ms per iteration of the batch). This kernel runs the same
+iteration start by start in compiled loops: measured 0.50 ms against 4.7 ms for
+17 grid starts x 25 iterations on s3 (N = 25), NLLs equal to 1e-12.
+
+Same algorithm as :func:`relloc_ros.refine.refine`: Fisher scoring with the
+damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
+/10 (floor 1e-9) on an accepted one, stop when the Newton decrement
+``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping
+exceeds 1e8, or after ``max_iter``. Ranges only (``with_bearings=False``).
+
+numba is optional: without it (or with ``RELLOC_ROS_NO_NUMBA=1`` in the
+environment) :data:`AVAILABLE` is False and the numpy path runs. The first call
+compiles the kernel (~7 s, then cached next to this file when writable).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["AVAILABLE", "lm_toa_batch"]
+
+try:  # pragma: no cover - depends on the installation
+    if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
+        raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
+    from numba import njit
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    AVAILABLE = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        """Stand-in decorator: the functions stay plain Python (not used on the hot path)."""
+        return (lambda f: f) if not (len(args) == 1 and callable(args[0])) else args[0]
+
+
+@njit(cache=True)
+def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
+    """NLL, gradient (6) and Fisher information (6 x 6) of the ranges, over (dtheta left, t)."""
+    f = 0.0
+    g = np.zeros(6)
+    F = np.zeros((6, 6))
+    J = np.empty(6)
+    for i in range(d.shape[0]):
+        x, y, z = p2[i, 0], p2[i, 1], p2[i, 2]
+        r0 = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+        r1 = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+        r2 = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+        g0, g1, g2 = r0 + t[0] - p1[i, 0], r1 + t[1] - p1[i, 1], r2 + t[2] - p1[i, 2]
+        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        h0, h1, h2 = g0 / r, g1 / r, g2 / r
+        v = kappa * (r / d_ref) ** mu if mu != 0.0 else kappa
+        rel = mu / r
+        e = d[i] - r
+        f += 0.5 * e * e / v + 0.5 * np.log(v)
+        dn = -e / v - 0.5 * e * e / v * rel + 0.5 * rel
+        wd = 1.0 / v + 0.5 * rel * rel
+        J[0], J[1], J[2] = r1 * h2 - r2 * h1, r2 * h0 - r0 * h2, r0 * h1 - r1 * h0  # (R p2) x gh
+        J[3], J[4], J[5] = h0, h1, h2
+        for a in range(6):
+            g[a] += J[a] * dn
+            wa = wd * J[a]
+            for b in range(a + 1):
+                F[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            F[b, a] = F[a, b]
+    return f, g, F
+
+
+@njit(cache=True)
+def _solve(A, b):  # pragma: no cover - compiled
+    """``A x = b`` for the 6 x 6 systems: Cholesky, LU when not positive definite; inf when singular."""
+    n = 6
+    L = np.zeros((6, 6))
+    ok = True
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    ok = False
+                    break
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+        if not ok:
+            break
+    if not ok:
+        if np.linalg.matrix_rank(A) < n:
+            return np.full(6, np.inf)
+        return np.linalg.solve(A, b)
+    y = np.empty(6)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.empty(6)
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@njit(cache=True)
+def _exp_left(w):  # pragma: no cover - compiled
+    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * (K @ K)
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
+@njit(cache=True)
+def lm_toa_batch(Rs, ts, p1, p2, d, kappa, mu, d_ref, max_iter, tol):  # pragma: no cover - compiled
+    """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the TOA-only NLL.
+
+    Returns ``(Rs, ts, nll, decrement, accepted, fisher_left)`` per start.
+    """
+    k = Rs.shape[0]
+    R_out, t_out = Rs.copy(), ts.copy()
+    f_out, dec_out = np.zeros(k), np.zeros(k)
+    acc_out = np.zeros(k, np.int64)
+    F_out = np.zeros((k, 6, 6))
+    for s in range(k):
+        R, t = Rs[s].copy(), ts[s].copy()
+        f, g, F = _evaluate(R, t, p1, p2, d, kappa, mu, d_ref)
+        lam, accepted, dec = 1e-6, 0, np.inf
+        for _ in range(max_iter):
+            mx = -np.inf
+            for a in range(6):
+                mx = max(mx, F[a, a])
+            A = F.copy()
+            for a in range(6):
+                A[a, a] += 1e-12 * mx
+            dec = g @ _solve(A, g)
+            if not np.isfinite(dec):
+                dec = np.inf
+            if dec < tol:
+                break
+            A = F.copy()
+            for a in range(6):
+                A[a, a] += lam * (F[a, a] + 1e-12 * max(mx, 1.0))
+            step = -_solve(A, g)
+            ok = np.all(np.isfinite(step))
+            R_new, t_new, f_new, g_new, F_new = R, t, f, g, F
+            if ok:
+                R_new = _exp_left(step[:3]) @ R
+                t_new = t + step[3:]
+                f_new, g_new, F_new = _evaluate(R_new, t_new, p1, p2, d, kappa, mu, d_ref)
+                ok = f_new <= f
+            if ok:
+                R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
+                accepted += 1
+                lam = max(lam * 0.1, 1e-9)
+            else:
+                lam *= 10.0
+                if lam > 1e8:
+                    break
+        R_out[s], t_out[s], f_out[s], dec_out[s], acc_out[s], F_out[s] = R, t, f, dec, accepted, F
+    return R_out, t_out, f_out, dec_out, acc_out, F_out
+
+
+@njit(cache=True)
+def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
+    """``0.5 sum_n (d_n - |R_k p2_n + T_k - p1_n|)^2 / var_n`` for every grid rotation ``k`` (centred tracks)."""
+    k = Rs.shape[0]
+    out = np.zeros(k)
+    for s in range(k):
+        R = Rs[s]
+        acc = 0.0
+        for i in range(d.shape[0]):
+            x, y, z = p2[i, 0], p2[i, 1], p2[i, 2]
+            g0 = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + T[s, 0] - p1[i, 0]
+            g1 = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + T[s, 1] - p1[i, 1]
+            g2 = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + T[s, 2] - p1[i, 2]
+            e = d[i] - np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+            acc += e * e / var[i]
+        out[s] = 0.5 * acc
+    return out
