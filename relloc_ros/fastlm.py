@@ -23,7 +23,7 @@ import os
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "lm_toa_batch"]
+__all__ = ["AVAILABLE", "lm_toa_batch", "grid_range_cost", "warm_up"]
 
 try:  # pragma: no cover - depends on the installation
     if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
@@ -188,3 +188,18 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
             acc += e * e / var[i]
         out[s] = 0.5 * acc
     return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) both kernels on a tiny problem; a no-op without numba.
+
+    The estimator node calls this in its solver thread at start, so the first TOA-only
+    window does not wait for the compiler (~7 s cold, ~0.5 s from the cache).
+    """
+    if not AVAILABLE:
+        return
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    d = np.full(4, 2.0)
+    Rs, ts = np.eye(3)[None].copy(), np.ones((1, 3))
+    lm_toa_batch(Rs, ts, p, p, d, 0.01, 0.0, 1.0, 2, 1e-6)
+    grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))

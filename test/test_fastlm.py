@@ -57,3 +57,8 @@ def test_singular_start_is_rejected_not_raised() -> None:
     R, t, f, dec, acc, F = fastlm.lm_toa_batch(far.R[None], far.t_m[None], lik.p1, lik.p2, lik.d,
                                                noise.kappa_m2, 0.0, noise.d_ref_m, 5, 1e-6)
     assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
+
+
+def test_warm_up_compiles_without_error() -> None:
+    fastlm.warm_up()  # a tiny problem through both kernels
+    assert fastlm.AVAILABLE
