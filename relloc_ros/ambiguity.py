@@ -366,6 +366,30 @@ def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
     return float(np.vdot(a.R, b.R)) < _TRACE_005 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
 
 
+def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
+    """The distinct finite results, in order of first appearance; of nearby ones (:func:`_distinct`) the lowest NLL.
+
+    Pairwise closeness is computed at once (rotation by ``trace(Ra^T Rb)``, translation by distance).
+    """
+    res = [r for r in results if np.isfinite(r.nll)]
+    if not res:
+        return []
+    Rs = np.stack([r.R for r in res])
+    ts = np.stack([r.t_m for r in res])
+    near = (np.einsum("aij,bij->ab", Rs, Rs) >= _TRACE_005) & (
+        np.linalg.norm(ts[:, None, :] - ts[None, :, :], axis=2) <= 0.05 * length_m)
+    slots: list[int] = []  # index into res of the member kept for each distinct minimum
+    for i, r in enumerate(res):
+        for k, j in enumerate(slots):
+            if near[i, j]:
+                if r.nll < res[j].nll:
+                    slots[k] = i
+                break
+        else:
+            slots.append(i)
+    return [res[j] for j in slots]
+
+
 def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:
     """Refine every start: one scalar LM for a single start, else vectorised over the starts.
 
@@ -414,18 +438,6 @@ def search_candidates(
     the likelihood then has a long curved valley, poses many standard deviations away fit
     the data as well, and the CRLB at the best minimum would be a dishonest covariance.
     """
-    found: list[Refined] = []
-
-    def add(r: Refined) -> None:
-        if not np.isfinite(r.nll):
-            return
-        for i, f in enumerate(found):
-            if not _distinct(r, f, length_m):
-                if r.nll < f.nll:
-                    found[i] = r
-                return
-        found.append(r)
-
     if mirrors:
         # mirror images of the first two starts (the convex answer, the best grid start), refined in the same
         # batch: on 108 s2-s4 windows the same statuses and best NLL as mirroring the two best minima
@@ -433,14 +445,13 @@ def search_candidates(
         planes = (fit_plane(lik.p1), fit_plane(lik.p2))
         starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m, planes)]]
     refined, first = _refine_all(lik, starts, max_iter)
-    for r in refined:
-        add(r)
+    found = _merge_minima(refined, length_m)
     if found:
         best = min(found, key=lambda f: f.nll)
         valley = [p for p in first if np.isfinite(p.nll) and p.nll - best.nll < AMBIGUITY_NATS
                   and _distinct(p, best, length_m) and gaussian_excess_nats(p, best) > AMBIGUITY_NATS]
-        for p in valley:
-            add(p)
+        if valley:
+            found = _merge_minima(found + valley, length_m)
     return Candidates(tuple(_ranked(found)))
 
 
