@@ -283,7 +283,15 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     if not lik.with_bearings and fastlm.AVAILABLE:
         cost = fastlm.grid_range_cost(Rs, np.ascontiguousarray(T), np.ascontiguousarray(p1), np.ascontiguousarray(p2),
                                       np.ascontiguousarray(d), np.ascontiguousarray(var))
-        return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+    else:
+        cost = _grid_cost(lik, Rs, T, p1, p2, var)
+    return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+
+
+def _grid_cost(lik: Likelihood, Rs: np.ndarray, T: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+               var: np.ndarray) -> np.ndarray:
+    """NLL of every grid pose (variances at the measured ranges; bearings when the likelihood has them)."""
+    d = lik.d
     g = p2 @ np.transpose(Rs, (0, 2, 1)) - p1 + T[:, None, :]  # (k, n, 3): R p2_n + t - p1_n
     r = np.sqrt(np.sum(g * g, axis=2))
     cost = 0.5 * np.sum((d - r) ** 2 / var, axis=1)  # range part of the NLL (variance at d)
@@ -292,7 +300,7 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
         ug = lik.u @ np.transpose(Rs, (0, 2, 1))
         c = np.cross(gh, ug)
         cost += 0.5 * np.sum(lik.bw * np.sum(c * c, axis=2) / (lik.eta2 * var), axis=1)
-    return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+    return cost
 
 
 def _grid_normal_equations(
@@ -367,27 +375,19 @@ def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
 
 
 def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
-    """The distinct finite results, in order of first appearance; of nearby ones (:func:`_distinct`) the lowest NLL.
-
-    Pairwise closeness is computed at once (rotation by ``trace(Ra^T Rb)``, translation by distance).
-    """
-    res = [r for r in results if np.isfinite(r.nll)]
-    if not res:
-        return []
-    Rs = np.stack([r.R for r in res])
-    ts = np.stack([r.t_m for r in res])
-    near = (np.einsum("aij,bij->ab", Rs, Rs) >= _TRACE_005) & (
-        np.linalg.norm(ts[:, None, :] - ts[None, :, :], axis=2) <= 0.05 * length_m)
-    slots: list[int] = []  # index into res of the member kept for each distinct minimum
-    for i, r in enumerate(res):
-        for k, j in enumerate(slots):
-            if near[i, j]:
-                if r.nll < res[j].nll:
-                    slots[k] = i
+    """The distinct finite results, in order of first appearance; of nearby ones (:func:`_distinct`) the lowest NLL."""
+    found: list[Refined] = []
+    for r in results:
+        if not np.isfinite(r.nll):
+            continue
+        for i, f in enumerate(found):
+            if not _distinct(r, f, length_m):
+                if r.nll < f.nll:
+                    found[i] = r
                 break
         else:
-            slots.append(i)
-    return [res[j] for j in slots]
+            found.append(r)
+    return found
 
 
 def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:

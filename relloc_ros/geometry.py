@@ -61,6 +61,15 @@ def hat_batch(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def exp_left(w_rad: np.ndarray) -> np.ndarray:
+    """Rodrigues ``exp([w]x)`` of a 3-vector without input validation (inner loops of the polishes and LM)."""
+    th = float(np.sqrt(w_rad @ w_rad))
+    K = np.array([[0.0, -w_rad[2], w_rad[1]], [w_rad[2], 0.0, -w_rad[0]], [-w_rad[1], w_rad[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
 def vee(m: np.ndarray) -> np.ndarray:
     """Inverse of :func:`hat`; raises if ``m`` is not skew-symmetric (tol 1e-9)."""
     a = _as_mat3(m, "m")

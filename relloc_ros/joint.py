@@ -30,7 +30,6 @@ import numpy as np
 from .ambiguity import (
     Certificate,
     certify,
-    length_scale_m,
     rotation_constraint_matrices,
     stack_constraints,
     toa_lifting_constraint_matrices,
@@ -138,14 +137,13 @@ def _angular_rows(p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def _problem(w: Window, noise: NoiseModel) -> _Problem:
-    L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
-    c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
-    p1, p2, d = (w.p1_m - c1) / L_m, (w.p2_m - c2) / L_m, w.d_m / L_m
+    """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.sdr.scale_window`."""
+    sc = scale_window(w)
+    p1, p2, d, L_m = sc.p1, sc.p2, sc.d, sc.length_m
     u = np.asarray(w.u, float)
-    A, b = toa_rows(p1, p2, d)
     var_d = noise.range_var_m2(w.d_m) / L_m**2
     var_q = np.maximum(noise.bearing_var_rad2(w.d_m), 1e-300)
-    rows_toa = np.hstack([A, -b[:, None]]) / np.sqrt(4.0 * d**2 * var_d)[:, None]
+    rows_toa = _toa_base_rows(sc) / np.sqrt(4.0 * d**2 * var_d)[:, None]
     H = _angular_rows(p1, p2, u)
     # |u x h|^2 = h^T [u]x^T [u]x h: the rows [u]x H / (d s_q) carry exactly the tangent residual
     keep = noise.bearing_std_rad(w.d_m) <= BEARING_STD_LIMIT_RAD  # as in the likelihood
@@ -153,7 +151,7 @@ def _problem(w: Window, noise: NoiseModel) -> _Problem:
     Lrows = np.vstack([rows_toa, rows_ang.reshape(-1, 17)])
     scale = float(np.max(np.abs(Lrows))) or 1.0
     Lrows = Lrows / scale
-    return _Problem(Lrows.T @ Lrows, Lrows, c1, c2, L_m)
+    return _Problem(Lrows.T @ Lrows, Lrows, sc.c1, sc.c2, L_m)
 
 
 def linear_aoa_start(w: Window) -> tuple[np.ndarray, np.ndarray]:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fastlm
-from .geometry import hat_batch, project_to_so3, project_to_so3_batch
+from .geometry import exp_left, hat_batch, project_to_so3, project_to_so3_batch
 from .noise import NoiseModel
 from .scenario import Pose, Window
 
@@ -71,15 +71,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
     out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     return out
-
-
-def exp_left(w_rad: np.ndarray) -> np.ndarray:
-    """Rodrigues ``exp([w]x)`` without input validation (inner loops)."""
-    th = float(np.sqrt(w_rad @ w_rad))
-    K = np.array([[0.0, -w_rad[2], w_rad[1]], [w_rad[2], 0.0, -w_rad[0]], [-w_rad[1], w_rad[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
 
 
 def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ from functools import cache
 
 import numpy as np
 
-from .geometry import hat_batch, project_to_so3, so3_log
+from .geometry import exp_left, hat_batch, project_to_so3, so3_log
 from .ipm import DenseSdp
 from .noise import NoiseModel
 from .scenario import Window, validate_window
@@ -301,15 +301,6 @@ def lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return y, J
 
 
-def _exp_fast(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula without validation (hot path of the polish)."""
-    th = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
-
-
 def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss-Newton on SO(3) x R^3; ``residual(R, t) -> (r, J)`` with J over (dtheta, dt)."""
     r, J = residual(R, t)
@@ -319,7 +310,7 @@ def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tu
         H = J.T @ J
         g = J.T @ r
         step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-        R_new, t_new = _exp_fast(step[:3]) @ R, t + step[3:]
+        R_new, t_new = exp_left(step[:3]) @ R, t + step[3:]
         r_new, J_new = residual(R_new, t_new)
         cost_new = float(r_new @ r_new)
         if cost_new <= cost:

@@ -151,28 +151,30 @@ def test_observability_separates_s1_from_s4() -> None:
 
 
 # ------------------------------------------------------------ joint method
-def test_joint_is_not_worse_than_toa_only_at_large_eta() -> None:
-    noise = NoiseModel.from_db(-20, eta=20.0)
-    sc = make_scenario("s3", n_samples=N)
-    rng = np.random.default_rng(12)
-    ej, et = [], []
+def _paired_rot_rmse(name: str, noise: NoiseModel, seed: int, *solvers) -> list[float]:
+    """Rotation RMSE (rad) of each ``solver(w) -> WindowResult`` over the same 8 seeded windows."""
+    sc = make_scenario(name, n_samples=N)
+    rng = np.random.default_rng(seed)
+    errs = [[] for _ in solvers]
     for _ in range(8):
         w = simulate(sc, noise, rng)
-        ej.append(np.linalg.norm(solve_window(JOINT_METHOD, w, noise).pose.phi_rad - sc.pose.phi_rad))
-        et.append(np.linalg.norm(solve_window("sdr_toa", _toa_only(w), noise).pose.phi_rad - sc.pose.phi_rad))
-    assert np.sqrt(np.mean(np.square(ej))) <= 1.02 * np.sqrt(np.mean(np.square(et)))
+        for e, solve in zip(errs, solvers, strict=True):
+            e.append(np.linalg.norm(solve(w).pose.phi_rad - sc.pose.phi_rad))
+    return [float(np.sqrt(np.mean(np.square(e)))) for e in errs]
+
+
+def test_joint_is_not_worse_than_toa_only_at_large_eta() -> None:
+    noise = NoiseModel.from_db(-20, eta=20.0)
+    joint, toa = _paired_rot_rmse("s3", noise, 12, lambda w: solve_window(JOINT_METHOD, w, noise),
+                                  lambda w: solve_window("sdr_toa", _toa_only(w), noise))
+    assert joint <= 1.02 * toa
 
 
 def test_joint_beats_paper_toa_aoa_at_moderate_eta() -> None:
     noise = NoiseModel.from_db(-20, eta=3.0)
-    sc = make_scenario("s4", n_samples=N)
-    rng = np.random.default_rng(13)
-    ej, ep = [], []
-    for _ in range(8):
-        w = simulate(sc, noise, rng)
-        ej.append(np.linalg.norm(solve_window(JOINT_METHOD, w, noise).pose.phi_rad - sc.pose.phi_rad))
-        ep.append(np.linalg.norm(solve_window("sdr_toa_aoa", w, noise, refine=False).pose.phi_rad - sc.pose.phi_rad))
-    assert np.sqrt(np.mean(np.square(ej))) < np.sqrt(np.mean(np.square(ep)))
+    joint, paper = _paired_rot_rmse("s4", noise, 13, lambda w: solve_window(JOINT_METHOD, w, noise),
+                                    lambda w: solve_window("sdr_toa_aoa", w, noise, refine=False))
+    assert joint < paper
 
 
 # --------------------------------------------------------------- pipeline API
