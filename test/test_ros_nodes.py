@@ -58,6 +58,15 @@ def _params(**kw) -> list[Parameter]:
     return [Parameter(k, value=v) for k, v in kw.items()]
 
 
+def _sim_and_estimator(make, ns: str, sim: dict, est: dict):
+    """A simulator and an estimator in ``ns``, the estimator started at the simulator's initial positions."""
+    sim_node = make(SimulatorNode, namespace=ns, parameter_overrides=_params(**sim))
+    p1_0, p2_0 = sim_node.initial_positions_m
+    est_node = make(EstimatorNode, namespace=ns, parameter_overrides=_params(
+        **est, p1_initial_m=[float(x) for x in p1_0], p2_initial_m=[float(x) for x in p2_0]))
+    return sim_node, est_node
+
+
 class Collector(Node):
     """Subscribes to relative_pose, ground_truth and /diagnostics."""
 
@@ -158,13 +167,10 @@ def _check_pose(msg: PoseWithCovarianceStamped, truth_pose, frame: str = "map") 
 def test_simulator_to_estimator_pose_within_covariance(rig, spin_until, traj, method, qos):
     executor, make = rig
     ns, n_win, windows = _namespace(), 50, 2
-    sim = make(SimulatorNode, namespace=ns, parameter_overrides=_params(
-        trajectory=traj, samples=n_win * windows, speedup=20.0, seed=3, wait_for_subscribers=1,
-        with_bearings=method == "sdr_toa_aoa"))
-    p1_0, p2_0 = sim.initial_positions_m
-    est = make(EstimatorNode, namespace=ns, parameter_overrides=_params(
-        method=method, window_size=n_win, p1_initial_m=[float(x) for x in p1_0],
-        p2_initial_m=[float(x) for x in p2_0], qos_reliability=qos, queue_size=4))
+    sim, est = _sim_and_estimator(
+        make, ns, dict(trajectory=traj, samples=n_win * windows, speedup=20.0, seed=3, wait_for_subscribers=1,
+                       with_bearings=method == "sdr_toa_aoa"),
+        dict(method=method, window_size=n_win, qos_reliability=qos, queue_size=4))
     col = Collector(executor.context, ns)
     executor.add_node(col)
 
@@ -313,12 +319,9 @@ def test_ambiguous_window_publishes_no_pose_and_lists_candidates(rig, spin_until
     """s4 TOA-only is a mirror by nature: nothing on relative_pose, both candidates in diagnostics."""
     executor, make = rig
     ns = _namespace()
-    sim = make(SimulatorNode, namespace=ns, parameter_overrides=_params(
-        trajectory="s4", samples=25, speedup=20.0, wait_for_subscribers=1, with_bearings=False))
-    p1_0, p2_0 = sim.initial_positions_m
-    est = make(EstimatorNode, namespace=ns, parameter_overrides=_params(
-        window_size=25, method="sdr_toa", p1_initial_m=[float(x) for x in p1_0],
-        p2_initial_m=[float(x) for x in p2_0]))
+    _, est = _sim_and_estimator(
+        make, ns, dict(trajectory="s4", samples=25, speedup=20.0, wait_for_subscribers=1, with_bearings=False),
+        dict(window_size=25, method="sdr_toa"))
     col = Collector(executor.context, ns)
     executor.add_node(col)
     try:
@@ -337,11 +340,9 @@ def test_ambiguous_window_publishes_no_pose_and_lists_candidates(rig, spin_until
 def test_unobservable_window_publishes_no_pose(rig, spin_until):
     executor, make = rig
     ns = _namespace()
-    sim = make(SimulatorNode, namespace=ns, parameter_overrides=_params(
-        trajectory="s1", samples=20, speedup=20.0, wait_for_subscribers=1, with_bearings=False))
-    p1_0, p2_0 = sim.initial_positions_m
-    est = make(EstimatorNode, namespace=ns, parameter_overrides=_params(
-        window_size=20, p1_initial_m=[float(x) for x in p1_0], p2_initial_m=[float(x) for x in p2_0]))
+    _, est = _sim_and_estimator(
+        make, ns, dict(trajectory="s1", samples=20, speedup=20.0, wait_for_subscribers=1, with_bearings=False),
+        dict(window_size=20))
     col = Collector(executor.context, ns)
     executor.add_node(col)
     try:
