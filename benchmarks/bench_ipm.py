@@ -7,7 +7,9 @@ tolerance, the same cost matrices go to both solvers:
 - tol 1e-9: the final pass (weights from the first pass's Clarabel estimate, as ``sdr`` does).
 
 Clarabel runs as the package calls it in the polished pipeline (``precise=False``); DenseSdp
-with its defaults for TOA and ``start=1.0, step_fraction=0.98`` for TOA-AOA. Times are wall
+with its defaults for TOA and ``start=1.0, step_fraction=0.98`` for TOA-AOA, once with its
+iterations in the compiled kernel (``relloc_ros.fastipm``, the default with numba) and once in
+the numpy loop (``compiled=False``, the path without numba). Times are wall
 times of the ``solve`` call; each solver makes ``--repeat`` passes over all windows, the best
 pass per window is kept (other load on the machine out), then median / p95 over the windows;
 the first pass alone is printed too. Differences ("normalised"): relative cost
@@ -38,11 +40,12 @@ TOLS = (1e-4, 1e-9)
 
 @dataclass(frozen=True)
 class Problem:
-    """A structure under test: the Clarabel one, the dense one, and per window the two cost matrices."""
+    """A structure under test: the Clarabel one, the dense one (compiled and numpy loops), per window two costs."""
 
     name: str
     clarabel: SdpStructure
     dense: DenseSdp
+    dense_numpy: DenseSdp
     costs: Callable[[Window, NoiseModel], tuple[np.ndarray, np.ndarray]]
 
 
@@ -88,7 +91,7 @@ def _spread(x: np.ndarray) -> str:
 def _times(name: str, t: np.ndarray) -> str:
     ms = 1e3
     best = t.min(axis=0)
-    return (f"  {name:9s} median {np.median(best) * ms:6.3f} ms  p95 {np.percentile(best, 95) * ms:6.3f} ms"
+    return (f"  {name:10s} median {np.median(best) * ms:6.3f} ms  p95 {np.percentile(best, 95) * ms:6.3f} ms"
             f"   (single pass: median {np.median(t[0]) * ms:6.3f} ms  p95 {np.percentile(t[0], 95) * ms:6.3f} ms)")
 
 
@@ -96,6 +99,7 @@ def report(problem: Problem, tol: float, Ds: list[np.ndarray], repeat: int) -> N
     """Time both solvers on the cost matrices and print the block of one structure and tolerance."""
     cl, t_cl = passes(lambda D: problem.clarabel.solve(D, tol=tol, precise=False), Ds, repeat)
     ip, t_ip = passes(lambda D: problem.dense.solve(D, tol=tol), Ds, repeat)
+    npy, t_np = passes(lambda D: problem.dense_numpy.solve(D, tol=tol), Ds, repeat)
     scale = np.array([np.max(np.abs(D)) for D in Ds])
     c_cl, c_ip = np.array([s.cost for s in cl]), np.array([s.cost for s in ip])
     dX = np.array([np.max(np.abs(a.X - c.X)) / np.max(np.abs(c.X)) for a, c in zip(ip, cl, strict=True)])
@@ -104,7 +108,11 @@ def report(problem: Problem, tol: float, Ds: list[np.ndarray], repeat: int) -> N
     print(f"{problem.name}  tol {tol:g}  ({len(Ds)} windows, m = {problem.dense.m_eq}, rank {problem.dense.rank})")
     print(f"  time/solve, best of {repeat} passes per window:")
     print(_times("Clarabel", t_cl))
-    print(_times("DenseSdp", t_ip))
+    print(_times("DenseSdp", t_ip) + ("" if problem.dense.compiled else "  [numba unavailable: numpy loop]"))
+    print(_times("numpy loop", t_np))
+    print(f"  ratio numpy loop/compiled kernel: of the medians"
+          f" {np.median(t_np.min(axis=0)) / np.median(t_ip.min(axis=0)):.2f}x; max |dX| between them"
+          f" {max(np.max(np.abs(a.X - b.X)) for a, b in zip(ip, npy, strict=True)):.2e}")
     print(f"  ratio Clarabel/DenseSdp: of the medians {np.median(t_cl.min(axis=0)) / np.median(t_ip.min(axis=0)):.2f}x,"
           f" per window median {np.median(ratio):.2f}x (min {ratio.min():.2f}x)")
     print(f"  iterations  Clarabel {_spread(it_cl)}   DenseSdp {_spread(it_ip)}"
@@ -127,6 +135,7 @@ def run(problem: Problem, windows: list[Window], noise: NoiseModel, repeat: int)
         Ds = [c[k] for c in costs]
         problem.clarabel.solve(Ds[0], tol=tol, precise=False)  # build the cached solver
         problem.dense.solve(Ds[0], tol=tol)
+        problem.dense_numpy.solve(Ds[0], tol=tol)
         report(problem, tol, Ds, repeat)
 
 
@@ -144,9 +153,11 @@ def main() -> None:
     aoa_cons = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
     print(f"s3, N = 25, -20 dB, eta 0.3, seed {args.seed}\n")
     for problem in (
-        Problem("TOA 17x17", sdr.toa_structure("tight", "clarabel"), DenseSdp(17, toa_cons), toa_costs),
+        Problem("TOA 17x17", sdr.toa_structure("tight", "clarabel"), DenseSdp(17, toa_cons),
+                DenseSdp(17, toa_cons, compiled=False), toa_costs),
         Problem("TOA-AOA 10x10", sdr.aoa_structure("tight", "clarabel"),
-                DenseSdp(10, aoa_cons, start=1.0, step_fraction=0.98), aoa_costs),
+                DenseSdp(10, aoa_cons, start=1.0, step_fraction=0.98),
+                DenseSdp(10, aoa_cons, start=1.0, step_fraction=0.98, compiled=False), aoa_costs),
     ):
         run(problem, windows, noise, args.repeat)
 

@@ -26,6 +26,10 @@ all cases tried and 1e-11 in most. Below that, and on degenerate windows (s1, s4
 % of the cases (Clarabel: likewise), the iterates stall and the last positive definite iterate is
 returned as "AlmostSolved" if within :data:`ALMOST_TOL`.
 
+Speed: with numba the iterations run in the compiled twin :func:`relloc_ros.fastipm.ipm_loop`
+(``compiled=True``, the default when numba is available); the numpy loop below stays the reference
+and the path without numba.
+
 Thread safety: ``solve`` only reads the precomputed arrays; instances can be shared.
 """
 
@@ -36,6 +40,7 @@ import time
 import numpy as np
 from scipy.linalg import lapack
 
+from . import fastipm, fastlm
 from .sdp import Monomials, SdpError, SdpSolution
 
 __all__ = ["DenseSdp", "constraint_matrices", "reduce_constraints", "MAX_ITER", "ALMOST_TOL"]
@@ -129,6 +134,8 @@ class DenseSdp:
         step_fraction: fraction of the step to the PSD boundary.
             The defaults (0.5, 0.95) are the fastest on the 17 x 17 TOA SDP; the 10 x 10 TOA-AOA
             SDP needs fewer iterations with (1.0, 0.98).
+        compiled: run the iterations in the numba kernel :func:`relloc_ros.fastipm.ipm_loop`
+            (default: when numba is available, :data:`relloc_ros.fastlm.AVAILABLE`); False: the numpy loop.
 
     Attributes:
         n: matrix size.
@@ -147,6 +154,7 @@ class DenseSdp:
         *,
         start: float = START,
         step_fraction: float = STEP_FRACTION,
+        compiled: bool | None = None,
     ) -> None:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -167,6 +175,7 @@ class DenseSdp:
         r = Q.shape[0]
         self.rank = r
         self._Q2 = np.ascontiguousarray(Q.reshape(r * n, n))  # vertical stack Q_1; Q_2; ...
+        self._Qh = np.ascontiguousarray(Q.transpose(1, 0, 2).reshape(n, r * n))  # horizontal [Q_1 Q_2 ...]
         self._A = np.ascontiguousarray(Q.reshape(r, n * n))  # A(X) = A @ vec(X)
         self._At = np.ascontiguousarray(self._A.T)  # A^T(y) = At @ y
         self._b = b
@@ -174,6 +183,7 @@ class DenseSdp:
         self._eye = np.eye(n)
         lwork, liwork, _ = lapack.dsyevr_lwork(n)
         self._lwork = (int(lwork), int(liwork))
+        self.compiled = fastlm.AVAILABLE if compiled is None else bool(compiled) and fastlm.AVAILABLE
 
     # ------------------------------------------------------------ interface
     def solve(
@@ -217,7 +227,7 @@ class DenseSdp:
         scale = float(np.max(np.abs(D))) or 1.0
         Dn = 0.5 * (D + D.T) / scale
         t0 = time.perf_counter()
-        X, y, iters, status = self._ipm(Dn, tol)
+        X, y, iters, status = self._ipm_compiled(Dn, tol) if self.compiled else self._ipm(Dn, tol)
         elapsed = time.perf_counter() - t0
         return SdpSolution(X, status, elapsed, iters, (self._back @ y) * scale, float(np.vdot(D, X)))
 
@@ -235,6 +245,16 @@ class DenseSdp:
             abs(pobj - dobj) / den,
             float(np.vdot(X, Z)) / den,
         )
+
+    def _ipm_compiled(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
+        """:meth:`_ipm` through the compiled kernel :func:`relloc_ros.fastipm.ipm_loop` (same algorithm)."""
+        code, X, y, it, gX, gZ, gy, g_it = fastipm.ipm_loop(
+            np.ascontiguousarray(Dn), self._A, self._At, self._Q2, self._Qh, self._b, tol, self._start,
+            self._fraction, MAX_ITER, SIGMA_START, SIGMA_MIN, SIGMA_MAX, DIVERGED, REFINE_GAP, REFINE_FRACTION,
+            STUCK_ITERS, self._abstol, *self._lwork)
+        if code == fastipm.SOLVED:
+            return X, y, it, "Solved"
+        return self._stalled(Dn, (gX, gZ, gy, g_it), tol, fastipm.REASONS[code])
 
     def _ipm(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
         """Iterate from ``X = Z = start I``, ``y = 0``; returns ``(X, y, iterations, status)``.

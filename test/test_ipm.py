@@ -15,9 +15,9 @@ from functools import cache
 import numpy as np
 import pytest
 
-from relloc_ros import sdr
+from relloc_ros import fastlm, sdr
 from relloc_ros.geometry import rotation_angle_rad
-from relloc_ros.ipm import DenseSdp, constraint_matrices, reduce_constraints
+from relloc_ros.ipm import ALMOST_TOL, DenseSdp, constraint_matrices, reduce_constraints
 from relloc_ros.noise import NoiseModel
 from relloc_ros.scenario import Window, make_scenario, simulate
 from relloc_ros.sdp import SdpError
@@ -26,14 +26,18 @@ TOA_CONS = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("
 AOA_CONS = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
 
 
-@cache
-def toa_dense() -> DenseSdp:
-    return DenseSdp(17, TOA_CONS)
+#: Both iteration loops: the numpy one (the reference, and the path without numba) and the compiled kernel.
+LOOPS = [False, pytest.param(True, marks=pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed"))]
 
 
 @cache
-def aoa_dense() -> DenseSdp:
-    return DenseSdp(10, AOA_CONS, start=1.0, step_fraction=0.98)
+def toa_dense(compiled: bool | None = None) -> DenseSdp:
+    return DenseSdp(17, TOA_CONS, compiled=compiled)
+
+
+@cache
+def aoa_dense(compiled: bool | None = None) -> DenseSdp:
+    return DenseSdp(10, AOA_CONS, start=1.0, step_fraction=0.98, compiled=compiled)
 
 
 @cache
@@ -79,13 +83,14 @@ def test_constraint_rank() -> None:
     assert (aoa_dense().m_eq, aoa_dense().rank) == (sdr.aoa_structure("tight").m_eq, 21) == (31, 21)
 
 
+@pytest.mark.parametrize("compiled", LOOPS)
 @pytest.mark.parametrize("kind", sorted(CASES))
 @pytest.mark.parametrize("seed", [0, 1])
-def test_matches_clarabel_at_package_tolerance(kind: str, seed: int) -> None:
+def test_matches_clarabel_at_package_tolerance(kind: str, seed: int, compiled: bool) -> None:
     dense, clarabel, cons, n, cost = CASES[kind]
     D = cost(noisy_window(seed))
     for tol in (1e-4, 1e-9):
-        sol = dense().solve(D, tol=tol)
+        sol = dense(compiled).solve(D, tol=tol)
         ref = clarabel("tight").solve(D, tol=tol)
         assert sol.status == "Solved"
         # each answer is within ~tol of the optimum in units of max|D| (Clarabel measures it its own way)
@@ -106,29 +111,31 @@ def test_matches_clarabel_to_1e6_when_tight(kind: str) -> None:
         check_solution(sol, D, cons, n)
 
 
+@pytest.mark.parametrize("compiled", LOOPS)
 @pytest.mark.parametrize("name", ["s2", "s3"])
-def test_noise_free_is_rank_one_and_recovers_rotation(name: str) -> None:
+def test_noise_free_is_rank_one_and_recovers_rotation(name: str, compiled: bool) -> None:
     scenario = make_scenario(name, phi_rad=np.array([-0.5, 0.4, 1.0]), n_samples=25)
     w = simulate(scenario, None)
     D = toa_cost(w)
-    sol = toa_dense().solve(D, tol=1e-12)  # below the accuracy floor: usually "AlmostSolved" (the last PD iterate)
+    sol = toa_dense(compiled).solve(D, tol=1e-12)  # below the accuracy floor: often "AlmostSolved" (last PD iterate)
     assert sol.status in ("Solved", "AlmostSolved")
     R, _, ratio = sdr._extract(sol)
     assert ratio < 1e-6
     assert rotation_angle_rad(R, scenario.pose.R) < 1e-5
     # at the package tolerance the relaxation is rank one to ~1e-5 only (Clarabel likewise)
-    R9, _, ratio9 = sdr._extract(toa_dense().solve(D, tol=1e-9))
+    R9, _, ratio9 = sdr._extract(toa_dense(compiled).solve(D, tol=1e-9))
     assert ratio9 < 1e-4
     assert rotation_angle_rad(R9, scenario.pose.R) < 1e-3
 
 
+@pytest.mark.parametrize("compiled", LOOPS)
 @pytest.mark.parametrize("seed", range(3))
-def test_trace_constraint_gives_smallest_eigenvalue(seed: int) -> None:
+def test_trace_constraint_gives_smallest_eigenvalue(seed: int, compiled: bool) -> None:
     rng = np.random.default_rng(seed)
     n = 6
     B = rng.standard_normal((n, n))
     D = B + B.T
-    sdp = DenseSdp(n, [({(i, i): 1.0 for i in range(n)}, 1.0)])
+    sdp = DenseSdp(n, [({(i, i): 1.0 for i in range(n)}, 1.0)], compiled=compiled)
     sol = sdp.solve(D)
     lam, V = np.linalg.eigh(D)
     assert sol.status == "Solved"
@@ -137,11 +144,12 @@ def test_trace_constraint_gives_smallest_eigenvalue(seed: int) -> None:
     assert np.max(np.abs(sol.X - np.outer(V[:, 0], V[:, 0]))) < 1e-4
 
 
-def test_redundant_constraints_are_dropped_consistently() -> None:
+@pytest.mark.parametrize("compiled", LOOPS)
+def test_redundant_constraints_are_dropped_consistently(compiled: bool) -> None:
     # tr X = 1 given three times (scaled): rank one, multipliers spread by minimum norm
     n = 4
     cons = [({(i, i): s for i in range(n)}, s) for s in (1.0, 2.0, -1.0)] + [({(0, 1): 1.0}, 0.0)]
-    sdp = DenseSdp(n, cons)
+    sdp = DenseSdp(n, cons, compiled=compiled)
     assert sdp.rank == 2
     D = np.diag([3.0, 1.0, 2.0, 5.0])
     sol = sdp.solve(D)
@@ -190,9 +198,10 @@ def test_bad_input_raises() -> None:
         [({(0, 1): 1.0}, 3.0), ({(0, 0): 1.0}, 1.0), ({(1, 1): 1.0}, 1.0)],  # |X_01| > sqrt(X_00 X_11)
     ],
 )
-def test_infeasible_problem_raises_sdp_error(cons) -> None:
+@pytest.mark.parametrize("compiled", LOOPS)
+def test_infeasible_problem_raises_sdp_error(cons, compiled: bool) -> None:
     with np.errstate(all="raise"), pytest.raises(SdpError):
-        DenseSdp(2, cons).solve(np.eye(2))
+        DenseSdp(2, cons, compiled=compiled).solve(np.eye(2))
 
 
 def test_scale_and_symmetric_part() -> None:
@@ -208,3 +217,28 @@ def test_scale_and_symmetric_part() -> None:
     asym = sdp.solve(D + skew - skew.T, tol=1e-9)
     assert np.allclose(asym.X, base.X)
     assert asym.cost == pytest.approx(base.cost, rel=1e-9)
+
+
+@pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed")
+@pytest.mark.parametrize("kind", sorted(CASES))
+def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
+    """Same algorithm: the same status, cost to the tolerance and (tight windows) the same X, on s1-s4.
+
+    On the degenerate s1 / s4 windows the iterates may stall near 1e-9 in one loop and not the
+    other (rounding): both must then be within the "AlmostSolved" tolerance.
+    """
+    dense, _, _, n, cost = CASES[kind]
+    assert dense(True).compiled and not dense(False).compiled
+    noise = NoiseModel.from_db(-20.0, eta=0.3)
+    for name in ("s1", "s2", "s3", "s4"):
+        rng = np.random.default_rng(7)
+        for _ in range(3):
+            D = cost(simulate(make_scenario(name, n_samples=25), noise, rng))
+            for tol in (1e-4, 1e-9):
+                a, b = dense(False).solve(D, tol=tol), dense(True).solve(D, tol=tol)
+                stalled = "AlmostSolved" in (a.status, b.status)
+                assert a.status == b.status or (stalled and name in ("s1", "s4"))
+                assert stalled or abs(a.iterations - b.iterations) <= 2
+                assert abs(a.cost - b.cost) < 20 * (ALMOST_TOL if stalled else tol) * np.max(np.abs(D))
+                if tol == 1e-9 and name == "s3":  # a unique, rank-one optimum
+                    assert np.max(np.abs(a.X - b.X)) < 1e-4

@@ -34,7 +34,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import fastlm, pipeline
+from .. import fastipm, fastlm, pipeline
 from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
@@ -260,8 +260,9 @@ class EstimatorNode(Node):
         )
 
     def _work(self) -> None:
+        fastipm.warm_up()  # compile (or load) the SDP kernel while the first window fills
         if self._method in ("sdr_toa", "sdr_toa_raw"):
-            fastlm.warm_up()  # compile the TOA-only kernels while the first window fills
+            fastlm.warm_up()  # and the TOA-only kernels
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
