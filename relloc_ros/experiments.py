@@ -36,6 +36,7 @@ from .montecarlo import Cell, CellResult, MonteCarlo, MonteCarloError, available
 from .noise import NoiseModel
 from .scenario import TRAJECTORIES, make_scenario
 from .sdr import METHODS as SDR_METHODS
+from .sdr import SOLVERS
 
 __all__ = [
     "ExperimentError",
@@ -62,7 +63,7 @@ METHOD_LABELS = {"sdr_toa_raw": "SDR-TOA-RAW", "sdr_toa": "SDR-TOA", "sdr_toa_ao
 CRLB_METHODS = ("crlb_toa", "crlb_toa_aoa")
 
 SWEEP_COLUMNS = (
-    "figure", "trajectory", "kind", "method", "variant", "level_db", "range_std_m", "eta", "mu", "d_ref_m",
+    "figure", "trajectory", "kind", "method", "variant", "solver", "level_db", "range_std_m", "eta", "mu", "d_ref_m",
     "n_samples", "runs", "failures", "rmse_phi_rad", "rmse_t_m", "rmse_angle_rad", "median_phi_rad",
     "median_t_m", "mean_solve_ms",
 )  # fmt: skip
@@ -98,6 +99,7 @@ class Settings:
     n_min: int = 25
     n_max: int = 50
     paper_faithful: bool = False
+    solver: str = "dense"
     cache: bool = True
     quiet: bool = False
     chunk_runs: int = 50
@@ -121,6 +123,8 @@ class Settings:
             raise ExperimentError(str(exc)) from exc
         if not self.methods:
             raise ExperimentError("no methods given")
+        if self.solver not in SOLVERS:
+            raise ExperimentError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         if not MIN_SAMPLES <= self.samples:
             raise ExperimentError(f"samples must be >= {MIN_SAMPLES}, got {self.samples}")
         if not MIN_SAMPLES <= self.n_min <= self.n_max:
@@ -144,6 +148,11 @@ class Settings:
         """``"paper"`` (paper constraints, no polish) or ``"ours"``."""
         return "paper" if self.paper_faithful else "ours"
 
+    @property
+    def label(self) -> str:
+        """The variant for titles, with the SDP solver when it is not the default."""
+        return self.variant if self.solver == "dense" else f"{self.variant}, {self.solver} SDP"
+
     def noise(self, level_db: float, eta: float | None = None) -> NoiseModel:
         """Noise model at a level (dB) and eta (default ``self.eta``)."""
         return NoiseModel.from_db(level_db, mu=self.mu, d_ref_m=self.d_ref_m, eta=self.eta if eta is None else eta)
@@ -151,7 +160,7 @@ class Settings:
     def cell(self, trajectory: str, method: str, level_db: float, eta: float | None = None) -> Cell:
         """The Monte Carlo cell of a setting."""
         return Cell(trajectory, method, level_db, self.eta if eta is None else eta, self.mu, self.d_ref_m,
-                    self.samples, self.runs, self.seed, self.variant)
+                    self.samples, self.runs, self.seed, self.variant, self.solver)
 
     def monte_carlo(self) -> MonteCarlo:
         """A driver on ``<out>/cache`` (or without cache)."""
@@ -210,8 +219,8 @@ def _estimator_row(figure: str, res: CellResult) -> dict:
     ok = np.isfinite(res.err_phi_rad)
     return {
         "figure": figure, "trajectory": c.trajectory, "kind": "estimator", "method": c.method, "variant": c.variant,
-        "level_db": c.level_db, "range_std_m": math.sqrt(c.noise.kappa_m2), "eta": c.eta, "mu": c.mu,
-        "d_ref_m": c.d_ref_m, "n_samples": c.n_samples, "runs": c.runs, "failures": res.failures,
+        "solver": c.solver, "level_db": c.level_db, "range_std_m": math.sqrt(c.noise.kappa_m2), "eta": c.eta,
+        "mu": c.mu, "d_ref_m": c.d_ref_m, "n_samples": c.n_samples, "runs": c.runs, "failures": res.failures,
         "rmse_phi_rad": res.rmse_phi_rad, "rmse_t_m": res.rmse_t_m, "rmse_angle_rad": res.rmse_angle_rad,
         "median_phi_rad": float(np.median(res.err_phi_rad[ok])) if ok.any() else math.nan,
         "median_t_m": float(np.median(res.err_t_m[ok])) if ok.any() else math.nan,
@@ -232,7 +241,7 @@ def _crlb_rows(figure: str, s: Settings, trajectory: str, level_db: float, eta: 
         phi, t = _crlb_values(s, trajectory, level_db, eta, s.samples, bearings)
         rows.append({
             "figure": figure, "trajectory": trajectory, "kind": "crlb", "method": method, "variant": "",
-            "level_db": float(level_db), "range_std_m": math.sqrt(s.noise(level_db).kappa_m2),
+            "solver": "", "level_db": float(level_db), "range_std_m": math.sqrt(s.noise(level_db).kappa_m2),
             "eta": float(eta) if bearings else None, "mu": s.mu, "d_ref_m": s.d_ref_m, "n_samples": s.samples,
             "runs": 0, "failures": 0, "rmse_phi_rad": phi, "rmse_t_m": t, "rmse_angle_rad": math.nan,
             "median_phi_rad": math.nan, "median_t_m": math.nan, "mean_solve_ms": math.nan,
@@ -373,7 +382,7 @@ def fig3(s: Settings) -> FigureOutput:
     s.out.mkdir(parents=True, exist_ok=True)
     png, csv_path = s.out / "fig3.png", s.out / "fig3.csv"
     title = (f"Fig. 3: RMSE vs noise level (kappa = 10^(L/10) m^2, mu = {s.mu:g}), eta = {s.eta:g}, "
-             f"N = {s.samples}, {s.runs} runs, {s.variant}")
+             f"N = {s.samples}, {s.runs} runs, {s.label}")
     _sweep_figure(rows, s.trajectories, "level_db", "noise level L (dB)", s.levels_db, False, title, png)
     _write_csv(csv_path, SWEEP_COLUMNS, rows)
     summary = s.out / "fig3_summary.md"
@@ -406,7 +415,7 @@ def fig4(s: Settings) -> FigureOutput:
     s.out.mkdir(parents=True, exist_ok=True)
     png, csv_path = s.out / "fig4.png", s.out / "fig4.csv"
     title = (f"Fig. 4: RMSE vs eta (sigma_q = eta sigma_d) at {lv:+g} dB, N = {s.samples}, {s.runs} runs, "
-             f"{s.variant}; TOA does not depend on eta (flat)")
+             f"{s.label}; TOA does not depend on eta (flat)")
     _sweep_figure(rows, s.trajectories, "eta", "eta (rad/m)", s.etas, True, title, png)
     _write_csv(csv_path, SWEEP_COLUMNS, rows)
     summary = s.out / "fig4_summary.md"
@@ -481,7 +490,7 @@ PAPER_MINUS20 = {  # Section 5.2: TOA -> TOA-AOA at -20 dB, N = 25
 
 def fig3_summary(rows: list[dict], s: Settings, level_db: float = -20.0) -> str:
     """Markdown: the paper's -20 dB numbers vs ours vs the CRLB, and the trajectory ranking."""
-    lines = [f"# Fig. 3 at {level_db:+g} dB, N = {s.samples}, eta = {s.eta:g}, {s.runs} runs ({s.variant})", "",
+    lines = [f"# Fig. 3 at {level_db:+g} dB, N = {s.samples}, eta = {s.eta:g}, {s.runs} runs ({s.label})", "",
              "| traj | quantity | paper TOA -> TOA-AOA | ours " + " / ".join(s.methods) +
              " | CRLB TOA -> TOA-AOA |", "|---|---|---|---|---|"]
     for tr in s.trajectories:
@@ -555,7 +564,7 @@ def lever_arm_lines(s: Settings, level_db: float) -> list[str]:
 
 def fig4_summary(rows: list[dict], s: Settings) -> str:
     """Markdown: per trajectory, the smallest eta where TOA-AOA is worse than TOA."""
-    lines = [f"# Fig. 4 at {s.fig4_level_db:+g} dB, N = {s.samples}, {s.runs} runs ({s.variant})", "",
+    lines = [f"# Fig. 4 at {s.fig4_level_db:+g} dB, N = {s.samples}, {s.runs} runs ({s.label})", "",
              "| traj | TOA method | TOA-AOA method | first eta with TOA-AOA RMSE(phi) > TOA | same for RMSE(t) |",
              "|---|---|---|---|---|"]
     toa = [m for m in _fig4_methods(s.methods) if not uses_bearings(m)]
@@ -607,6 +616,8 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--n-min", type=int, default=d.n_min, help="smallest N of Fig. 5")
     common.add_argument("--n-max", type=int, default=d.n_max, help="largest N of Fig. 5")
     common.add_argument("--paper-faithful", action="store_true", help="paper's constraints, no Gauss-Newton polish")
+    common.add_argument("--solver", choices=SOLVERS, default=d.solver,
+                        help="SDP back end of the SDR methods (clarabel: the reference solver)")
     common.add_argument("--no-cache", action="store_true", help="do not read or write <out>/cache")
     common.add_argument("--chunk", type=int, default=d.chunk_runs, help="runs per parallel task")
     common.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -623,8 +634,8 @@ def settings_from_args(a: argparse.Namespace) -> Settings:
     return Settings(out=a.out, runs=a.runs, seed=a.seed, jobs=a.jobs, methods=a.methods, samples=a.samples,
                     trajectories=a.trajectories, levels_db=a.levels, etas=a.etas, eta=a.eta, mu=a.mu,
                     d_ref_m=a.d_ref, fig4_level_db=a.fig4_level, fig5_level_db=a.fig5_level, n_min=a.n_min,
-                    n_max=a.n_max, paper_faithful=a.paper_faithful, cache=not a.no_cache, quiet=a.quiet,
-                    chunk_runs=a.chunk)
+                    n_max=a.n_max, paper_faithful=a.paper_faithful, solver=a.solver, cache=not a.no_cache,
+                    quiet=a.quiet, chunk_runs=a.chunk)
 
 
 RUNNERS = {"fig2": fig2, "fig3": fig3, "fig4": fig4, "fig5": fig5}

@@ -17,7 +17,7 @@ methods see identical ranges for every ``eta`` and a TOA cell is shared by all
 ``eta`` values (its cache key drops ``eta`` too).
 
 Cache: one ``.npz`` per cell under ``cache_dir`` holding the per-run arrays and
-the JSON key (trajectory, method, noise, N, runs, seed, variant, and a code
+the JSON key (trajectory, method, noise, N, runs, seed, variant, SDP solver, and a code
 version that includes a digest of the core sources, so a changed estimator or
 scenario never reuses stale numbers);
 a key mismatch or a corrupt file is recomputed. Files are written atomically,
@@ -52,7 +52,7 @@ from .geometry import rotation_angle_rad, so3_log
 from .noise import NoiseModel
 from .scenario import Scenario, Window, make_scenario, simulate
 from .sdr import METHODS as SDR_METHODS
-from .sdr import estimate
+from .sdr import SOLVERS, estimate
 
 __all__ = [
     "CODE_VERSION",
@@ -93,8 +93,8 @@ class MonteCarloError(ValueError):
 
 
 # ------------------------------------------------------------------ methods
-def _sdr_method(method: str, constraints: str, polish: bool, w: Window, noise: NoiseModel):
-    e = estimate(method, w, noise, constraints=constraints, polish=polish)
+def _sdr_method(method: str, constraints: str, polish: bool, solver: str, w: Window, noise: NoiseModel):
+    e = estimate(method, w, noise, constraints=constraints, polish=polish, solver=solver)
     return e.R, e.t_m
 
 
@@ -113,22 +113,30 @@ def _pipeline_methods() -> tuple[str, ...]:
     return tuple(m for m in PIPELINE_METHODS if m not in SDR_METHODS)
 
 
-def method_registry(variant: str = "ours") -> dict[str, MethodFn]:
+def method_registry(variant: str = "ours", solver: str = "dense") -> dict[str, MethodFn]:
     """Estimators by name: the three SDR methods plus any extra ``pipeline.PIPELINE_METHODS``.
 
     ``variant="ours"`` is the tight constraint set with Gauss-Newton polish;
     ``"paper"`` the paper's constraints without polish (extra pipeline methods get the paper's constraints).
+    ``solver``: the SDP back end of the SDR methods (:data:`relloc_ros.sdr.SOLVERS`: "dense", the
+    package's interior-point solver, or "clarabel", the reference); the pipeline methods use the default.
 
     Raises:
-        MonteCarloError: unknown variant.
+        MonteCarloError: unknown variant or solver.
     """
     if variant not in VARIANTS:
         raise MonteCarloError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    _check_solver(solver)
     constraints, polish = ("tight", True) if variant == "ours" else ("paper", False)
-    reg: dict[str, MethodFn] = {m: functools.partial(_sdr_method, m, constraints, polish) for m in SDR_METHODS}
+    reg: dict[str, MethodFn] = {m: functools.partial(_sdr_method, m, constraints, polish, solver) for m in SDR_METHODS}
     for m in _pipeline_methods():
         reg[m] = functools.partial(_pipeline_method, m, constraints)
     return reg
+
+
+def _check_solver(solver: str) -> None:
+    if solver not in SOLVERS:
+        raise MonteCarloError(f"solver must be one of {SOLVERS}, got {solver!r}")
 
 
 def available_methods() -> tuple[str, ...]:
@@ -164,6 +172,7 @@ class Cell:
     runs: int = 1000
     seed: int = 0
     variant: str = "ours"
+    solver: str = "dense"
 
     def __post_init__(self) -> None:
         for name in ("level_db", "mu", "d_ref_m"):  # normalize so -20 and -20.0 give the same key
@@ -176,6 +185,7 @@ class Cell:
             raise MonteCarloError(f"runs must be >= 1, got {self.runs}")
         if self.variant not in VARIANTS:
             raise MonteCarloError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        _check_solver(self.solver)
         if not uses_bearings(self.method):
             # TOA-only results do not depend on eta: one cell for every eta
             object.__setattr__(self, "eta", None)
@@ -268,7 +278,7 @@ def run_chunk(cell: Cell, lo: int, hi: int) -> tuple[int, np.ndarray, str]:
         ``(lo, arr (hi - lo, 4) of err_phi, err_t, err_angle, solve_time, first_error)``.
     """
     sc = _scenario(cell.trajectory, cell.n_samples)
-    fn = method_registry(cell.variant)[cell.method]
+    fn = method_registry(cell.variant, cell.solver)[cell.method]
     noise = cell.noise
     out = np.full((hi - lo, 4), np.nan)
     first_error = ""

@@ -193,8 +193,8 @@ def _nan_pose(w, noise):
 def test_estimator_failures_are_counted_not_fatal(tmp_path, monkeypatch):
     real = mc.method_registry
 
-    def registry(variant: str = "ours"):
-        reg = real(variant)
+    def registry(variant: str = "ours", solver: str = "dense"):
+        reg = real(variant, solver)
         reg.update(boom=_boom, nan_pose=_nan_pose)
         return reg
 
@@ -221,6 +221,7 @@ BAD_ARGS = [
     ["fig3", "--d-ref", "0"],
     ["fig3", "--levels="],
     ["fig3", "--levels=-20,abc"],
+    ["fig3", "--solver", "mosek"],
 ]
 
 
@@ -238,3 +239,26 @@ def test_paper_faithful_is_a_separate_cache_cell(tmp_path):
     a, b = ex.fig3(ours), ex.fig3(paper)
     assert a.n_solves == 4 and b.n_solves == 4
     assert {r["variant"] for r in b.rows if r["kind"] == "estimator"} == {"paper"}
+
+
+def test_clarabel_solver_is_a_separate_cell_with_the_same_answers_on_s3(tmp_path):
+    """--solver clarabel: own cache cells, labelled rows, and on s3 (tight relaxation) the same RMSE.
+
+    "Same" to 3 %: SDR-TOA's weights come from a first SDP solved to 1e-4, and the two solvers'
+    first-pass answers differ within that tolerance; its final answers then differ by ~1e-3 rad
+    (measured median over 30 s3 windows; RMSE 0.05 rad). The other methods agree to ~1e-8 rad.
+    """
+    dense = _small_settings(tmp_path, levels_db=(-20.0,), runs=3, trajectories=("s3",))
+    clar = _small_settings(tmp_path, levels_db=(-20.0,), runs=3, trajectories=("s3",), solver="clarabel")
+    a, b = ex.fig3(dense), ex.fig3(clar)
+    assert a.n_solves == 6 and b.n_solves == 6  # not served from the dense cells' cache
+    ra = {r["method"]: r for r in a.rows if r["kind"] == "estimator"}
+    rb = {r["method"]: r for r in b.rows if r["kind"] == "estimator"}
+    assert {r["solver"] for r in rb.values()} == {"clarabel"} and {r["solver"] for r in ra.values()} == {"dense"}
+    for m in ra:
+        rel = 0.03 if m == "sdr_toa" else 1e-5
+        assert rb[m]["rmse_phi_rad"] == pytest.approx(ra[m]["rmse_phi_rad"], rel=rel)
+        assert rb[m]["rmse_t_m"] == pytest.approx(ra[m]["rmse_t_m"], rel=rel)
+    assert "clarabel SDP" in (tmp_path / "fig3_summary.md").read_text()
+    with pytest.raises(ex.ExperimentError, match="solver"):
+        _small_settings(tmp_path, solver="mosek")
