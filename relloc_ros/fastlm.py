@@ -1,34 +1,56 @@
-"""Compiled (numba) twin of :func:`relloc_ros.refine.refine_batch` for the TOA-only likelihood.
+"""Compiled (numba) twins of the TOA-only hot loops; the numpy code they mirror stays the reference.
 
-The candidate search of a TOA-only window refines 17 starts for up to 25
-Levenberg-Marquardt iterations; vectorised numpy spends that time in call
-overhead (~0.2 ms per iteration of the batch). This kernel runs the same
-iteration start by start in compiled loops: measured 0.50 ms against 4.7 ms for
-17 grid starts x 25 iterations on s3 (N = 25), NLLs equal to 1e-12.
-
-Same algorithm as :func:`relloc_ros.refine.refine`: Fisher scoring with the
-damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
-/10 (floor 1e-9) on an accepted one, stop when the Newton decrement
-``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping
-exceeds 1e8, or after ``max_iter``. Ranges only (``with_bearings=False``).
+* :func:`lm_toa_batch`: :func:`relloc_ros.refine.refine_batch` for the TOA-only likelihood.
+  The candidate search refines 17 starts for up to 25 Levenberg-Marquardt iterations;
+  vectorised numpy spends that time in call overhead (~0.2 ms per iteration of the
+  batch). This kernel runs the same iteration start by start in compiled loops:
+  measured 0.50 ms against 4.7 ms for 17 grid starts x 25 iterations on s3 (N = 25),
+  NLLs equal to 1e-12. Same algorithm as :func:`relloc_ros.refine.refine`: Fisher scoring
+  with the damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
+  /10 (floor 1e-9) on an accepted one, stop when the Newton decrement
+  ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping exceeds 1e8,
+  or after ``max_iter``. Ranges only (``with_bearings=False``).
+* :func:`grid_range_cost`: the range NLL of every rotation-grid pose
+  (:func:`relloc_ros.ambiguity._grid_cost` without bearings).
+* :func:`polish_toa_gn`: :func:`relloc_ros.sdr.polish_toa` (damped Gauss-Newton on the CWLS
+  cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations).
+  At the bottom of the basin its steps (~1e-8) change the cost by less than the rounding
+  of the cost, so which of them are accepted is decided by rounding: only a bitwise copy
+  of the numpy arithmetic gives the numpy answer to better than ~1e-8. The kernel
+  therefore does numpy's operations in numpy's order, its products through BLAS like
+  numpy's ``@`` (numba calls the BLAS that scipy ships; bitwise numpy's on the OpenBLAS
+  builds tested), and solves the 6 x 6 step with numpy's own ``np.linalg.solve`` (object
+  mode, ~5 us a call: the LAPACK numba reaches differs from numpy's in the last bit of ~3 %
+  of the solves). Equal to the numpy path bit for bit on this installation; 58 against
+  244 us per s3 window.
+A kernel that meets a non-finite input reports failure and the caller
+reruns the numpy path, which then behaves as it always did.
 
 numba is optional: without it (or with ``RELLOC_ROS_NO_NUMBA=1`` in the
 environment) :data:`AVAILABLE` is False and the numpy path runs. The first call
-compiles the kernel (~7 s, then cached next to this file when writable).
+compiles the kernels (seconds; then cached next to this file when writable).
+This module imports numpy only (no project module: sdr, ambiguity and refine import it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "lm_toa_batch", "grid_range_cost", "warm_up"]
+__all__ = [
+    "AVAILABLE",
+    "lm_toa_batch",
+    "grid_range_cost",
+    "polish_toa_gn",
+    "warm_up",
+]
 
 try:  # pragma: no cover - depends on the installation
     if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
         raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
-    from numba import njit
+    from numba import njit, objmode
 
     AVAILABLE = True
 except ImportError:  # pragma: no cover
@@ -37,6 +59,11 @@ except ImportError:  # pragma: no cover
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         """Stand-in decorator: the functions stay plain Python (not used on the hot path)."""
         return (lambda f: f) if not (len(args) == 1 and callable(args[0])) else args[0]
+
+    @contextlib.contextmanager
+    def objmode(**types):  # type: ignore[no-redef]
+        """Stand-in for numba's object-mode block: plain Python runs the body."""
+        yield
 
 
 @njit(cache=True)
@@ -114,6 +141,7 @@ def _solve(A, b):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _exp_left(w):  # pragma: no cover - compiled
+    """Rodrigues ``exp([w]x)`` (w in rad): the formula of :func:`relloc_ros.geometry.exp_left`, same branches."""
     th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-8:
@@ -190,8 +218,102 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
     return out
 
 
+@njit(cache=True)
+def _all_finite(a):  # pragma: no cover - compiled
+    """True when every entry of the array is finite."""
+    for v in a.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _exp_left_th(w, th):  # pragma: no cover - compiled
+    """Rodrigues ``exp([w]x)`` given ``th = |w|`` (rad): the formula and branches of :func:`_exp_left`."""
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + np.dot(0.5 * K, K)
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * np.dot(K, K)
+
+
+@njit(cache=True)
+def _lifted_residual(R, t, A, b, sw):  # pragma: no cover - compiled
+    """``r = sw (A y - b)`` (N), ``J = sw (A dy/d(dtheta, dt))`` (N x 6) and ``r . r``.
+
+    ``y = [vec R, t, R^T t, |t|^2]`` (16, ``vec`` column-major), left perturbation
+    ``R <- exp([dtheta]x) R``: :func:`relloc_ros.sdr.lift_jacobian` and the residual of
+    :func:`relloc_ros.sdr.polish_toa`, operation for operation (products through BLAS
+    like numpy's ``@``).
+    """
+    y = np.empty(16)
+    Jy = np.zeros((16, 6))
+    Rt = R.T
+    for j in range(3):
+        c0, c1, c2 = R[0, j], R[1, j], R[2, j]
+        y[3 * j], y[3 * j + 1], y[3 * j + 2] = c0, c1, c2
+        # column j of R moves by -[c_j]x dtheta
+        Jy[3 * j, 1], Jy[3 * j, 2] = c2, -c1
+        Jy[3 * j + 1, 0], Jy[3 * j + 1, 2] = -c2, c0
+        Jy[3 * j + 2, 0], Jy[3 * j + 2, 1] = c1, -c0
+        y[9 + j] = t[j]
+        Jy[9 + j, 3 + j] = 1.0
+        Jy[12 + j, 3], Jy[12 + j, 4], Jy[12 + j, 5] = c0, c1, c2  # R^T
+        Jy[15, 3 + j] = 2.0 * t[j]
+    y[12:15] = np.dot(Rt, t)
+    y[15] = np.dot(t, t)
+    Kt = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Jy[12:15, :3] = np.dot(Rt, Kt)
+    r = sw * (np.dot(A, y) - b)
+    J = np.dot(A, Jy)
+    for n in range(J.shape[0]):
+        for c in range(6):
+            J[n, c] *= sw[n]
+    return r, J, np.dot(r, r)
+
+
+@njit(cache=True)
+def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
+    """Damped Gauss-Newton on SO(3) x R^3 of ``|sw (A y(R, t) - b)|^2`` from ``(R, t)``: ``(R, t, ok)``.
+
+    The iteration of :func:`relloc_ros.sdr._gauss_newton` with the residual of
+    :func:`relloc_ros.sdr.polish_toa` (scaled units): step ``-(H + lam diag(diag H + 1e-12))^-1 g``,
+    accepted when the cost does not rise (``lam / 10``, floor 1e-12; stop when the decrease is
+    at most 1e-12 of the cost or ``|step| < 1e-9``), else ``lam * 100`` (stop above 1e6);
+    at most ``iters`` steps. ``ok`` False on a non-finite input (rerun numpy); a singular step
+    system raises numpy's ``LinAlgError`` as the numpy path does. Operations in numpy's order
+    with numpy's solve (see the module docstring): the same bits as the numpy path.
+    """
+    if not (_all_finite(A) and _all_finite(b) and _all_finite(sw) and _all_finite(R) and _all_finite(t)):
+        return R, t, False
+    r, J, cost = _lifted_residual(R, t, A, b, sw)
+    lam = 1e-9
+    for _ in range(iters):
+        H = np.dot(J.T, J)
+        g = np.dot(J.T, r)
+        M = H.copy()
+        for a in range(6):
+            M[a, a] = H[a, a] + lam * (H[a, a] + 1e-12)
+        with objmode(step="float64[::1]"):
+            step = -np.linalg.solve(M, g)
+        w = step[:3]
+        R_new = np.dot(_exp_left_th(w, np.sqrt(np.dot(w, w))), R)
+        t_new = t + step[3:]
+        r_new, J_new, cost_new = _lifted_residual(R_new, t_new, A, b, sw)
+        if cost_new <= cost:
+            converged = cost - cost_new <= 1e-12 * cost or np.sqrt(np.dot(step, step)) < 1e-9
+            R, t, r, J, cost = R_new, t_new, r_new, J_new, cost_new
+            lam = max(lam / 10.0, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 100.0
+            if lam > 1e6:
+                break
+    return R, t, True
+
+
 def warm_up() -> None:
-    """Compile (or load from the cache) both kernels on a tiny problem; a no-op without numba.
+    """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
 
     The estimator node calls this in its solver thread at start, so the first TOA-only
     window does not wait for the compiler (~7 s cold, ~0.5 s from the cache).
@@ -203,3 +325,5 @@ def warm_up() -> None:
     Rs, ts = np.eye(3)[None].copy(), np.ones((1, 3))
     lm_toa_batch(Rs, ts, p, p, d, 0.01, 0.0, 1.0, 2, 1e-6)
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
+    A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
+    polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)

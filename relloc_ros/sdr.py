@@ -26,6 +26,7 @@ from functools import cache
 
 import numpy as np
 
+from . import fastlm
 from .geometry import exp_left, hat_batch, project_to_so3, so3_log
 from .ipm import DenseSdp
 from .noise import NoiseModel
@@ -301,7 +302,11 @@ def lift_jacobian(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return y, J
 
 
-def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tuple[np.ndarray, np.ndarray]:
+#: Gauss-Newton iterations of the polishes (numpy and compiled alike).
+POLISH_ITER = 15
+
+
+def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = POLISH_ITER) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss-Newton on SO(3) x R^3; ``residual(R, t) -> (r, J)`` with J over (dtheta, dt)."""
     r, J = residual(R, t)
     cost = float(r @ r)
@@ -326,9 +331,30 @@ def _gauss_newton(residual, R: np.ndarray, t: np.ndarray, iters: int = 15) -> tu
     return R, t
 
 
-def polish_toa(A: np.ndarray, b: np.ndarray, weights: np.ndarray, R: np.ndarray, t: np.ndarray):
-    """Local minimum of the CWLS cost ``sum w (a^T y(R, t) - b)^2`` near ``(R, t)``."""
+def polish_toa(
+    A: np.ndarray, b: np.ndarray, weights: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local minimum of the CWLS cost ``sum w (a^T y(R, t) - b)^2`` near ``(R, t)`` (scaled units).
+
+    ``A`` (N, 16), ``b`` (N,): the lifted rows of :func:`toa_rows`; ``weights`` (N,). Runs the
+    compiled twin :func:`relloc_ros.fastlm.polish_toa_gn` when numba is installed (same
+    iteration in numpy's operation order: the same bits; ~4x faster), else (or when it
+    reports a non-finite input) the numpy reference :func:`_polish_toa_numpy`.
+    """
     sw = np.sqrt(weights)
+    if fastlm.AVAILABLE:
+        R_c, t_c, ok = fastlm.polish_toa_gn(
+            np.ascontiguousarray(A, float), np.ascontiguousarray(b, float), np.ascontiguousarray(sw, float),
+            np.ascontiguousarray(R, float), np.ascontiguousarray(t, float), POLISH_ITER)
+        if ok:
+            return R_c, t_c
+    return _polish_toa_numpy(A, b, sw, R, t)
+
+
+def _polish_toa_numpy(
+    A: np.ndarray, b: np.ndarray, sw: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`polish_toa` in numpy (the reference): Gauss-Newton on ``sw (A y(R, t) - b)``, ``sw = sqrt(w)``."""
 
     def residual(R_: np.ndarray, t_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         y, Jy = lift_jacobian(R_, t_)

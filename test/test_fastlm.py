@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros import fastlm
+from relloc_ros import fastlm, sdr
 from relloc_ros.ambiguity import grid_starts_toa
+from relloc_ros.geometry import exp_left
 from relloc_ros.noise import NoiseModel
 from relloc_ros.refine import Likelihood, refine
 from relloc_ros.scenario import Pose, Window, make_scenario, simulate
@@ -60,5 +61,64 @@ def test_singular_start_is_rejected_not_raised() -> None:
 
 
 def test_warm_up_compiles_without_error() -> None:
-    fastlm.warm_up()  # a tiny problem through both kernels
+    fastlm.warm_up()  # a tiny problem through every kernel
     assert fastlm.AVAILABLE
+
+
+# ----------------------------------------------------------- polish and grid twins
+# Equality is pinned to 1e-12. The polish kernel repeats numpy's arithmetic bit for bit (its
+# BLAS products match numpy's, its 6 x 6 solve is numpy's own): at the basin floor the
+# Gauss-Newton accept/reject is decided by rounding, so anything less drifts by ~1e-8.
+_EQ_CASES = [("s2", 11), ("s2", 12), ("s3", 11), ("s3", 12), ("s3", 13), ("s4", 11), ("s4", 12)]
+
+
+def _paper_window(name: str, seed: int) -> tuple[Window, NoiseModel]:
+    """A TOA-only window of ``name`` (N = 25) at -20 dB, eta = 0.3, as in the latency table."""
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(seed))
+    return Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise
+
+
+def _polish_problem(w: Window, noise: NoiseModel) -> tuple[np.ndarray, ...]:
+    """Lifted rows, reweighted weights and the unpolished SDR answer (scaled units) of a window."""
+    sc = sdr.scale_window(w)
+    A, b = sdr.toa_rows(sc.p1, sc.p2, sc.d)
+    e = sdr.estimate("sdr_toa", w, noise, polish=False)
+    t = (e.t_m + e.R @ sc.c2 - sc.c1) / sc.length_m  # back to the scaled, centred frame
+    return A, b, sdr.toa_weights(sc.p1, sc.p2, e.R, t, noise, sc.length_m), e.R, t
+
+
+def _polish_both(monkeypatch: pytest.MonkeyPatch, *args: np.ndarray) -> tuple[tuple, tuple]:
+    compiled = sdr.polish_toa(*args)
+    with monkeypatch.context() as m:
+        m.setattr(fastlm, "AVAILABLE", False)
+        plain = sdr.polish_toa(*args)
+    return compiled, plain
+
+
+@pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
+def test_compiled_polish_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
+    A, b, wts, R, t = _polish_problem(*_paper_window(name, seed))
+    away = (exp_left(np.array([0.3, -0.2, 0.1])) @ R, t + np.array([0.2, -0.1, 0.1]))  # far from the minimum
+    for start in ((R, t), away):
+        (Rc, tc), (Rn, tn) = _polish_both(monkeypatch, A, b, wts, *start)
+        assert np.max(np.abs(Rc - Rn)) <= 1e-12 and np.max(np.abs(tc - tn)) <= 1e-12
+    assert np.max(np.abs(Rc - away[0])) > 1e-2  # the far start did move
+
+
+@pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
+def test_compiled_sdr_toa_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
+    w, noise = _paper_window(name, seed)
+    compiled = sdr.estimate("sdr_toa", w, noise)
+    monkeypatch.setattr(fastlm, "AVAILABLE", False)
+    plain = sdr.estimate("sdr_toa", w, noise)
+    assert np.max(np.abs(compiled.R - plain.R)) <= 1e-12
+    assert np.max(np.abs(compiled.t_m - plain.t_m)) <= 1e-12 * max(1.0, float(np.max(np.abs(plain.t_m))))
+
+
+def test_compiled_polish_hands_a_nonfinite_input_back() -> None:
+    A, b, wts, R, t = _polish_problem(*_paper_window("s3", 11))
+    bad = b.copy()
+    bad[3] = np.nan
+    _, _, ok = fastlm.polish_toa_gn(A, bad, np.sqrt(wts), R, t, 15)
+    assert not ok  # sdr.polish_toa then runs the numpy reference
