@@ -272,20 +272,36 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     likelihood has them). Kept starts differ by more than 0.5 rad in rotation.
     """
     Rs = _rotation_grid(k)
-    d = lik.d
+    d = np.ascontiguousarray(lik.d)
     var = lik.noise.range_var_m2(d)
     c1, c2 = lik.p1.mean(0), lik.p2.mean(0)
     p1, p2 = lik.p1 - c1, lik.p2 - c2  # centred; T = t + R c2 - c1 is then the unknown
-    H, rhs = _grid_normal_equations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var))
-    H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
-    T = np.linalg.solve(H, rhs[..., None])[..., 0][:, :3]
-    ts = T - Rs @ c2 + c1
+    T, ts = _grid_translations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var), c1, c2)
     if not lik.with_bearings and fastlm.AVAILABLE:
-        cost = fastlm.grid_range_cost(Rs, np.ascontiguousarray(T), np.ascontiguousarray(p1), np.ascontiguousarray(p2),
-                                      np.ascontiguousarray(d), np.ascontiguousarray(var))
+        cost = fastlm.grid_range_cost(Rs, T, p1, p2, d, np.ascontiguousarray(var))
     else:
         cost = _grid_cost(lik, Rs, T, p1, p2, var)
     return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+
+
+def _grid_translations(
+    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray, c1: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear translation of every grid rotation: ``T`` (k, 3) for the tracks centred on ``c1``, ``c2`` and ``t`` (m).
+
+    Weighted (``w``, N) least squares of :func:`_grid_normal_equations` with a ridge of
+    ``1e-9 trace(H)`` (degenerate tracks); ``t = T - R c2 + c1``. Compiled
+    (:func:`relloc_ros.fastlm.grid_translations`) when numba is installed, else numpy.
+    """
+    if fastlm.AVAILABLE:
+        T, ts, ok = fastlm.grid_translations(Rs, np.ascontiguousarray(p1), np.ascontiguousarray(p2), d,
+                                             np.ascontiguousarray(w), c1, c2)
+        if ok:
+            return T, ts
+    H, rhs = _grid_normal_equations(Rs, p1, p2, d, w)
+    H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
+    T = np.ascontiguousarray(np.linalg.solve(H, rhs[..., None])[..., 0][:, :3])
+    return T, T - Rs @ c2 + c1
 
 
 def _grid_cost(lik: Likelihood, Rs: np.ndarray, T: np.ndarray, p1: np.ndarray, p2: np.ndarray,
@@ -330,10 +346,22 @@ def _grid_normal_equations(
 
 
 def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) -> list[int]:
-    """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart."""
+    """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart.
+
+    Compiled (:func:`relloc_ros.fastlm.diverse_picks`, the same picks) when numba is installed.
+    """
+    cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
+    if fastlm.AVAILABLE:
+        picks = fastlm.diverse_picks(np.ascontiguousarray(Rs, float), np.ascontiguousarray(order, np.int64), int(top),
+                                     float(cos_limit))
+        return [int(i) for i in picks]
+    return _diverse_numpy(Rs, order, top, cos_limit)
+
+
+def _diverse_numpy(Rs: np.ndarray, order: np.ndarray, top: int, cos_limit: float) -> list[int]:
+    """:func:`_diverse` in numpy (the reference); ``cos_limit = 1 + 2 cos(min angle)`` in trace form."""
     Ro = Rs[order]
     free = np.ones(order.shape[0], dtype=bool)
-    cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
     picked: list[int] = []
     while len(picked) < top and free.any():
         i = int(np.argmax(free))

@@ -23,7 +23,14 @@
   mode, ~5 us a call: the LAPACK numba reaches differs from numpy's in the last bit of ~3 %
   of the solves). Equal to the numpy path bit for bit on this installation; 58 against
   244 us per s3 window.
-A kernel that meets a non-finite input reports failure and the caller
+* :func:`grid_translations` and :func:`diverse_picks`: the per-rotation linear translation
+  solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`
+  (70 + 3 us against 330 + 100 us for 512 rotations). The translations follow the numpy
+  formulas in compiled loops and solve the 4 x 4 systems by LU with partial pivoting
+  (``gesv``'s algorithm): equal to rounding (relative 1e-13 on s2-s4; 1e-8 on s1, whose
+  ridge-regularised normal equations have condition ~1e9), the same picks.
+
+A kernel that meets a non-finite input or a zero pivot reports failure and the caller
 reruns the numpy path, which then behaves as it always did.
 
 numba is optional: without it (or with ``RELLOC_ROS_NO_NUMBA=1`` in the
@@ -44,6 +51,8 @@ __all__ = [
     "lm_toa_batch",
     "grid_range_cost",
     "polish_toa_gn",
+    "grid_translations",
+    "diverse_picks",
     "warm_up",
 ]
 
@@ -219,6 +228,37 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _lu_solve_inplace(a, x):  # pragma: no cover - compiled
+    """Solve ``a z = x`` (n x n) by LU with partial pivoting, overwriting ``a`` and ``x`` (``x`` becomes ``z``).
+
+    Returns False (``x`` then undefined) on a zero or non-finite pivot.
+    """
+    n = a.shape[0]
+    for k in range(n):
+        p, big = k, abs(a[k, k])
+        for i in range(k + 1, n):
+            if abs(a[i, k]) > big:
+                p, big = i, abs(a[i, k])
+        if not (big > 0.0 and np.isfinite(big)):
+            return False
+        if p != k:
+            for j in range(n):
+                a[k, j], a[p, j] = a[p, j], a[k, j]
+            x[k], x[p] = x[p], x[k]
+        for i in range(k + 1, n):
+            f = a[i, k] / a[k, k]
+            for j in range(k + 1, n):
+                a[i, j] -= f * a[k, j]
+            x[i] -= f * x[k]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for j in range(i + 1, n):
+            s -= a[i, j] * x[j]
+        x[i] = s / a[i, i]
+    return True
+
+
+@njit(cache=True)
 def _all_finite(a):  # pragma: no cover - compiled
     """True when every entry of the array is finite."""
     for v in a.ravel():
@@ -312,6 +352,111 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
     return R, t, True
 
 
+@njit(cache=True)
+def grid_translations(Rs, p1, p2, d, w, c1, c2):  # pragma: no cover - compiled
+    """Per rotation ``R_k``: weighted least squares of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``.
+
+    ``p1``, ``p2`` centred on ``c1``, ``c2`` (m), weights ``w`` (N). The moments of
+    :func:`relloc_ros.ambiguity._grid_normal_equations`, the same ridge ``1e-9 trace(H)``,
+    one 4 x 4 solve per rotation. Returns ``T`` (k, 3) (centred frame), ``t = T - R c2 + c1``
+    (k, 3, m) and ``ok`` (False on a singular system: rerun numpy).
+    """
+    n = d.shape[0]
+    S11, S21, P12, S22 = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))
+    T1, T2 = np.zeros((3, 3, 3)), np.zeros((3, 3, 3))
+    w1s, w2s, w1c, w2c = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+    wc, wsum = 0.0, 0.0
+    for m in range(n):
+        c = d[m] * d[m] - (p1[m, 0] * p1[m, 0] + p1[m, 1] * p1[m, 1] + p1[m, 2] * p1[m, 2]) \
+            - (p2[m, 0] * p2[m, 0] + p2[m, 1] * p2[m, 1] + p2[m, 2] * p2[m, 2])
+        wc += w[m] * c
+        wsum += w[m]
+        for a in range(3):
+            w1a, w2a = w[m] * p1[m, a], w[m] * p2[m, a]
+            w1s[a] += w1a
+            w2s[a] += w2a
+            w1c[a] += w1a * c
+            w2c[a] += w2a * c
+            for j in range(3):
+                S11[a, j] += p1[m, a] * (w[m] * p1[m, j])
+                S21[a, j] += w2a * p1[m, j]
+                P12[a, j] += w1a * p2[m, j]
+                S22[a, j] += p2[m, a] * (w[m] * p2[m, j])
+                for i in range(3):
+                    T2[a, i, j] += w2a * p1[m, i] * p2[m, j]
+                    T1[a, i, j] += w1a * p1[m, i] * p2[m, j]
+    k = Rs.shape[0]
+    T_out, t_out = np.empty((k, 3)), np.empty((k, 3))
+    H, rhs = np.empty((4, 4)), np.empty(4)
+    RS21, RS22 = np.empty((3, 3)), np.empty((3, 3))
+    u, v = np.empty(3), np.empty(3)
+    for s in range(k):
+        R = Rs[s]
+        for i in range(3):
+            for j in range(3):
+                RS21[i, j] = R[i, 0] * S21[0, j] + R[i, 1] * S21[1, j] + R[i, 2] * S21[2, j]
+                RS22[i, j] = R[i, 0] * S22[0, j] + R[i, 1] * S22[1, j] + R[i, 2] * S22[2, j]
+        for i in range(3):
+            for j in range(3):
+                rr = RS22[i, 0] * R[j, 0] + RS22[i, 1] * R[j, 1] + RS22[i, 2] * R[j, 2]
+                H[i, j] = 4.0 * (rr - RS21[i, j] - RS21[j, i] + S11[i, j])
+        sb = 0.0
+        for i in range(3):
+            for j in range(3):
+                sb += R[i, j] * P12[i, j]
+        for a in range(3):
+            su, sv = 0.0, 0.0
+            for i in range(3):
+                for j in range(3):
+                    su += T2[a, i, j] * R[i, j]
+                    sv += T1[a, i, j] * R[i, j]
+            u[a] = w2c[a] + 2.0 * su
+            v[a] = w1c[a] + 2.0 * sv
+        for i in range(3):
+            sq = R[i, 0] * w2s[0] + R[i, 1] * w2s[1] + R[i, 2] * w2s[2] - w1s[i]
+            H[i, 3] = H[3, i] = 2.0 * sq
+            rhs[i] = 2.0 * (R[i, 0] * u[0] + R[i, 1] * u[1] + R[i, 2] * u[2] - v[i])
+        H[3, 3] = wsum
+        rhs[3] = wc + 2.0 * sb
+        ridge = 1e-9 * (H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3])
+        for i in range(4):
+            H[i, i] += ridge
+        if not _lu_solve_inplace(H, rhs):
+            return T_out, t_out, False
+        for i in range(3):
+            T_out[s, i] = rhs[i]
+            t_out[s, i] = rhs[i] - (R[i, 0] * c2[0] + R[i, 1] * c2[1] + R[i, 2] * c2[2]) + c1[i]
+    return T_out, t_out, True
+
+
+@njit(cache=True)
+def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
+    """Indices along ``order`` of up to ``top`` rotations with pairwise ``trace(Ra^T Rb) < cos_limit``, greedily.
+
+    :func:`relloc_ros.ambiguity._diverse`: a rotation is kept when it is apart from every one kept before.
+    """
+    picked = np.empty(top, np.int64)
+    m = 0
+    for idx in range(order.shape[0]):
+        if m == top:
+            break
+        Ri = Rs[order[idx]]
+        apart = True
+        for q in range(m):
+            Rq = Rs[picked[q]]
+            tr = 0.0
+            for i in range(3):
+                for j in range(3):
+                    tr += Rq[i, j] * Ri[i, j]
+            if not tr < cos_limit:
+                apart = False
+                break
+        if apart:
+            picked[m] = order[idx]
+            m += 1
+    return picked[:m]
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
 
@@ -327,3 +472,5 @@ def warm_up() -> None:
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
     A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
     polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)
+    grid_translations(Rs, p, p, d, np.ones(4), ts[0], ts[0])
+    diverse_picks(Rs, np.zeros(1, np.int64), 1, 2.0)

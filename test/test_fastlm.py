@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from relloc_ros import fastlm, sdr
-from relloc_ros.ambiguity import grid_starts_toa
+from relloc_ros.ambiguity import _diverse, _rotation_grid, grid_starts_toa
 from relloc_ros.geometry import exp_left
 from relloc_ros.noise import NoiseModel
 from relloc_ros.refine import Likelihood, refine
@@ -122,3 +122,34 @@ def test_compiled_polish_hands_a_nonfinite_input_back() -> None:
     bad[3] = np.nan
     _, _, ok = fastlm.polish_toa_gn(A, bad, np.sqrt(wts), R, t, 15)
     assert not ok  # sdr.polish_toa then runs the numpy reference
+
+
+@pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
+def test_compiled_grid_starts_equal_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
+    w, noise = _paper_window(name, seed)
+    lik = Likelihood(w, noise, False)
+    compiled = grid_starts_toa(lik, top=12)
+    monkeypatch.setattr(fastlm, "AVAILABLE", False)
+    plain = grid_starts_toa(lik, top=12)
+    assert len(compiled) == len(plain) == 12
+    for a, b in zip(compiled, plain, strict=True):
+        assert np.array_equal(a.R, b.R)  # the same grid rotations picked, in the same order
+        assert np.allclose(a.t_m, b.t_m, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_diverse_picks_equal_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    Rs = _rotation_grid(512)
+    rng = np.random.default_rng(7)
+    orders = [rng.permutation(512) for _ in range(5)]
+    compiled = [_diverse(Rs, o, top, ang) for o in orders for top, ang in ((12, 0.5), (40, 1.0), (600, 2.5))]
+    monkeypatch.setattr(fastlm, "AVAILABLE", False)
+    plain = [_diverse(Rs, o, top, ang) for o in orders for top, ang in ((12, 0.5), (40, 1.0), (600, 2.5))]
+    assert compiled == plain
+    assert any(len(p) < top for p, top in zip(plain, [12, 40, 600] * 5, strict=True))  # a run out of free rotations
+
+
+def test_compiled_grid_translations_report_a_singular_system() -> None:
+    w, _ = _paper_window("s3", 11)
+    p1, p2 = w.p1_m - w.p1_m.mean(0), w.p2_m - w.p2_m.mean(0)
+    _, _, ok = fastlm.grid_translations(_rotation_grid(8), p1, p2, w.d_m, np.zeros(w.n), np.zeros(3), np.zeros(3))
+    assert not ok  # zero weights: H = 0, the numpy path raises LinAlgError as it always did
