@@ -290,14 +290,21 @@ def _grid_translations(
     """Linear translation of every grid rotation: ``T`` (k, 3) for the tracks centred on ``c1``, ``c2`` and ``t`` (m).
 
     Weighted (``w``, N) least squares of :func:`_grid_normal_equations` with a ridge of
-    ``1e-9 trace(H)`` (degenerate tracks); ``t = T - R c2 + c1``. Compiled
-    (:func:`relloc_ros.fastlm.grid_translations`) when numba is installed, else numpy.
+    ``1e-9 trace(H)`` (degenerate tracks); ``t = T - R c2 + c1``. The per-rotation part is
+    compiled (:func:`relloc_ros.fastlm.grid_translations`, numpy's operation order) when
+    numba is installed, else :func:`_grid_translations_numpy` (the reference).
     """
     if fastlm.AVAILABLE:
-        T, ts, ok = fastlm.grid_translations(Rs, np.ascontiguousarray(p1), np.ascontiguousarray(p2), d,
-                                             np.ascontiguousarray(w), c1, c2)
+        T, ts, ok = fastlm.grid_translations(Rs, *_grid_moments(p1, p2, d, w), c1, c2)
         if ok:
             return T, ts
+    return _grid_translations_numpy(Rs, p1, p2, d, w, c1, c2)
+
+
+def _grid_translations_numpy(
+    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray, c1: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_grid_translations` in numpy (the reference): ridge, one batched solve, ``t = T - R c2 + c1``."""
     H, rhs = _grid_normal_equations(Rs, p1, p2, d, w)
     H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
     T = np.ascontiguousarray(np.linalg.solve(H, rhs[..., None])[..., 0][:, :3])
@@ -319,29 +326,42 @@ def _grid_cost(lik: Likelihood, Rs: np.ndarray, T: np.ndarray, p1: np.ndarray, p
     return cost
 
 
+def _grid_moments(p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple:
+    """Sample moments of the centred tracks (m) for :func:`_grid_normal_equations`, weights ``w`` (N).
+
+    ``(S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum)``: ``S11 = sum w p1 p1^T``,
+    ``S21 = sum w p2 p1^T``, ``S22 = sum w p2 p2^T``, ``P12 = sum w p1 p2^T``,
+    ``T1[a] = sum w p1_a p1 p2^T``, ``T2[a] = sum w p2_a p1 p2^T``, ``w1s = sum w p1``,
+    ``w2s = sum w p2``, ``w1c = sum w c p1``, ``w2c = sum w c p2``, ``wc = sum w c``,
+    ``wsum = sum w`` with ``c = d^2 - |p1|^2 - |p2|^2``.
+    """
+    c = d**2 - np.sum(p1 * p1, 1) - np.sum(p2 * p2, 1)  # b_n = c_n + 2 p1_n^T R p2_n
+    w1, w2 = w[:, None] * p1, w[:, None] * p2
+    S11, S21, P12 = p1.T @ w1, w2.T @ p1, w1.T @ p2
+    T2 = np.einsum("na,ni,nj->aij", w2, p1, p2)
+    T1 = np.einsum("na,ni,nj->aij", w1, p1, p2)
+    return S11, S21, p2.T @ w2, P12, T1, T2, w1.sum(0), w2.sum(0), w1.T @ c, w2.T @ c, float(w @ c), float(w.sum())
+
+
 def _grid_normal_equations(
     Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted normal equations of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``, for every ``R`` (k, 4, 4 / 4).
 
-    Summed once over the samples into moments of the (centred) tracks, then contracted
-    with each rotation: O(k) work instead of O(k n). ``p1^T R p2 = <R, p1 p2^T>``.
+    Summed once over the samples into moments of the (centred) tracks (:func:`_grid_moments`),
+    then contracted with each rotation: O(k) work instead of O(k n). ``p1^T R p2 = <R, p1 p2^T>``.
     """
-    c = d**2 - np.sum(p1 * p1, 1) - np.sum(p2 * p2, 1)  # b_n = c_n + 2 p1_n^T R p2_n
-    w1, w2 = w[:, None] * p1, w[:, None] * p2
-    S11, S21, P12 = p1.T @ w1, w2.T @ p1, w1.T @ p2  # sum w p1 p1^T, sum w p2 p1^T, sum w p1 p2^T
-    T2 = np.einsum("na,ni,nj->aij", w2, p1, p2)  # sum w p2_a p1_i p2_j
-    T1 = np.einsum("na,ni,nj->aij", w1, p1, p2)
+    S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum = _grid_moments(p1, p2, d, w)
     RS21 = Rs @ S21
-    Sqq = Rs @ (p2.T @ w2) @ np.transpose(Rs, (0, 2, 1)) - RS21 - np.transpose(RS21, (0, 2, 1)) + S11
-    Sq = Rs @ w2.sum(0) - w1.sum(0)
-    Sb = float(w @ c) + 2.0 * np.einsum("kij,ij->k", Rs, P12)
-    Sqb = (Rs @ (w2.T @ c + 2.0 * np.einsum("aij,kij->ka", T2, Rs))[..., None])[..., 0] \
-        - (w1.T @ c + 2.0 * np.einsum("aij,kij->ka", T1, Rs))
+    Sqq = Rs @ S22 @ np.transpose(Rs, (0, 2, 1)) - RS21 - np.transpose(RS21, (0, 2, 1)) + S11
+    Sq = Rs @ w2s - w1s
+    Sb = wc + 2.0 * np.einsum("kij,ij->k", Rs, P12)
+    Sqb = (Rs @ (w2c + 2.0 * np.einsum("aij,kij->ka", T2, Rs))[..., None])[..., 0] \
+        - (w1c + 2.0 * np.einsum("aij,kij->ka", T1, Rs))
     H = np.empty((Rs.shape[0], 4, 4))
     H[:, :3, :3] = 4.0 * Sqq
     H[:, :3, 3] = H[:, 3, :3] = 2.0 * Sq
-    H[:, 3, 3] = w.sum()
+    H[:, 3, 3] = wsum
     return H, np.concatenate([2.0 * Sqb, Sb[:, None]], axis=1)
 
 

@@ -24,11 +24,19 @@
   of the solves). Equal to the numpy path bit for bit on this installation; 58 against
   244 us per s3 window.
 * :func:`grid_translations` and :func:`diverse_picks`: the per-rotation linear translation
-  solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`
-  (70 + 3 us against 330 + 100 us for 512 rotations). The translations follow the numpy
-  formulas in compiled loops and solve the 4 x 4 systems by LU with partial pivoting
-  (``gesv``'s algorithm): equal to rounding (relative 1e-13 on s2-s4; 1e-8 on s1, whose
-  ridge-regularised normal equations have condition ~1e9), the same picks.
+  solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`. The
+  s1 grid normal equations have condition ~1e9 and the refinement's stop rule amplifies
+  1e-13 changes of a start to ~1e-6 m, so these too repeat numpy's arithmetic: the
+  per-window moments are numpy's own (:func:`relloc_ros.ambiguity._grid_moments`), the
+  per-rotation 3 x 3 products are computed as OpenBLAS's kernels compute them (fused
+  multiply-adds in their order, :func:`_dot3`, :func:`_gemv3`), the einsum reductions as
+  numpy's SIMD loop does (:func:`_einsum_dot9`) and the 4 x 4 solves as OpenBLAS
+  ``dgesv`` does (:func:`_gesv_inplace`). Bitwise numpy's on 240 windows x 512 rotations
+  (s1-s4, three noise levels) on this x86-64 machine (numpy 2.4, x86-64-v2 baseline,
+  OpenBLAS 0.3.31); a different BLAS, SIMD baseline or CPU without FMA gives rounding-level
+  differences instead (the tests pin 1e-12). 512 rotations on s3: ~120 us (30 of them the
+  numpy moments) against 330 us for the normal equations and the batched solve; pick 3
+  against 100 us.
 
 A kernel that meets a non-finite input or a zero pivot reports failure and the caller
 reruns the numpy path, which then behaves as it always did.
@@ -59,9 +67,21 @@ __all__ = [
 try:  # pragma: no cover - depends on the installation
     if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
         raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
-    from numba import njit, objmode
+    from numba import njit, objmode, types
+    from numba.extending import intrinsic
 
     AVAILABLE = True
+
+    @intrinsic
+    def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """Fused ``a * b + c`` (one rounding, LLVM ``llvm.fma``), as the BLAS/LAPACK kernels compute it."""
+        sig = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+
+        return sig, codegen
+
 except ImportError:  # pragma: no cover
     AVAILABLE = False
 
@@ -73,6 +93,10 @@ except ImportError:  # pragma: no cover
     def objmode(**types):  # type: ignore[no-redef]
         """Stand-in for numba's object-mode block: plain Python runs the body."""
         yield
+
+    def _fma(a: float, b: float, c: float) -> float:
+        """Stand-in (not fused; the numpy path runs without numba)."""
+        return a * b + c
 
 
 @njit(cache=True)
@@ -228,37 +252,6 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _lu_solve_inplace(a, x):  # pragma: no cover - compiled
-    """Solve ``a z = x`` (n x n) by LU with partial pivoting, overwriting ``a`` and ``x`` (``x`` becomes ``z``).
-
-    Returns False (``x`` then undefined) on a zero or non-finite pivot.
-    """
-    n = a.shape[0]
-    for k in range(n):
-        p, big = k, abs(a[k, k])
-        for i in range(k + 1, n):
-            if abs(a[i, k]) > big:
-                p, big = i, abs(a[i, k])
-        if not (big > 0.0 and np.isfinite(big)):
-            return False
-        if p != k:
-            for j in range(n):
-                a[k, j], a[p, j] = a[p, j], a[k, j]
-            x[k], x[p] = x[p], x[k]
-        for i in range(k + 1, n):
-            f = a[i, k] / a[k, k]
-            for j in range(k + 1, n):
-                a[i, j] -= f * a[k, j]
-            x[i] -= f * x[k]
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for j in range(i + 1, n):
-            s -= a[i, j] * x[j]
-        x[i] = s / a[i, i]
-    return True
-
-
-@njit(cache=True)
 def _all_finite(a):  # pragma: no cover - compiled
     """True when every entry of the array is finite."""
     for v in a.ravel():
@@ -353,79 +346,133 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def grid_translations(Rs, p1, p2, d, w, c1, c2):  # pragma: no cover - compiled
+def _dot3(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
+    """``a . b`` of 3-vectors as OpenBLAS's 3 x 3 ``dgemm`` computes an entry: a product, then two FMAs."""
+    return _fma(a2, b2, _fma(a1, b1, a0 * b0))
+
+
+@njit(cache=True)
+def _gemv3(a0, a1, a2, x0, x1, x2):  # pragma: no cover - compiled
+    """Row ``a`` times vector ``x`` as OpenBLAS's ``dgemv`` computes a 3 x 3 matrix-vector product.
+
+    The kernel's ``a0 x0 + a1 x1 + a2 x2`` as the compiler fused it: ``fma(a2, x2, fma(a0, x0, a1 x1))``.
+    """
+    return _fma(a2, x2, _fma(a0, x0, a1 * x1))
+
+
+@njit(cache=True)
+def _einsum_dot9(a, b):  # pragma: no cover - compiled
+    """``sum a_i b_i`` over 9 contiguous entries as numpy's einsum reduces them (two SIMD lanes, no FMA).
+
+    numpy's ``sum_of_products_contig_contig_outstride0_two`` on its x86-64-v2 baseline (2 lanes):
+    one unrolled block of 8 (lane ``l`` gets ``x_l + (x_{l+2} + (x_{l+4} + (x_{l+6} + 0)))``,
+    ``x_i = a_i b_i``), the 9th product into lane 0, then ``lane0 + lane1``.
+    """
+    l0 = a[0] * b[0] + (a[2] * b[2] + (a[4] * b[4] + (a[6] * b[6] + 0.0)))
+    l1 = a[1] * b[1] + (a[3] * b[3] + (a[5] * b[5] + (a[7] * b[7] + 0.0)))
+    return (a[8] * b[8] + l0) + l1
+
+
+@njit(cache=True)
+def _gesv_inplace(A, b, ipiv):  # pragma: no cover - compiled
+    """``A x = b`` (n x n, small) in the operation order of OpenBLAS ``dgesv``; overwrites ``A``, ``b`` (-> x).
+
+    ``getf2`` (left-looking LU, partial pivoting, column scaled by the reciprocal pivot) and
+    ``getrs`` (row swaps, unit-lower then upper column sweeps), every multiply-add fused as
+    the kernels do: bitwise numpy's ``np.linalg.solve`` for the 4 x 4 systems on the OpenBLAS
+    builds tested. ``ipiv`` (n, int64) is scratch for the pivots. Returns False on a zero or
+    non-finite pivot (numpy raises on a zero one).
+    """
+    n = A.shape[0]
+    for j in range(n):
+        for i in range(j):  # earlier row swaps, applied to column j
+            ip = ipiv[i]
+            if ip != i:
+                A[i, j], A[ip, j] = A[ip, j], A[i, j]
+        for i in range(1, j):  # U part of column j
+            acc = 0.0
+            for k in range(i):
+                acc = _fma(A[i, k], A[k, j], acc)
+            A[i, j] -= acc
+        for r in range(j, n):  # rest of column j
+            if j > 0:
+                acc = 0.0
+                for k in range(j):
+                    acc = _fma(A[r, k], A[k, j], acc)
+                A[r, j] = A[r, j] - acc
+        jp, big = j, abs(A[j, j])
+        for r in range(j + 1, n):
+            if abs(A[r, j]) > big:
+                jp, big = r, abs(A[r, j])
+        if not (big > 0.0 and np.isfinite(big)):
+            return False
+        ipiv[j] = jp
+        inv = 1.0 / A[jp, j]
+        if jp != j:
+            for k in range(j + 1):
+                A[j, k], A[jp, k] = A[jp, k], A[j, k]
+        for r in range(j + 1, n):
+            A[r, j] = inv * A[r, j]
+    for i in range(n):
+        ip = ipiv[i]
+        if ip != i:
+            b[i], b[ip] = b[ip], b[i]
+    for i in range(n):
+        for k in range(i + 1, n):
+            b[k] = _fma(-b[i], A[k, i], b[k])
+    for i in range(n - 1, -1, -1):
+        b[i] /= A[i, i]
+        for k in range(i):
+            b[k] = _fma(-b[i], A[k, i], b[k])
+    return True
+
+
+@njit(cache=True)
+def grid_translations(Rs, S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum, c1, c2):  # pragma: no cover
     """Per rotation ``R_k``: weighted least squares of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``.
 
-    ``p1``, ``p2`` centred on ``c1``, ``c2`` (m), weights ``w`` (N). The moments of
-    :func:`relloc_ros.ambiguity._grid_normal_equations`, the same ridge ``1e-9 trace(H)``,
-    one 4 x 4 solve per rotation. Returns ``T`` (k, 3) (centred frame), ``t = T - R c2 + c1``
-    (k, 3, m) and ``ok`` (False on a singular system: rerun numpy).
+    Takes the per-window moments of :func:`relloc_ros.ambiguity._grid_moments` and does the
+    per-rotation part of :func:`relloc_ros.ambiguity._grid_translations_numpy` (contraction,
+    ``1e-9 trace(H)`` ridge, 4 x 4 solve) in numpy's operation order: 3 x 3 products as
+    OpenBLAS computes them (:func:`_dot3`, :func:`_gemv3`), einsum reductions as numpy does
+    (:func:`_einsum_dot9`), the solve as ``dgesv`` (:func:`_gesv_inplace`). Returns ``T``
+    (k, 3) in the centred frame, ``t = T - R c2 + c1`` (k, 3, m) and ``ok`` (False on a
+    singular system: the numpy path then raises as it always did).
     """
-    n = d.shape[0]
-    S11, S21, P12, S22 = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))
-    T1, T2 = np.zeros((3, 3, 3)), np.zeros((3, 3, 3))
-    w1s, w2s, w1c, w2c = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-    wc, wsum = 0.0, 0.0
-    for m in range(n):
-        c = d[m] * d[m] - (p1[m, 0] * p1[m, 0] + p1[m, 1] * p1[m, 1] + p1[m, 2] * p1[m, 2]) \
-            - (p2[m, 0] * p2[m, 0] + p2[m, 1] * p2[m, 1] + p2[m, 2] * p2[m, 2])
-        wc += w[m] * c
-        wsum += w[m]
-        for a in range(3):
-            w1a, w2a = w[m] * p1[m, a], w[m] * p2[m, a]
-            w1s[a] += w1a
-            w2s[a] += w2a
-            w1c[a] += w1a * c
-            w2c[a] += w2a * c
-            for j in range(3):
-                S11[a, j] += p1[m, a] * (w[m] * p1[m, j])
-                S21[a, j] += w2a * p1[m, j]
-                P12[a, j] += w1a * p2[m, j]
-                S22[a, j] += p2[m, a] * (w[m] * p2[m, j])
-                for i in range(3):
-                    T2[a, i, j] += w2a * p1[m, i] * p2[m, j]
-                    T1[a, i, j] += w1a * p1[m, i] * p2[m, j]
     k = Rs.shape[0]
     T_out, t_out = np.empty((k, 3)), np.empty((k, 3))
     H, rhs = np.empty((4, 4)), np.empty(4)
     RS21, RS22 = np.empty((3, 3)), np.empty((3, 3))
     u, v = np.empty(3), np.empty(3)
+    ipiv = np.empty(4, np.int64)
+    p12, t1f, t2f, rsf = P12.reshape(9), T1.reshape(3, 9), T2.reshape(3, 9), Rs.reshape(k, 9)
     for s in range(k):
-        R = Rs[s]
+        R, rf = Rs[s], rsf[s]
         for i in range(3):
             for j in range(3):
-                RS21[i, j] = R[i, 0] * S21[0, j] + R[i, 1] * S21[1, j] + R[i, 2] * S21[2, j]
-                RS22[i, j] = R[i, 0] * S22[0, j] + R[i, 1] * S22[1, j] + R[i, 2] * S22[2, j]
+                RS21[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S21[0, j], S21[1, j], S21[2, j])
+                RS22[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S22[0, j], S22[1, j], S22[2, j])
         for i in range(3):
             for j in range(3):
-                rr = RS22[i, 0] * R[j, 0] + RS22[i, 1] * R[j, 1] + RS22[i, 2] * R[j, 2]
+                rr = _dot3(RS22[i, 0], RS22[i, 1], RS22[i, 2], R[j, 0], R[j, 1], R[j, 2])  # (R S22 R^T)_ij
                 H[i, j] = 4.0 * (rr - RS21[i, j] - RS21[j, i] + S11[i, j])
-        sb = 0.0
-        for i in range(3):
-            for j in range(3):
-                sb += R[i, j] * P12[i, j]
         for a in range(3):
-            su, sv = 0.0, 0.0
-            for i in range(3):
-                for j in range(3):
-                    su += T2[a, i, j] * R[i, j]
-                    sv += T1[a, i, j] * R[i, j]
-            u[a] = w2c[a] + 2.0 * su
-            v[a] = w1c[a] + 2.0 * sv
+            u[a] = w2c[a] + 2.0 * _einsum_dot9(t2f[a], rf)
+            v[a] = w1c[a] + 2.0 * _einsum_dot9(t1f[a], rf)
         for i in range(3):
-            sq = R[i, 0] * w2s[0] + R[i, 1] * w2s[1] + R[i, 2] * w2s[2] - w1s[i]
+            sq = _gemv3(R[i, 0], R[i, 1], R[i, 2], w2s[0], w2s[1], w2s[2]) - w1s[i]
             H[i, 3] = H[3, i] = 2.0 * sq
-            rhs[i] = 2.0 * (R[i, 0] * u[0] + R[i, 1] * u[1] + R[i, 2] * u[2] - v[i])
+            rhs[i] = 2.0 * (_gemv3(R[i, 0], R[i, 1], R[i, 2], u[0], u[1], u[2]) - v[i])
         H[3, 3] = wsum
-        rhs[3] = wc + 2.0 * sb
+        rhs[3] = wc + 2.0 * _einsum_dot9(rf, p12)
         ridge = 1e-9 * (H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3])
         for i in range(4):
             H[i, i] += ridge
-        if not _lu_solve_inplace(H, rhs):
+        if not _gesv_inplace(H, rhs, ipiv):
             return T_out, t_out, False
         for i in range(3):
             T_out[s, i] = rhs[i]
-            t_out[s, i] = rhs[i] - (R[i, 0] * c2[0] + R[i, 1] * c2[1] + R[i, 2] * c2[2]) + c1[i]
+            t_out[s, i] = rhs[i] - _gemv3(R[i, 0], R[i, 1], R[i, 2], c2[0], c2[1], c2[2]) + c1[i]
     return T_out, t_out, True
 
 
@@ -436,19 +483,15 @@ def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
     :func:`relloc_ros.ambiguity._diverse`: a rotation is kept when it is apart from every one kept before.
     """
     picked = np.empty(top, np.int64)
+    flat = Rs.reshape(Rs.shape[0], 9)
     m = 0
     for idx in range(order.shape[0]):
         if m == top:
             break
-        Ri = Rs[order[idx]]
+        ri = flat[order[idx]]
         apart = True
         for q in range(m):
-            Rq = Rs[picked[q]]
-            tr = 0.0
-            for i in range(3):
-                for j in range(3):
-                    tr += Rq[i, j] * Ri[i, j]
-            if not tr < cos_limit:
+            if not _einsum_dot9(ri, flat[picked[q]]) < cos_limit:  # trace(R_q^T R_i), einsum's order
                 apart = False
                 break
         if apart:
@@ -472,5 +515,6 @@ def warm_up() -> None:
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
     A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
     polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)
-    grid_translations(Rs, p, p, d, np.ones(4), ts[0], ts[0])
+    m3, m33 = np.eye(3), np.ones((3, 3, 3))
+    grid_translations(Rs, m3, m3, m3, m3, m33, m33, d[:3], d[:3], d[:3], d[:3], 1.0, 4.0, d[:3], d[:3])
     diverse_picks(Rs, np.zeros(1, np.int64), 1, 2.0)

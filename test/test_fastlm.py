@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from relloc_ros import fastlm, sdr
-from relloc_ros.ambiguity import _diverse, _rotation_grid, grid_starts_toa
+from relloc_ros.ambiguity import _diverse, _grid_moments, _rotation_grid, grid_starts_toa
 from relloc_ros.geometry import exp_left
 from relloc_ros.noise import NoiseModel
 from relloc_ros.refine import Likelihood, refine
@@ -151,5 +151,17 @@ def test_compiled_diverse_picks_equal_numpy(monkeypatch: pytest.MonkeyPatch) -> 
 def test_compiled_grid_translations_report_a_singular_system() -> None:
     w, _ = _paper_window("s3", 11)
     p1, p2 = w.p1_m - w.p1_m.mean(0), w.p2_m - w.p2_m.mean(0)
-    _, _, ok = fastlm.grid_translations(_rotation_grid(8), p1, p2, w.d_m, np.zeros(w.n), np.zeros(3), np.zeros(3))
-    assert not ok  # zero weights: H = 0, the numpy path raises LinAlgError as it always did
+    moments = _grid_moments(p1, p2, w.d_m, np.zeros(w.n))  # zero weights: H = 0
+    _, _, ok = fastlm.grid_translations(_rotation_grid(8), *moments, np.zeros(3), np.zeros(3))
+    assert not ok  # the numpy path then raises LinAlgError, as it always did
+
+
+def test_compiled_gesv_equals_numpy_solve() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        J = rng.standard_normal((25, 4)) * np.array([1.0, 30.0, 0.1, 3.0])  # normal equations, uneven scales
+        for M in (J.T @ J, rng.standard_normal((4, 4))):
+            b = rng.standard_normal(4)
+            A, x = M.copy(), b.copy()
+            assert fastlm._gesv_inplace(A, x, np.empty(4, np.int64))
+            assert np.allclose(x, np.linalg.solve(M, b), rtol=1e-12, atol=1e-12 * np.max(np.abs(x)))
