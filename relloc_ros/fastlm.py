@@ -174,7 +174,11 @@ def _solve(A, b):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _exp_left(w):  # pragma: no cover - compiled
-    """Rodrigues ``exp([w]x)`` (w in rad): the formula of :func:`relloc_ros.geometry.exp_left`, same branches."""
+    """Rodrigues ``exp([w]x)`` (w in rad): the formula and branches of :func:`relloc_ros.geometry.exp_left`.
+
+    ``|w|^2`` is summed left to right like :func:`relloc_ros.refine.exp_left_batch` (the LM
+    twin's reference); :func:`polish_toa_gn` takes ``|w|`` from a BLAS dot as ``exp_left`` does.
+    """
     th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-8:
@@ -436,7 +440,7 @@ def grid_translations(Rs, S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, ws
     ``1e-9 trace(H)`` ridge, 4 x 4 solve) in numpy's operation order: 3 x 3 products as
     OpenBLAS computes them (:func:`_dot3`, :func:`_gemv3`), einsum reductions as numpy does
     (:func:`_einsum_dot9`), the solve as ``dgesv`` (:func:`_gesv_inplace`). Returns ``T``
-    (k, 3) in the centred frame, ``t = T - R c2 + c1`` (k, 3, m) and ``ok`` (False on a
+    (k, 3) in the centred frame, ``t = T - R c2 + c1`` (k, 3; m) and ``ok`` (False on a
     singular system: the numpy path then raises as it always did).
     """
     k = Rs.shape[0]
@@ -504,7 +508,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
 
     The estimator node calls this in its solver thread at start, so the first TOA-only
-    window does not wait for the compiler (~7 s cold, ~0.5 s from the cache).
+    window does not wait for the compiler (~20 s cold on the 2-core VM, ~0.7 s from the cache).
     """
     if not AVAILABLE:
         return
