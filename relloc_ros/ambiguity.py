@@ -272,20 +272,43 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     likelihood has them). Kept starts differ by more than 0.5 rad in rotation.
     """
     Rs = _rotation_grid(k)
-    d = lik.d
+    d = np.ascontiguousarray(lik.d)
     var = lik.noise.range_var_m2(d)
     c1, c2 = lik.p1.mean(0), lik.p2.mean(0)
     p1, p2 = lik.p1 - c1, lik.p2 - c2  # centred; T = t + R c2 - c1 is then the unknown
-    H, rhs = _grid_normal_equations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var))
-    H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
-    T = np.linalg.solve(H, rhs[..., None])[..., 0][:, :3]
-    ts = T - Rs @ c2 + c1
+    T, ts = _grid_translations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var), c1, c2)
     if not lik.with_bearings and fastlm.AVAILABLE:
-        cost = fastlm.grid_range_cost(Rs, np.ascontiguousarray(T), np.ascontiguousarray(p1), np.ascontiguousarray(p2),
-                                      np.ascontiguousarray(d), np.ascontiguousarray(var))
+        cost = fastlm.grid_range_cost(Rs, T, p1, p2, d, np.ascontiguousarray(var))
     else:
         cost = _grid_cost(lik, Rs, T, p1, p2, var)
     return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
+
+
+def _grid_translations(
+    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray, c1: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear translation of every grid rotation: ``T`` (k, 3) for the tracks centred on ``c1``, ``c2`` and ``t`` (m).
+
+    Weighted (``w``, N) least squares of :func:`_grid_normal_equations` with a ridge of
+    ``1e-9 trace(H)`` (degenerate tracks); ``t = T - R c2 + c1``. The per-rotation part is
+    compiled (:func:`relloc_ros.fastlm.grid_translations`, numpy's operation order) when
+    numba is installed, else :func:`_grid_translations_numpy` (the reference).
+    """
+    if fastlm.AVAILABLE:
+        T, ts, ok = fastlm.grid_translations(Rs, *_grid_moments(p1, p2, d, w), c1, c2)
+        if ok:
+            return T, ts
+    return _grid_translations_numpy(Rs, p1, p2, d, w, c1, c2)
+
+
+def _grid_translations_numpy(
+    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray, c1: np.ndarray, c2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_grid_translations` in numpy (the reference): ridge, one batched solve, ``t = T - R c2 + c1``."""
+    H, rhs = _grid_normal_equations(Rs, p1, p2, d, w)
+    H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
+    T = np.ascontiguousarray(np.linalg.solve(H, rhs[..., None])[..., 0][:, :3])
+    return T, T - Rs @ c2 + c1
 
 
 def _grid_cost(lik: Likelihood, Rs: np.ndarray, T: np.ndarray, p1: np.ndarray, p2: np.ndarray,
@@ -303,37 +326,62 @@ def _grid_cost(lik: Likelihood, Rs: np.ndarray, T: np.ndarray, p1: np.ndarray, p
     return cost
 
 
+def _grid_moments(p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple:
+    """Sample moments of the centred tracks (m) for :func:`_grid_normal_equations`, weights ``w`` (N).
+
+    ``(S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum)``: ``S11 = sum w p1 p1^T``,
+    ``S21 = sum w p2 p1^T``, ``S22 = sum w p2 p2^T``, ``P12 = sum w p1 p2^T``,
+    ``T1[a] = sum w p1_a p1 p2^T``, ``T2[a] = sum w p2_a p1 p2^T``, ``w1s = sum w p1``,
+    ``w2s = sum w p2``, ``w1c = sum w c p1``, ``w2c = sum w c p2``, ``wc = sum w c``,
+    ``wsum = sum w`` with ``c = d^2 - |p1|^2 - |p2|^2``.
+    """
+    c = d**2 - np.sum(p1 * p1, 1) - np.sum(p2 * p2, 1)  # b_n = c_n + 2 p1_n^T R p2_n
+    w1, w2 = w[:, None] * p1, w[:, None] * p2
+    S11, S21, P12 = p1.T @ w1, w2.T @ p1, w1.T @ p2
+    T2 = np.einsum("na,ni,nj->aij", w2, p1, p2)
+    T1 = np.einsum("na,ni,nj->aij", w1, p1, p2)
+    return S11, S21, p2.T @ w2, P12, T1, T2, w1.sum(0), w2.sum(0), w1.T @ c, w2.T @ c, float(w @ c), float(w.sum())
+
+
 def _grid_normal_equations(
     Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted normal equations of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``, for every ``R`` (k, 4, 4 / 4).
 
-    Summed once over the samples into moments of the (centred) tracks, then contracted
-    with each rotation: O(k) work instead of O(k n). ``p1^T R p2 = <R, p1 p2^T>``.
+    Summed once over the samples into moments of the (centred) tracks (:func:`_grid_moments`),
+    then contracted with each rotation: O(k) work instead of O(k n). ``p1^T R p2 = <R, p1 p2^T>``.
     """
-    c = d**2 - np.sum(p1 * p1, 1) - np.sum(p2 * p2, 1)  # b_n = c_n + 2 p1_n^T R p2_n
-    w1, w2 = w[:, None] * p1, w[:, None] * p2
-    S11, S21, P12 = p1.T @ w1, w2.T @ p1, w1.T @ p2  # sum w p1 p1^T, sum w p2 p1^T, sum w p1 p2^T
-    T2 = np.einsum("na,ni,nj->aij", w2, p1, p2)  # sum w p2_a p1_i p2_j
-    T1 = np.einsum("na,ni,nj->aij", w1, p1, p2)
+    S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum = _grid_moments(p1, p2, d, w)
     RS21 = Rs @ S21
-    Sqq = Rs @ (p2.T @ w2) @ np.transpose(Rs, (0, 2, 1)) - RS21 - np.transpose(RS21, (0, 2, 1)) + S11
-    Sq = Rs @ w2.sum(0) - w1.sum(0)
-    Sb = float(w @ c) + 2.0 * np.einsum("kij,ij->k", Rs, P12)
-    Sqb = (Rs @ (w2.T @ c + 2.0 * np.einsum("aij,kij->ka", T2, Rs))[..., None])[..., 0] \
-        - (w1.T @ c + 2.0 * np.einsum("aij,kij->ka", T1, Rs))
+    Sqq = Rs @ S22 @ np.transpose(Rs, (0, 2, 1)) - RS21 - np.transpose(RS21, (0, 2, 1)) + S11
+    Sq = Rs @ w2s - w1s
+    Sb = wc + 2.0 * np.einsum("kij,ij->k", Rs, P12)
+    Sqb = (Rs @ (w2c + 2.0 * np.einsum("aij,kij->ka", T2, Rs))[..., None])[..., 0] \
+        - (w1c + 2.0 * np.einsum("aij,kij->ka", T1, Rs))
     H = np.empty((Rs.shape[0], 4, 4))
     H[:, :3, :3] = 4.0 * Sqq
     H[:, :3, 3] = H[:, 3, :3] = 2.0 * Sq
-    H[:, 3, 3] = w.sum()
+    H[:, 3, 3] = wsum
     return H, np.concatenate([2.0 * Sqb, Sb[:, None]], axis=1)
 
 
 def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) -> list[int]:
-    """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart."""
+    """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart.
+
+    Compiled (:func:`relloc_ros.fastlm.diverse_picks`, the same picks) when numba is installed.
+    """
+    cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
+    if fastlm.AVAILABLE:
+        picks = fastlm.diverse_picks(np.ascontiguousarray(Rs, float), np.ascontiguousarray(order, np.int64), int(top),
+                                     float(cos_limit))
+        return [int(i) for i in picks]
+    return _diverse_numpy(Rs, order, top, cos_limit)
+
+
+def _diverse_numpy(Rs: np.ndarray, order: np.ndarray, top: int, cos_limit: float) -> list[int]:
+    """:func:`_diverse` in numpy (the reference); ``cos_limit = 1 + 2 cos(min angle)`` in trace form."""
     Ro = Rs[order]
     free = np.ones(order.shape[0], dtype=bool)
-    cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
     picked: list[int] = []
     while len(picked) < top and free.any():
         i = int(np.argmax(free))

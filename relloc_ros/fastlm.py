@@ -1,42 +1,102 @@
-"""Compiled (numba) twin of :func:`relloc_ros.refine.refine_batch` for the TOA-only likelihood.
+"""Compiled (numba) twins of the TOA-only hot loops; the numpy code they mirror stays the reference.
 
-The candidate search of a TOA-only window refines 17 starts for up to 25
-Levenberg-Marquardt iterations; vectorised numpy spends that time in call
-overhead (~0.2 ms per iteration of the batch). This kernel runs the same
-iteration start by start in compiled loops: measured 0.50 ms against 4.7 ms for
-17 grid starts x 25 iterations on s3 (N = 25), NLLs equal to 1e-12.
+* :func:`lm_toa_batch`: :func:`relloc_ros.refine.refine_batch` for the TOA-only likelihood.
+  The candidate search refines 17 starts for up to 25 Levenberg-Marquardt iterations;
+  vectorised numpy spends that time in call overhead (~0.2 ms per iteration of the
+  batch). This kernel runs the same iteration start by start in compiled loops:
+  measured 0.50 ms against 4.7 ms for 17 grid starts x 25 iterations on s3 (N = 25),
+  NLLs equal to 1e-12. Same algorithm as :func:`relloc_ros.refine.refine`: Fisher scoring
+  with the damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
+  /10 (floor 1e-9) on an accepted one, stop when the Newton decrement
+  ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping exceeds 1e8,
+  or after ``max_iter``. Ranges only (``with_bearings=False``).
+* :func:`grid_range_cost`: the range NLL of every rotation-grid pose
+  (:func:`relloc_ros.ambiguity._grid_cost` without bearings).
+* :func:`polish_toa_gn`: :func:`relloc_ros.sdr.polish_toa` (damped Gauss-Newton on the CWLS
+  cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations).
+  At the bottom of the basin its steps (~1e-8) change the cost by less than the rounding
+  of the cost, so which of them are accepted is decided by rounding: only a bitwise copy
+  of the numpy arithmetic gives the numpy answer to better than ~1e-8. The kernel
+  therefore does numpy's operations in numpy's order, its products through BLAS like
+  numpy's ``@`` (numba calls the BLAS that scipy ships; bitwise numpy's on the OpenBLAS
+  builds tested), and solves the 6 x 6 step with numpy's own ``np.linalg.solve`` (object
+  mode, ~5 us a call: the LAPACK numba reaches differs from numpy's in the last bit of ~3 %
+  of the solves). Equal to the numpy path bit for bit on this installation; 58 against
+  244 us per s3 window.
+* :func:`grid_translations` and :func:`diverse_picks`: the per-rotation linear translation
+  solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`. The
+  s1 grid normal equations have condition ~1e9 and the refinement's stop rule amplifies
+  1e-13 changes of a start to ~1e-6 m, so these too repeat numpy's arithmetic: the
+  per-window moments are numpy's own (:func:`relloc_ros.ambiguity._grid_moments`), the
+  per-rotation 3 x 3 products are computed as OpenBLAS's kernels compute them (fused
+  multiply-adds in their order, :func:`_dot3`, :func:`_gemv3`), the einsum reductions as
+  numpy's SIMD loop does (:func:`_einsum_dot9`) and the 4 x 4 solves as OpenBLAS
+  ``dgesv`` does (:func:`_gesv_inplace`). Bitwise numpy's on 240 windows x 512 rotations
+  (s1-s4, three noise levels) on this x86-64 machine (numpy 2.4, x86-64-v2 baseline,
+  OpenBLAS 0.3.31); a different BLAS, SIMD baseline or CPU without FMA gives rounding-level
+  differences instead (the tests pin 1e-12). 512 rotations on s3: ~120 us (30 of them the
+  numpy moments) against 330 us for the normal equations and the batched solve; pick 3
+  against 100 us.
 
-Same algorithm as :func:`relloc_ros.refine.refine`: Fisher scoring with the
-damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
-/10 (floor 1e-9) on an accepted one, stop when the Newton decrement
-``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping
-exceeds 1e8, or after ``max_iter``. Ranges only (``with_bearings=False``).
+A kernel that meets a non-finite input or a zero pivot reports failure and the caller
+reruns the numpy path, which then behaves as it always did.
 
 numba is optional: without it (or with ``RELLOC_ROS_NO_NUMBA=1`` in the
 environment) :data:`AVAILABLE` is False and the numpy path runs. The first call
-compiles the kernel (~7 s, then cached next to this file when writable).
+compiles the kernels (seconds; then cached next to this file when writable).
+This module imports numpy only (no project module: sdr, ambiguity and refine import it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "lm_toa_batch", "grid_range_cost", "warm_up"]
+__all__ = [
+    "AVAILABLE",
+    "lm_toa_batch",
+    "grid_range_cost",
+    "polish_toa_gn",
+    "grid_translations",
+    "diverse_picks",
+    "warm_up",
+]
 
 try:  # pragma: no cover - depends on the installation
     if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
         raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
-    from numba import njit
+    from numba import njit, objmode, types
+    from numba.extending import intrinsic
 
     AVAILABLE = True
+
+    @intrinsic
+    def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """Fused ``a * b + c`` (one rounding, LLVM ``llvm.fma``), as the BLAS/LAPACK kernels compute it."""
+        sig = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+
+        return sig, codegen
+
 except ImportError:  # pragma: no cover
     AVAILABLE = False
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         """Stand-in decorator: the functions stay plain Python (not used on the hot path)."""
         return (lambda f: f) if not (len(args) == 1 and callable(args[0])) else args[0]
+
+    @contextlib.contextmanager
+    def objmode(**types):  # type: ignore[no-redef]
+        """Stand-in for numba's object-mode block: plain Python runs the body."""
+        yield
+
+    def _fma(a: float, b: float, c: float) -> float:
+        """Stand-in (not fused; the numpy path runs without numba)."""
+        return a * b + c
 
 
 @njit(cache=True)
@@ -114,6 +174,11 @@ def _solve(A, b):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _exp_left(w):  # pragma: no cover - compiled
+    """Rodrigues ``exp([w]x)`` (w in rad): the formula and branches of :func:`relloc_ros.geometry.exp_left`.
+
+    ``|w|^2`` is summed left to right like :func:`relloc_ros.refine.exp_left_batch` (the LM
+    twin's reference); :func:`polish_toa_gn` takes ``|w|`` from a BLAS dot as ``exp_left`` does.
+    """
     th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-8:
@@ -190,11 +255,260 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
     return out
 
 
+@njit(cache=True)
+def _all_finite(a):  # pragma: no cover - compiled
+    """True when every entry of the array is finite."""
+    for v in a.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _exp_left_th(w, th):  # pragma: no cover - compiled
+    """Rodrigues ``exp([w]x)`` given ``th = |w|`` (rad): the formula and branches of :func:`_exp_left`."""
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + np.dot(0.5 * K, K)
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * np.dot(K, K)
+
+
+@njit(cache=True)
+def _lifted_residual(R, t, A, b, sw):  # pragma: no cover - compiled
+    """``r = sw (A y - b)`` (N), ``J = sw (A dy/d(dtheta, dt))`` (N x 6) and ``r . r``.
+
+    ``y = [vec R, t, R^T t, |t|^2]`` (16, ``vec`` column-major), left perturbation
+    ``R <- exp([dtheta]x) R``: :func:`relloc_ros.sdr.lift_jacobian` and the residual of
+    :func:`relloc_ros.sdr.polish_toa`, operation for operation (products through BLAS
+    like numpy's ``@``).
+    """
+    y = np.empty(16)
+    Jy = np.zeros((16, 6))
+    Rt = R.T
+    for j in range(3):
+        c0, c1, c2 = R[0, j], R[1, j], R[2, j]
+        y[3 * j], y[3 * j + 1], y[3 * j + 2] = c0, c1, c2
+        # column j of R moves by -[c_j]x dtheta
+        Jy[3 * j, 1], Jy[3 * j, 2] = c2, -c1
+        Jy[3 * j + 1, 0], Jy[3 * j + 1, 2] = -c2, c0
+        Jy[3 * j + 2, 0], Jy[3 * j + 2, 1] = c1, -c0
+        y[9 + j] = t[j]
+        Jy[9 + j, 3 + j] = 1.0
+        Jy[12 + j, 3], Jy[12 + j, 4], Jy[12 + j, 5] = c0, c1, c2  # R^T
+        Jy[15, 3 + j] = 2.0 * t[j]
+    y[12:15] = np.dot(Rt, t)
+    y[15] = np.dot(t, t)
+    Kt = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Jy[12:15, :3] = np.dot(Rt, Kt)
+    r = sw * (np.dot(A, y) - b)
+    J = np.dot(A, Jy)
+    for n in range(J.shape[0]):
+        for c in range(6):
+            J[n, c] *= sw[n]
+    return r, J, np.dot(r, r)
+
+
+@njit(cache=True)
+def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
+    """Damped Gauss-Newton on SO(3) x R^3 of ``|sw (A y(R, t) - b)|^2`` from ``(R, t)``: ``(R, t, ok)``.
+
+    The iteration of :func:`relloc_ros.sdr._gauss_newton` with the residual of
+    :func:`relloc_ros.sdr.polish_toa` (scaled units): step ``-(H + lam diag(diag H + 1e-12))^-1 g``,
+    accepted when the cost does not rise (``lam / 10``, floor 1e-12; stop when the decrease is
+    at most 1e-12 of the cost or ``|step| < 1e-9``), else ``lam * 100`` (stop above 1e6);
+    at most ``iters`` steps. ``ok`` False on a non-finite input (rerun numpy); a singular step
+    system raises numpy's ``LinAlgError`` as the numpy path does. Operations in numpy's order
+    with numpy's solve (see the module docstring): the same bits as the numpy path.
+    """
+    if not (_all_finite(A) and _all_finite(b) and _all_finite(sw) and _all_finite(R) and _all_finite(t)):
+        return R, t, False
+    r, J, cost = _lifted_residual(R, t, A, b, sw)
+    lam = 1e-9
+    for _ in range(iters):
+        H = np.dot(J.T, J)
+        g = np.dot(J.T, r)
+        M = H.copy()
+        for a in range(6):
+            M[a, a] = H[a, a] + lam * (H[a, a] + 1e-12)
+        with objmode(step="float64[::1]"):
+            step = -np.linalg.solve(M, g)
+        w = step[:3]
+        R_new = np.dot(_exp_left_th(w, np.sqrt(np.dot(w, w))), R)
+        t_new = t + step[3:]
+        r_new, J_new, cost_new = _lifted_residual(R_new, t_new, A, b, sw)
+        if cost_new <= cost:
+            converged = cost - cost_new <= 1e-12 * cost or np.sqrt(np.dot(step, step)) < 1e-9
+            R, t, r, J, cost = R_new, t_new, r_new, J_new, cost_new
+            lam = max(lam / 10.0, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 100.0
+            if lam > 1e6:
+                break
+    return R, t, True
+
+
+@njit(cache=True)
+def _dot3(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
+    """``a . b`` of 3-vectors as OpenBLAS's 3 x 3 ``dgemm`` computes an entry: a product, then two FMAs."""
+    return _fma(a2, b2, _fma(a1, b1, a0 * b0))
+
+
+@njit(cache=True)
+def _gemv3(a0, a1, a2, x0, x1, x2):  # pragma: no cover - compiled
+    """Row ``a`` times vector ``x`` as OpenBLAS's ``dgemv`` computes a 3 x 3 matrix-vector product.
+
+    The kernel's ``a0 x0 + a1 x1 + a2 x2`` as the compiler fused it: ``fma(a2, x2, fma(a0, x0, a1 x1))``.
+    """
+    return _fma(a2, x2, _fma(a0, x0, a1 * x1))
+
+
+@njit(cache=True)
+def _einsum_dot9(a, b):  # pragma: no cover - compiled
+    """``sum a_i b_i`` over 9 contiguous entries as numpy's einsum reduces them (two SIMD lanes, no FMA).
+
+    numpy's ``sum_of_products_contig_contig_outstride0_two`` on its x86-64-v2 baseline (2 lanes):
+    one unrolled block of 8 (lane ``l`` gets ``x_l + (x_{l+2} + (x_{l+4} + (x_{l+6} + 0)))``,
+    ``x_i = a_i b_i``), the 9th product into lane 0, then ``lane0 + lane1``.
+    """
+    l0 = a[0] * b[0] + (a[2] * b[2] + (a[4] * b[4] + (a[6] * b[6] + 0.0)))
+    l1 = a[1] * b[1] + (a[3] * b[3] + (a[5] * b[5] + (a[7] * b[7] + 0.0)))
+    return (a[8] * b[8] + l0) + l1
+
+
+@njit(cache=True)
+def _gesv_inplace(A, b, ipiv):  # pragma: no cover - compiled
+    """``A x = b`` (n x n, small) in the operation order of OpenBLAS ``dgesv``; overwrites ``A``, ``b`` (-> x).
+
+    ``getf2`` (left-looking LU, partial pivoting, column scaled by the reciprocal pivot) and
+    ``getrs`` (row swaps, unit-lower then upper column sweeps), every multiply-add fused as
+    the kernels do: bitwise numpy's ``np.linalg.solve`` for the 4 x 4 systems on the OpenBLAS
+    builds tested. ``ipiv`` (n, int64) is scratch for the pivots. Returns False on a zero or
+    non-finite pivot (numpy raises on a zero one).
+    """
+    n = A.shape[0]
+    for j in range(n):
+        for i in range(j):  # earlier row swaps, applied to column j
+            ip = ipiv[i]
+            if ip != i:
+                A[i, j], A[ip, j] = A[ip, j], A[i, j]
+        for i in range(1, j):  # U part of column j
+            acc = 0.0
+            for k in range(i):
+                acc = _fma(A[i, k], A[k, j], acc)
+            A[i, j] -= acc
+        for r in range(j, n):  # rest of column j
+            if j > 0:
+                acc = 0.0
+                for k in range(j):
+                    acc = _fma(A[r, k], A[k, j], acc)
+                A[r, j] = A[r, j] - acc
+        jp, big = j, abs(A[j, j])
+        for r in range(j + 1, n):
+            if abs(A[r, j]) > big:
+                jp, big = r, abs(A[r, j])
+        if not (big > 0.0 and np.isfinite(big)):
+            return False
+        ipiv[j] = jp
+        inv = 1.0 / A[jp, j]
+        if jp != j:
+            for k in range(j + 1):
+                A[j, k], A[jp, k] = A[jp, k], A[j, k]
+        for r in range(j + 1, n):
+            A[r, j] = inv * A[r, j]
+    for i in range(n):
+        ip = ipiv[i]
+        if ip != i:
+            b[i], b[ip] = b[ip], b[i]
+    for i in range(n):
+        for k in range(i + 1, n):
+            b[k] = _fma(-b[i], A[k, i], b[k])
+    for i in range(n - 1, -1, -1):
+        b[i] /= A[i, i]
+        for k in range(i):
+            b[k] = _fma(-b[i], A[k, i], b[k])
+    return True
+
+
+@njit(cache=True)
+def grid_translations(Rs, S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum, c1, c2):  # pragma: no cover
+    """Per rotation ``R_k``: weighted least squares of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``.
+
+    Takes the per-window moments of :func:`relloc_ros.ambiguity._grid_moments` and does the
+    per-rotation part of :func:`relloc_ros.ambiguity._grid_translations_numpy` (contraction,
+    ``1e-9 trace(H)`` ridge, 4 x 4 solve) in numpy's operation order: 3 x 3 products as
+    OpenBLAS computes them (:func:`_dot3`, :func:`_gemv3`), einsum reductions as numpy does
+    (:func:`_einsum_dot9`), the solve as ``dgesv`` (:func:`_gesv_inplace`). Returns ``T``
+    (k, 3) in the centred frame, ``t = T - R c2 + c1`` (k, 3; m) and ``ok`` (False on a
+    singular system: the numpy path then raises as it always did).
+    """
+    k = Rs.shape[0]
+    T_out, t_out = np.empty((k, 3)), np.empty((k, 3))
+    H, rhs = np.empty((4, 4)), np.empty(4)
+    RS21, RS22 = np.empty((3, 3)), np.empty((3, 3))
+    u, v = np.empty(3), np.empty(3)
+    ipiv = np.empty(4, np.int64)
+    p12, t1f, t2f, rsf = P12.reshape(9), T1.reshape(3, 9), T2.reshape(3, 9), Rs.reshape(k, 9)
+    for s in range(k):
+        R, rf = Rs[s], rsf[s]
+        for i in range(3):
+            for j in range(3):
+                RS21[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S21[0, j], S21[1, j], S21[2, j])
+                RS22[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S22[0, j], S22[1, j], S22[2, j])
+        for i in range(3):
+            for j in range(3):
+                rr = _dot3(RS22[i, 0], RS22[i, 1], RS22[i, 2], R[j, 0], R[j, 1], R[j, 2])  # (R S22 R^T)_ij
+                H[i, j] = 4.0 * (rr - RS21[i, j] - RS21[j, i] + S11[i, j])
+        for a in range(3):
+            u[a] = w2c[a] + 2.0 * _einsum_dot9(t2f[a], rf)
+            v[a] = w1c[a] + 2.0 * _einsum_dot9(t1f[a], rf)
+        for i in range(3):
+            sq = _gemv3(R[i, 0], R[i, 1], R[i, 2], w2s[0], w2s[1], w2s[2]) - w1s[i]
+            H[i, 3] = H[3, i] = 2.0 * sq
+            rhs[i] = 2.0 * (_gemv3(R[i, 0], R[i, 1], R[i, 2], u[0], u[1], u[2]) - v[i])
+        H[3, 3] = wsum
+        rhs[3] = wc + 2.0 * _einsum_dot9(rf, p12)
+        ridge = 1e-9 * (H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3])
+        for i in range(4):
+            H[i, i] += ridge
+        if not _gesv_inplace(H, rhs, ipiv):
+            return T_out, t_out, False
+        for i in range(3):
+            T_out[s, i] = rhs[i]
+            t_out[s, i] = rhs[i] - _gemv3(R[i, 0], R[i, 1], R[i, 2], c2[0], c2[1], c2[2]) + c1[i]
+    return T_out, t_out, True
+
+
+@njit(cache=True)
+def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
+    """Indices along ``order`` of up to ``top`` rotations with pairwise ``trace(Ra^T Rb) < cos_limit``, greedily.
+
+    :func:`relloc_ros.ambiguity._diverse`: a rotation is kept when it is apart from every one kept before.
+    """
+    picked = np.empty(top, np.int64)
+    flat = Rs.reshape(Rs.shape[0], 9)
+    m = 0
+    for idx in range(order.shape[0]):
+        if m == top:
+            break
+        ri = flat[order[idx]]
+        apart = True
+        for q in range(m):
+            if not _einsum_dot9(ri, flat[picked[q]]) < cos_limit:  # trace(R_q^T R_i), einsum's order
+                apart = False
+                break
+        if apart:
+            picked[m] = order[idx]
+            m += 1
+    return picked[:m]
+
+
 def warm_up() -> None:
-    """Compile (or load from the cache) both kernels on a tiny problem; a no-op without numba.
+    """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
 
     The estimator node calls this in its solver thread at start, so the first TOA-only
-    window does not wait for the compiler (~7 s cold, ~0.5 s from the cache).
+    window does not wait for the compiler (~20 s cold on the 2-core VM, ~0.7 s from the cache).
     """
     if not AVAILABLE:
         return
@@ -203,3 +517,8 @@ def warm_up() -> None:
     Rs, ts = np.eye(3)[None].copy(), np.ones((1, 3))
     lm_toa_batch(Rs, ts, p, p, d, 0.01, 0.0, 1.0, 2, 1e-6)
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
+    A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
+    polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)
+    m3, m33 = np.eye(3), np.ones((3, 3, 3))
+    grid_translations(Rs, m3, m3, m3, m3, m33, m33, d[:3], d[:3], d[:3], d[:3], 1.0, 4.0, d[:3], d[:3])
+    diverse_picks(Rs, np.zeros(1, np.int64), 1, 2.0)
