@@ -13,16 +13,12 @@
 * :func:`grid_range_cost`: the range NLL of every rotation-grid pose
   (:func:`relloc_ros.ambiguity._grid_cost` without bearings).
 * :func:`polish_toa_gn`: :func:`relloc_ros.sdr.polish_toa` (damped Gauss-Newton on the CWLS
-  cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations).
-  At the bottom of the basin its steps (~1e-8) change the cost by less than the rounding
-  of the cost, so which of them are accepted is decided by rounding: only a bitwise copy
-  of the numpy arithmetic gives the numpy answer to better than ~1e-8. The kernel
-  therefore does numpy's operations in numpy's order, its products through BLAS like
-  numpy's ``@`` (numba calls the BLAS that scipy ships; bitwise numpy's on the OpenBLAS
-  builds tested), and solves the 6 x 6 step with numpy's own ``np.linalg.solve`` (object
-  mode, ~5 us a call: the LAPACK numba reaches differs from numpy's in the last bit of ~3 %
-  of the solves). Equal to the numpy path bit for bit on this installation; 58 against
-  244 us per s3 window.
+  cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations;
+  its products through BLAS like numpy's ``@``, the 6 x 6 step by :func:`_solve`). At the
+  bottom of the basin the steps (~1e-8) change the cost by less than its rounding, so
+  which of them are accepted is decided by rounding: the answer equals the numpy path's
+  to ~1e-8 of the length scale (measured up to 5e-8), not bit for bit. 18 against 244 us
+  per s3 window.
 * :func:`grid_translations` and :func:`diverse_picks`: the per-rotation linear translation
   solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`. The
   s1 grid normal equations have condition ~1e9 and the refinement's stop rule amplifies
@@ -32,9 +28,9 @@
   multiply-adds in their order, :func:`_dot3`, :func:`_gemv3`), the einsum reductions as
   numpy's SIMD loop does (:func:`_einsum_dot9`) and the 4 x 4 solves as OpenBLAS
   ``dgesv`` does (:func:`_gesv_inplace`). Bitwise numpy's on 240 windows x 512 rotations
-  (s1-s4, three noise levels) on this x86-64 machine (numpy 2.4, x86-64-v2 baseline,
-  OpenBLAS 0.3.31); a different BLAS, SIMD baseline or CPU without FMA gives rounding-level
-  differences instead (the tests pin 1e-12). 512 rotations on s3: ~120 us (30 of them the
+  (s1-s4, three noise levels) on the development machine (numpy 2.4, x86-64-v2 baseline,
+  OpenBLAS 0.3.31); another BLAS build or SIMD baseline gives rounding-level differences
+  instead (the tests allow those). 512 rotations on s3: ~120 us (30 of them the
   numpy moments) against 330 us for the normal equations and the batched solve; pick 3
   against 100 us.
 
@@ -49,7 +45,6 @@ This module imports numpy only (no project module: sdr, ambiguity and refine imp
 
 from __future__ import annotations
 
-import contextlib
 import os
 
 import numpy as np
@@ -67,7 +62,7 @@ __all__ = [
 try:  # pragma: no cover - depends on the installation
     if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
         raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
-    from numba import njit, objmode, types
+    from numba import njit, types
     from numba.extending import intrinsic
 
     AVAILABLE = True
@@ -88,11 +83,6 @@ except ImportError:  # pragma: no cover
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         """Stand-in decorator: the functions stay plain Python (not used on the hot path)."""
         return (lambda f: f) if not (len(args) == 1 and callable(args[0])) else args[0]
-
-    @contextlib.contextmanager
-    def objmode(**types):  # type: ignore[no-redef]
-        """Stand-in for numba's object-mode block: plain Python runs the body."""
-        yield
 
     def _fma(a: float, b: float, c: float) -> float:
         """Stand-in (not fused; the numpy path runs without numba)."""
@@ -316,9 +306,9 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
     :func:`relloc_ros.sdr.polish_toa` (scaled units): step ``-(H + lam diag(diag H + 1e-12))^-1 g``,
     accepted when the cost does not rise (``lam / 10``, floor 1e-12; stop when the decrease is
     at most 1e-12 of the cost or ``|step| < 1e-9``), else ``lam * 100`` (stop above 1e6);
-    at most ``iters`` steps. ``ok`` False on a non-finite input (rerun numpy); a singular step
-    system raises numpy's ``LinAlgError`` as the numpy path does. Operations in numpy's order
-    with numpy's solve (see the module docstring): the same bits as the numpy path.
+    at most ``iters`` steps. ``ok`` False on a non-finite input or a singular step system: the
+    caller then reruns the numpy path (which raises ``LinAlgError`` on the latter, as it always
+    did). Equal to the numpy path to rounding (see the module docstring).
     """
     if not (_all_finite(A) and _all_finite(b) and _all_finite(sw) and _all_finite(R) and _all_finite(t)):
         return R, t, False
@@ -330,8 +320,9 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
         M = H.copy()
         for a in range(6):
             M[a, a] = H[a, a] + lam * (H[a, a] + 1e-12)
-        with objmode(step="float64[::1]"):
-            step = -np.linalg.solve(M, g)
+        step = -_solve(M, g)
+        if not _all_finite(step):  # singular system: the numpy path raises LinAlgError
+            return R, t, False
         w = step[:3]
         R_new = np.dot(_exp_left_th(w, np.sqrt(np.dot(w, w))), R)
         t_new = t + step[3:]

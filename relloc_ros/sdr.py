@@ -338,8 +338,8 @@ def polish_toa(
 
     ``A`` (N, 16), ``b`` (N,): the lifted rows of :func:`toa_rows`; ``weights`` (N,). Runs the
     compiled twin :func:`relloc_ros.fastlm.polish_toa_gn` when numba is installed (same
-    iteration in numpy's operation order: the same bits; ~4x faster), else (or when it
-    reports a non-finite input) the numpy reference :func:`_polish_toa_numpy`.
+    iteration, equal to rounding; ~10x faster), else (or when it reports a non-finite input or
+    a singular step) the numpy reference :func:`_polish_toa_numpy`.
     """
     sw = np.sqrt(weights)
     if fastlm.AVAILABLE:

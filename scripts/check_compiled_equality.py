@@ -16,6 +16,10 @@ numpy in the compiled run too, so only the other kernels (SDR polish, grid start
 cost) are compared: the compiled refinement itself agrees with numpy only to its
 convergence tolerance (its loops sum in another order, and the stop rule turns rounding
 into ~1e-7 m; on the unobservable s1, into drift along the null directions).
+
+The SDP's compiled iteration loop (:mod:`relloc_ros.fastipm`) runs in both passes here (a
+``DenseSdp`` fixes its loop when built); it is compared with the numpy loop by
+``test/test_ipm.py`` and ``benchmarks/bench_ipm.py``.
 """
 
 from __future__ import annotations
