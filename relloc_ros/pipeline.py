@@ -17,7 +17,15 @@ Steps of :func:`solve_window` (``refine=True``, the default):
    condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
    ``AMBIGUITY_NATS`` of the best, or valley evidence: a distinct point that close in NLL but
    far outside the best minimum's covariance, see :func:`relloc_ros.ambiguity.search_candidates`),
-   else ``ok``.
+   else the Laplace check (:func:`relloc_ros.laplace.laplace_check`): the NLL is profile-probed
+   at the 12 ``LAPLACE_K = 3`` sigma points of the CRLB along its eigenvectors, where the
+   quadratic model predicts 4.5 nats; a probe that rises less than ``LAPLACE_RATIO = 0.5`` of
+   that (the likelihood much flatter than the Gaussian claims) makes the window ``ambiguous``
+   too (the CRLB would be a dishonest covariance; message ``Laplace check failed ...``,
+   candidates: the best minimum and the flat probe points), else ``ok``. It is ``ambiguous``
+   and not a status of its own: the answer is as little determined as with two minima (poses
+   3 sigma away explain the data about as well), and every consumer (the estimator node, the
+   bag evaluation) already withholds ``ambiguous`` poses with a WARN.
 
 ``refine=False`` returns the SDR answer as before (``sdr.estimate``, the paper's
 algorithm with the lead's polish) with the TOA statuses from the Fisher information only.
@@ -27,7 +35,8 @@ Covariance convention (ROS ``PoseWithCovariance``): row-major 6 x 6 over
 left, ``R = exp([dtheta]x) R_hat``, so ``dtheta`` is about the axes of the
 global frame (``frame_id``). ``ok``: the CRLB at the estimate. ``ambiguous``: the
 covariance of the mixture of the candidates (weights ``exp(-NLL)``) about the
-best one. ``unobservable``: ``(F + I / UNINFORMATIVE_VAR)^-1``, i.e. the bound
+best one (after a failed Laplace check: of the best minimum and the flat probe
+points). ``unobservable``: ``(F + I / UNINFORMATIVE_VAR)^-1``, i.e. the bound
 with a vague prior, huge along the unobservable directions.
 """
 
@@ -51,6 +60,7 @@ from .ambiguity import (
 from .crlb import Crlb, left_jacobian
 from .geometry import so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
+from .laplace import LAPLACE_K, LaplaceCheck, laplace_check
 from .noise import NoiseModel
 from .refine import Likelihood
 from .scenario import Pose, Window, validate_window
@@ -92,6 +102,8 @@ class WindowResult:
         nll: negative log-likelihood of ``pose`` (nan without refinement).
         ambiguity_gap_nats: NLL of the second-best distinct minimum minus the best (inf if none).
         observability: rank / condition of the length-scaled Fisher information.
+        laplace_ratio: smallest profile NLL rise at the 3-sigma probes over the Gaussian's 4.5 nats
+            (:func:`relloc_ros.laplace.laplace_check`; nan when the check did not run).
     """
 
     method: str
@@ -109,6 +121,7 @@ class WindowResult:
     nll: float = float("nan")
     ambiguity_gap_nats: float = float("inf")
     observability: Observability | None = None
+    laplace_ratio: float = float("nan")
 
     @property
     def confident(self) -> bool:
@@ -249,12 +262,22 @@ def solve_window(
     quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
-    return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True)
+    obs = observability(best.fisher_left, L_m)
+    laplace = laplace_check(lik, best) if obs.observable and not cands.ambiguous else None
+    return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
+                   obs=obs, laplace=laplace)
+
+
+def _laplace_message(check: LaplaceCheck) -> str:
+    pred = 0.5 * LAPLACE_K**2
+    return (f"Laplace check failed: a {LAPLACE_K:g}-sigma profile probe rises {check.ratio * pred:.2f} nats where the"
+            f" CRLB's Gaussian predicts {pred:g} (ratio {check.ratio:.2f}); {len(check.flat)} flat probe points")
 
 
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
-            cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool) -> WindowResult:
-    obs = observability(fisher_left, L_m)
+            cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
+            obs: Observability | None = None, laplace: LaplaceCheck | None = None) -> WindowResult:
+    obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates = "ok", "", ()
@@ -269,7 +292,13 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
                    f" (second-best gap {gap:.3g} nats)")
         candidates = tuple(m.pose for m in cands.minima[:keep])
         cov = _mixture_covariance(cands, keep)
+    elif cands is not None and laplace is not None and not laplace.valid:
+        status, message = "ambiguous", _laplace_message(laplace)
+        points = Candidates((cands.best, *laplace.flat))
+        candidates = tuple(m.pose for m in points.minima)
+        cov = _mixture_covariance(points, len(points.minima))
     else:
         cov = ros_covariance(bound)
+    ratio = laplace.ratio if laplace is not None else float("nan")
     return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs)
+                        cert, path, refined, nll, gap, obs, ratio)

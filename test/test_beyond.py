@@ -273,3 +273,89 @@ def test_observable_far_lever_arm_gets_a_finite_covariance() -> None:
         assert np.all(np.isfinite(r.cov_ros)) and np.all(np.isfinite(r.bound.cov))
         conds.append(r.bound.cond)
     assert max(conds) > 1e10  # the case a raw rank test called rank 5
+
+
+# ------------------------------------------------------- Laplace validity
+def _toa_lik(name: str, noise: NoiseModel, rng: np.random.Generator | None = None):
+    from relloc_ros.refine import Likelihood
+
+    sc = make_scenario(name, n_samples=N)
+    w = _toa_only(simulate(sc, noise if rng is not None else None, rng))
+    return sc, w, Likelihood(w, noise, False)
+
+
+def test_laplace_check_sees_the_s2_valley_and_vanishes_at_low_noise() -> None:
+    """s2 TOA-only, noise-free ranges, probed at the truth: at -20 dB the likelihood is a curved valley
+    (a 3-sigma profile probe rises ~1 nat, not 4.5); at -60 dB the Gaussian is exact (Laplace's limit)."""
+    from relloc_ros.laplace import LAPLACE_RATIO, laplace_check, sigma_points
+    from relloc_ros.refine import refine_batch
+
+    sc, _, lik = _toa_lik("s2", NOISE)
+    best = refine_batch(lik, [sc.pose], 0)[0]
+    c = laplace_check(lik, best)
+    assert not c.valid and c.ratio < 0.35 and len(c.flat) >= 1
+    assert laplace_check(lik, best, max_iter=0).valid  # straight probes (no profile) do not see the valley
+    # a flat point is a real pose 3 sigma out along its probe axis that fits within LAPLACE_RATIO * 4.5 nats
+    W, _, _ = sigma_points(best.fisher_left, 3.0)
+    for p in c.flat:
+        a = np.linalg.solve(W, np.concatenate([so3_log(p.R @ best.R.T), p.t_m - best.t_m]))
+        assert np.any(np.isclose(np.abs(a), 3.0, atol=1e-6))  # the held coordinate
+        assert p.nll - best.nll < LAPLACE_RATIO * 4.5 and abs(p.nll - lik.nll(p.R, p.t_m)) < 1e-9
+    quiet = NoiseModel.from_db(-60, eta=0.3)
+    sc, _, lik = _toa_lik("s2", quiet)
+    c = laplace_check(lik, refine_batch(lik, [sc.pose], 0)[0])
+    assert c.valid and 0.97 < c.ratio < 1.03
+
+
+@pytest.mark.parametrize(("name", "method"), [("s3", "sdr_toa"), ("s2", "sdr_toa_aoa"), ("s4", JOINT_METHOD)])
+def test_laplace_check_is_a_no_op_on_well_observed_noise_free_windows(name: str, method: str) -> None:
+    sc = make_scenario(name, n_samples=N)
+    w = simulate(sc, None)
+    r = solve_window(method, _toa_only(w) if method == "sdr_toa" else w, NOISE)
+    assert r.status == "ok" and 0.85 < r.laplace_ratio < 1.05
+    from relloc_ros.pipeline import ros_covariance
+
+    assert np.allclose(r.cov_ros, ros_covariance(r.bound))
+
+
+def test_confident_wrong_s2_mu2_window_is_flagged_by_the_laplace_check() -> None:
+    """bench_beyond's one `ok` s2 mu = 2 TOA-only window of 200 (seed 102, run 156): 0.13 rad off, NEES 76
+    under its CRLB, second minimum 6.7 nats up. The Laplace check makes it ambiguous; its mixture
+    covariance is honest about the truth."""
+    noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)
+    sc = make_scenario("s2", n_samples=N)
+    rng = np.random.default_rng(102)
+    for _ in range(156):
+        simulate(sc, noise, rng)
+    r = solve_window("sdr_toa", _toa_only(simulate(sc, noise, rng)), noise)
+    assert r.ambiguity_gap_nats > 6.0  # no second minimum or valley point explains the flag
+    assert r.status == "ambiguous" and not r.confident and r.message.startswith("Laplace check failed")
+    assert r.laplace_ratio < 0.5 and len(r.candidates) >= 2
+    assert np.allclose(r.candidates[0].R, r.pose.R) and rotation_angle_rad(r.pose.R, sc.pose.R) > 0.1
+    assert _nees(r, sc.pose) < 12.0
+
+
+@pytest.mark.parametrize(("name", "mu", "bearings", "eta"), [("s3", 2.0, False, 0.3), ("s2", 0.0, False, 0.3),
+                                                             ("s4", 0.0, True, 1.0), ("s2", 2.0, True, 3.0)])
+def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bearings: bool, eta: float) -> None:
+    from relloc_ros import fastlm, laplace
+    from relloc_ros.refine import Likelihood, refine_batch
+
+    if not fastlm.AVAILABLE:
+        pytest.skip("numba not installed")
+    noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=eta)
+    sc = make_scenario(name, n_samples=N)
+    w = simulate(sc, noise, np.random.default_rng(4))
+    lik = Likelihood(w if bearings else _toa_only(w), noise, bearings)
+    best = refine_batch(lik, [sc.pose], 40)[0]
+    n = lik.d.shape[0]
+    u, bw = (lik.u, lik.bw) if bearings else (np.zeros((n, 3)), np.zeros(n))
+    g, F = np.empty(6), np.empty((6, 6))
+    f = laplace._evaluate_window(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
+                                 noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
+    f0, g0, F0 = lik.evaluate(best.R, best.t_m)
+    assert abs(f - f0) < 1e-9 and np.allclose(g, g0, atol=1e-8) and np.allclose(F, F0, rtol=1e-10)
+    for it in (0, 2, laplace.LAPLACE_ITER):
+        a = laplace._profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
+        b = laplace._profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
+        assert np.allclose(np.sort(a, 1), np.sort(b, 1), atol=1e-8)  # eigenvector signs may differ: +-k pairs

@@ -1,0 +1,390 @@
+"""Laplace validity of a confident answer: is the NLL close to its quadratic model at k sigma?
+
+The published covariance of an ``ok`` window is the CRLB at the ML estimate,
+``C = F^-1`` over the left perturbation ``(dtheta, t)`` (rad, m; ``R = exp([dtheta]x) R_hat``,
+global axes). It is honest where the NLL is close to its quadratic (Laplace) model
+``NLL(best + delta) - NLL(best) = delta^T F delta / 2``. The check probes that model at
+the 12 sigma points ``a_i = +-k e_i`` in the whitened coordinates ``delta = W a``,
+``W = V Lambda^(1/2)`` (``C = V Lambda V^T``), where the model predicts ``k^2 / 2`` nats.
+
+A straight probe misses the failure that matters here (a long *curved* valley: the
+straight line along the valley's tangent climbs out of it, hundreds of times steeper
+than predicted, while the probes across it look Gaussian). So each probe is a
+*profile* probe: the probe's own coordinate ``a_i`` is held at ``+-k`` and the other
+five are re-minimised by a few damped Gauss-Newton steps (:data:`LAPLACE_ITER`
+evaluations). For a Gaussian NLL the profile minimum is the probe point itself and the
+rise is exactly ``k^2 / 2``. The answer's ``ratio`` is the smallest rise over the 12
+probes divided by ``k^2 / 2``: well below 1, a pose ``k`` standard deviations out along
+that axis explains the data almost as well as the best one, the likelihood is much
+flatter than the Gaussian claims and the CRLB is not an honest covariance. Every
+accepted step lowers the NLL, so a probe point found with a small rise is a proof of
+flatness whatever the iteration count; more iterations only find more of them.
+
+Compiled (numba) for every likelihood when :data:`relloc_ros.fastlm.AVAILABLE`
+(ranges: ~15 us, bearings ~25 us for 12 probes on N = 25); otherwise the same
+iteration vectorised over the probes with :meth:`relloc_ros.refine.Likelihood.evaluate_batch`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import fastlm
+from .fastlm import njit
+from .refine import Likelihood, Refined, exp_left_batch, hat_rows
+
+__all__ = ["LAPLACE_K", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check", "sigma_points"]
+
+#: Probe distance in standard deviations: the quadratic model predicts ``k^2 / 2 = 4.5`` nats there.
+LAPLACE_K = 3.0
+#: Smallest admitted profile rise over the prediction ``k^2 / 2`` (see docs/beyond.md for the data).
+LAPLACE_RATIO = 0.5
+#: Trial steps (NLL evaluations) per profile probe.
+LAPLACE_ITER = 6
+#: A probe stops when its Newton decrement (nats) in the free coordinates falls below this.
+_DEC_TOL = 0.05
+#: Initial Levenberg-Marquardt damping: half the Gauss-Newton step (in whitened coordinates the quadratic
+#: model's own scale is one standard deviation; undamped steps into a curved valley overshoot and are rejected).
+_LAM0 = 1.0
+_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)  # the kernel's bearing arrays of a TOA-only likelihood (never read)
+
+
+@dataclass(frozen=True)
+class LaplaceCheck:
+    """Outcome of :func:`laplace_check`.
+
+    Attributes:
+        ratio: smallest profile rise over ``k^2 / 2`` among the probes (1 for a Gaussian NLL).
+        rises_nats: profile rise of each probe (12,), order ``(+e_0, -e_0, +e_1, ...)``.
+        flat: the probe points whose rise is below ``LAPLACE_RATIO k^2 / 2``, flattest first
+            (NLL, pose and Fisher information at the point; not minima: ``converged`` is False).
+    """
+
+    ratio: float
+    rises_nats: np.ndarray
+    flat: tuple[Refined, ...]
+
+    @property
+    def valid(self) -> bool:
+        """The NLL follows its quadratic model at the probes (no flat direction)."""
+        return not self.flat
+
+
+def sigma_points(fisher_left: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whitening ``W`` (6, 6), start coordinates ``A0`` (12, 6) and held axis (12,) of the probes.
+
+    ``delta = W a`` maps whitened coordinates to the left perturbation ``(dtheta rad, t m)``;
+    ``W^T F W = I``. Probe ``2 i + s`` starts at ``a = (-1)^s k e_i``, ``e_i`` along the
+    ``i``-th eigenvector of the covariance ``F^-1`` (ascending variance).
+    """
+    phi, V = np.linalg.eigh(0.5 * (fisher_left + fisher_left.T))
+    W = V[:, ::-1] / np.sqrt(phi[::-1])  # largest information first = smallest variance first
+    axis = np.repeat(np.arange(6), 2)
+    A0 = np.zeros((12, 6))
+    A0[np.arange(12), axis] = np.tile([k, -k], 6)
+    return W, A0, axis
+
+
+def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: float = LAPLACE_RATIO,
+                  max_iter: int = LAPLACE_ITER) -> LaplaceCheck:
+    """Profile-probe the NLL of ``lik`` at the 12 ``k``-sigma points of ``best``'s Gaussian.
+
+    ``best`` must have a positive definite ``fisher_left`` (an observable window). A probe
+    stops early once its rise is below ``ratio k^2 / 2`` (it is flat: nothing more to learn).
+    """
+    stop = ratio * 0.5 * k * k
+    profile = _profile_compiled if fastlm.AVAILABLE else _profile_numpy
+    R, t, f = profile(lik, best, k, max_iter, stop)
+    rises = f - best.nll
+    low = float(rises.min())
+    return LaplaceCheck(low / (0.5 * k * k), rises, _flat_points(lik, R, t, rises, stop) if low < stop else ())
+
+
+def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarray, stop: float) -> tuple[Refined, ...]:
+    """The probe points with a rise below ``stop`` (nats), flattest first, with their NLL and Fisher information."""
+    flat = np.flatnonzero(rises < stop)
+    if flat.size == 0:
+        return ()
+    flat = flat[np.argsort(rises[flat])]
+    f, _, F = lik.evaluate_batch(R[flat], t[flat])
+    return tuple(Refined(R[i], t[i], float(fi), 0, False, float("nan"), Fi)
+                 for i, fi, Fi in zip(flat, f, F, strict=True))
+
+
+# ------------------------------------------------------------------ numpy
+def _left_jacobian_batch(w: np.ndarray) -> np.ndarray:
+    """Left Jacobians of SO(3) at the rows of ``w`` (K, 3) rad -> (K, 3, 3)."""
+    th = np.sqrt(np.einsum("ki,ki->k", w, w))
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    K = hat_rows(w)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray,
+                    axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient (K, 6) and Gauss-Newton Hessian (K, 6, 6) in ``a``, the held axis made inert.
+
+    ``d NLL / d delta = M^T g`` with ``M = diag(J_l(dtheta), I)`` (``exp(dtheta + h) =
+    exp([J_l h]x) exp(dtheta)``, ``g`` the left gradient at the current pose); ``delta = W a``.
+    """
+    delta = A @ W.T
+    M = np.zeros((A.shape[0], 6, 6))
+    M[:, :3, :3] = _left_jacobian_batch(delta[:, :3])
+    M[:, 3:, 3:] = np.eye(3)
+    B = M @ W  # d delta_left / d a
+    ga = np.einsum("kji,kj->ki", B, g)
+    Ha = np.transpose(B, (0, 2, 1)) @ F @ B
+    rows = np.arange(A.shape[0])
+    ga[rows, axis] = 0.0
+    Ha[rows, axis, :] = 0.0
+    Ha[rows, :, axis] = 0.0
+    Ha[rows, axis, axis] = 1.0
+    return ga, Ha
+
+
+def _poses(best: Refined, W: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    delta = A @ W.T
+    return exp_left_batch(delta[:, :3]) @ best.R, best.t_m + delta[:, 3:]
+
+
+def _profile_numpy(lik: Likelihood, best: Refined, k: float, max_iter: int,
+                   stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The profile probes vectorised over the 12 probes: final ``R`` (12, 3, 3), ``t`` (12, 3) m and NLL (12,)."""
+    W, A0, axis = sigma_points(best.fisher_left, k)
+    A = A0.copy()
+    R, t = _poses(best, W, A)
+    f, g, F = lik.evaluate_batch(R, t)
+    lam = np.full(A.shape[0], _LAM0)
+    active = np.ones(A.shape[0], dtype=bool)
+    for _ in range(max_iter):
+        ga, Ha = _whitened_model(W, A, g, F, axis)
+        dec = np.einsum("ki,ki->k", ga, np.linalg.solve(Ha, ga[..., None])[..., 0])
+        active &= (dec >= _DEC_TOL) & (f - best.nll >= stop)
+        if not active.any():
+            break
+        diag = np.diagonal(Ha, axis1=1, axis2=2)
+        step = -np.linalg.solve(Ha + (lam[:, None] * diag)[:, :, None] * np.eye(6), ga[..., None])[..., 0]
+        A_new = A + step
+        R_new, t_new = _poses(best, W, A_new)
+        f_new, g_new, F_new = lik.evaluate_batch(R_new, t_new)
+        ok = active & (f_new < f)
+        A = np.where(ok[:, None], A_new, A)
+        R, t = np.where(ok[:, None, None], R_new, R), np.where(ok[:, None], t_new, t)
+        f, g, F = np.where(ok, f_new, f), np.where(ok[:, None], g_new, g), np.where(ok[:, None, None], F_new, F)
+        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(active, lam * 10.0, lam))
+    return R, t, f
+
+
+# --------------------------------------------------------------- compiled
+def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
+                      stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_profile_numpy` through the compiled kernel (same probes and iteration, probe by probe)."""
+    nz = lik.noise
+    u, bw = (lik.u, lik.bw) if lik.with_bearings else (_NO_U, _NO_BW)
+    return _profile_kernel(
+        best.R, best.t_m, float(best.nll), best.fisher_left, float(k), lik.p1, lik.p2, lik.d, u, bw,
+        float(nz.kappa_m2), float(nz.mu), float(nz.d_ref_m), float(lik.eta2), bool(lik.with_bearings),
+        int(max_iter), float(stop), _DEC_TOL, _LAM0)
+
+
+@njit(cache=True)
+def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
+    """Pose at whitened coordinates ``a`` into ``R``, ``t``; the left Jacobian of its rotation offset into ``Jl``."""
+    w = np.zeros(6)
+    for i in range(6):
+        for j in range(6):
+            w[i] += W[i, j] * a[j]
+    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if th < 1e-6:
+        ca, cb, cc = 1.0, 0.5, 1.0 / 6.0
+    else:
+        ca, cb, cc = np.sin(th) / th, (1.0 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
+    K = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
+    E = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            k2 = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j]
+            one = 1.0 if i == j else 0.0
+            E[i, j] = one + ca * K[i][j] + cb * k2  # Rodrigues exp([w]x)
+            Jl[i, j] = one + cb * K[i][j] + cc * k2  # left Jacobian of SO(3)
+    for i in range(3):
+        t[i] = t_b[i] + w[3 + i]
+        for j in range(3):
+            R[i, j] = E[i, 0] * R_b[0, j] + E[i, 1] * R_b[1, j] + E[i, 2] * R_b[2, j]
+
+
+@njit(cache=True)
+def _evaluate_window(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb):  # pragma: no cover
+    """NLL of :class:`relloc_ros.refine.Likelihood`; its left gradient into ``g`` (6), Fisher information into ``F``.
+
+    ``Jb`` (3, 6) is scratch space.
+    The variance through its logarithm, ``log v = log kappa + mu log(r / d_ref)`` (one ``log``
+    and one ``exp`` per sample, none when ``mu = 0``).
+    """
+    f = 0.0
+    g[:] = 0.0
+    F[:] = 0.0
+    logk, log_dref, log_eta2 = np.log(kappa), np.log(d_ref), np.log(eta2) if bearings else 0.0
+    for i in range(d.shape[0]):
+        q0 = R[0, 0] * p2[i, 0] + R[0, 1] * p2[i, 1] + R[0, 2] * p2[i, 2]
+        q1 = R[1, 0] * p2[i, 0] + R[1, 1] * p2[i, 1] + R[1, 2] * p2[i, 2]
+        q2 = R[2, 0] * p2[i, 0] + R[2, 1] * p2[i, 1] + R[2, 2] * p2[i, 2]
+        g0, g1, g2 = q0 + t[0] - p1[i, 0], q1 + t[1] - p1[i, 1], q2 + t[2] - p1[i, 2]
+        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        ir = 1.0 / r
+        h0, h1, h2 = g0 * ir, g1 * ir, g2 * ir
+        if mu == 0.0:
+            logv, iv, rel = logk, 1.0 / kappa, 0.0
+        else:
+            logv = logk + mu * (np.log(r) - log_dref)
+            iv, rel = np.exp(-logv), mu * ir
+        e = d[i] - r
+        ee = e * e * iv
+        f += 0.5 * (ee + logv)
+        dn = -e * iv - 0.5 * ee * rel + 0.5 * rel
+        wd = iv + 0.5 * rel * rel
+        J = (q1 * h2 - q2 * h1, q2 * h0 - q0 * h2, q0 * h1 - q1 * h0, h0, h1, h2)  # ((R p2) x gh, gh)
+        if bearings and bw[i] > 0.0:
+            u0 = R[0, 0] * u[i, 0] + R[0, 1] * u[i, 1] + R[0, 2] * u[i, 2]
+            u1 = R[1, 0] * u[i, 0] + R[1, 1] * u[i, 1] + R[1, 2] * u[i, 2]
+            u2 = R[2, 0] * u[i, 0] + R[2, 1] * u[i, 1] + R[2, 2] * u[i, 2]
+            c0, c1, c2 = h1 * u2 - h2 * u1, h2 * u0 - h0 * u2, h0 * u1 - h1 * u0  # gh x (R u)
+            s = bw[i] * iv / eta2  # bw / vq
+            cc = c0 * c0 + c1 * c1 + c2 * c2
+            f += 0.5 * s * cc + bw[i] * (log_eta2 + logv)
+            dn += bw[i] * (1.0 - 0.5 * cc * iv / eta2) * rel
+            wd += bw[i] * rel * rel
+            # R du0 = Jb dparam, Jb = [[gh]x - ([q]x - gh (gh x q)^T) / r, (I - gh gh^T) / r]
+            hh = (h0, h1, h2)
+            xx = (h1 * q2 - h2 * q1, h2 * q0 - h0 * q2, h0 * q1 - h1 * q0)
+            Hh = ((0.0, -h2, h1), (h2, 0.0, -h0), (-h1, h0, 0.0))
+            Hq = ((0.0, -q2, q1), (q2, 0.0, -q0), (-q1, q0, 0.0))
+            for a in range(3):
+                for b in range(3):
+                    Jb[a, b] = Hh[a][b] - (Hq[a][b] - hh[a] * xx[b]) * ir
+                    Jb[a, 3 + b] = ((1.0 if a == b else 0.0) - hh[a] * hh[b]) * ir
+            w0, w1, w2 = c1 * u2 - c2 * u1, c2 * u0 - c0 * u2, c0 * u1 - c1 * u0  # c x (R u)
+            for a in range(6):
+                g[a] -= s * (w0 * Jb[0, a] + w1 * Jb[1, a] + w2 * Jb[2, a])
+                for b in range(a + 1):
+                    F[a, b] += s * (Jb[0, a] * Jb[0, b] + Jb[1, a] * Jb[1, b] + Jb[2, a] * Jb[2, b])
+        for a in range(6):
+            g[a] += J[a] * dn
+            wa = wd * J[a]
+            for b in range(a + 1):
+                F[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            F[b, a] = F[a, b]
+    return f
+
+
+@njit(cache=True)
+def _chol_solve(A, b, L, x):  # pragma: no cover - compiled
+    """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (``L`` scratch); False when not definite."""
+    for i in range(6):
+        for j in range(i + 1):
+            s = A[i, j]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    for i in range(6):
+        s = b[i]
+        for m in range(i):
+            s -= L[i, m] * x[m]
+        x[i] = s / L[i, i]
+    for i in range(5, -1, -1):
+        s = x[i]
+        for m in range(i + 1, 6):
+            s -= L[m, i] * x[m]
+        x[i] = s / L[i, i]
+    return True
+
+
+@njit(cache=True)
+def _whitened(W, Jl, g, F, j, B, FB, ga, Ha):  # pragma: no cover - compiled
+    """Gradient ``ga`` and Gauss-Newton Hessian ``Ha`` in the whitened coordinates, axis ``j`` held (inert)."""
+    for r in range(6):
+        for c in range(6):
+            B[r, c] = (Jl[r, 0] * W[0, c] + Jl[r, 1] * W[1, c] + Jl[r, 2] * W[2, c]) if r < 3 else W[r, c]
+    for r in range(6):
+        for c in range(6):
+            s = 0.0
+            for m in range(6):
+                s += F[r, m] * B[m, c]
+            FB[r, c] = s
+    for r in range(6):
+        s = 0.0
+        for m in range(6):
+            s += B[m, r] * g[m]
+        ga[r] = s
+        for c in range(r + 1):
+            s = 0.0
+            for m in range(6):
+                s += B[m, r] * FB[m, c]
+            Ha[r, c] = s
+            Ha[c, r] = s
+    ga[j] = 0.0
+    for m in range(6):
+        Ha[j, m] = 0.0
+        Ha[m, j] = 0.0
+    Ha[j, j] = 1.0
+
+
+@njit(cache=True)
+def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings,
+                    max_iter, stop, dec_tol, lam0):  # pragma: no cover - compiled
+    """Every profile probe in turn: the probes of :func:`sigma_points`, the iteration of :func:`_profile_numpy`.
+
+    Work arrays are allocated once per call (the probes run ~30 small iterations in all).
+    """
+    phi, V = np.linalg.eigh(0.5 * (fisher + fisher.T))
+    W = np.empty((6, 6))
+    for j in range(6):
+        W[:, j] = V[:, 5 - j] / np.sqrt(phi[5 - j])
+    R_out, t_out, f_out = np.empty((12, 3, 3)), np.empty((12, 3)), np.empty(12)
+    R, R_new, t, t_new = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3)
+    Jl, Jl_new, Jb = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 6))
+    g, g_new, F, F_new = np.empty(6), np.empty(6), np.empty((6, 6)), np.empty((6, 6))
+    B, FB, Ha, Ad, Lc = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.zeros((6, 6))
+    ga, x, a, a_new = np.empty(6), np.empty(6), np.empty(6), np.empty(6)
+    for s in range(12):
+        a[:] = 0.0
+        a[s // 2] = k if s % 2 == 0 else -k
+        _pose_at(R_b, t_b, W, a, R, t, Jl)
+        f = _evaluate_window(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
+        lam = lam0
+        for _ in range(max_iter):
+            if f - f_b < stop:
+                break
+            _whitened(W, Jl, g, F, s // 2, B, FB, ga, Ha)
+            if not _chol_solve(Ha, ga, Lc, x) or ga @ x < dec_tol:
+                break
+            Ad[:] = Ha
+            for m in range(6):
+                Ad[m, m] += lam * Ha[m, m]
+            if not _chol_solve(Ad, ga, Lc, x):
+                break
+            for m in range(6):
+                a_new[m] = a[m] - x[m]
+            _pose_at(R_b, t_b, W, a_new, R_new, t_new, Jl_new)
+            f_new = _evaluate_window(R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g_new, F_new, Jb)
+            if f_new < f:
+                f = f_new
+                a, a_new, R, R_new, t, t_new = a_new, a, R_new, R, t_new, t
+                Jl, Jl_new, g, g_new, F, F_new = Jl_new, Jl, g_new, g, F_new, F
+                lam = max(lam * 0.1, 1e-9)
+            else:
+                lam *= 10.0
+        R_out[s], t_out[s], f_out[s] = R, t, f
+    return R_out, t_out, f_out
