@@ -193,6 +193,50 @@ def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
 
 
 @njit(cache=True)
+def _jacobi_eigh(S):  # pragma: no cover - compiled
+    """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric 6 x 6 ``S`` by cyclic Jacobi rotations.
+
+    No LAPACK call: in the pipeline, after the SDP and the search, a cold ``np.linalg.eigh``
+    took ~11 us of the check's budget, these ~40 rotation sweeps' worth of loops ~2 us.
+    """
+    A = S.copy()
+    V = np.eye(6)
+    for _ in range(30):
+        off = 0.0
+        for p in range(6):
+            for q in range(p + 1, 6):
+                off += A[p, q] * A[p, q]
+        scale = 0.0
+        for p in range(6):
+            scale += A[p, p] * A[p, p]
+        if off <= 1e-30 * scale:
+            break
+        for p in range(5):
+            for q in range(p + 1, 6):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
+                tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                c = 1.0 / np.sqrt(tt * tt + 1.0)
+                sn = tt * c
+                for m in range(6):  # A <- A G (columns p, q)
+                    amp, amq = A[m, p], A[m, q]
+                    A[m, p], A[m, q] = c * amp - sn * amq, sn * amp + c * amq
+                for m in range(6):  # A <- G^T A (rows p, q)
+                    apm, aqm = A[p, m], A[q, m]
+                    A[p, m], A[q, m] = c * apm - sn * aqm, sn * apm + c * aqm
+                for m in range(6):
+                    vmp, vmq = V[m, p], V[m, q]
+                    V[m, p], V[m, q] = c * vmp - sn * vmq, sn * vmp + c * vmq
+    ev = np.empty(6)
+    for i in range(6):
+        ev[i] = A[i, i]
+    order = np.argsort(ev)
+    return ev[order], V[:, order]
+
+
+@njit(cache=True)
 def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
     """Pose at whitened coordinates ``a`` into ``R``, ``t``; the left Jacobian of its rotation offset into ``Jl``."""
     w = np.zeros(6)
@@ -348,7 +392,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
 
     Work arrays are allocated once per call (the probes run ~30 small iterations in all).
     """
-    phi, V = np.linalg.eigh(0.5 * (fisher + fisher.T))
+    phi, V = _jacobi_eigh(0.5 * (fisher + fisher.T))
     W = np.empty((6, 6))
     for j in range(6):
         W[:, j] = V[:, 5 - j] / np.sqrt(phi[5 - j])

@@ -355,6 +355,9 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
                                  noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
     f0, g0, F0 = lik.evaluate(best.R, best.t_m)
     assert abs(f - f0) < 1e-9 and np.allclose(g, g0, atol=1e-8) and np.allclose(F, F0, rtol=1e-10)
+    ev, V = laplace._jacobi_eigh(F0)
+    assert np.allclose(ev, np.linalg.eigvalsh(F0), rtol=1e-10, atol=1e-12 * ev[-1])
+    assert np.allclose(V @ np.diag(ev) @ V.T, F0, atol=1e-12 * ev[-1]) and np.allclose(V.T @ V, np.eye(6), atol=1e-12)
     for it in (0, 2, laplace.LAPLACE_ITER):
         a = laplace._profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         b = laplace._profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
