@@ -1,4 +1,4 @@
-"""Issue 6 benchmark: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency.
+"""Issue 6 benchmark: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency, the Laplace check.
 
 Usage (from the repository root)::
 
@@ -23,8 +23,9 @@ import numpy as np
 from relloc_ros.crlb import crlb
 from relloc_ros.geometry import so3_log
 from relloc_ros.joint import JOINT_METHOD
+from relloc_ros.laplace import LAPLACE_RATIO
 from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
+from relloc_ros.pipeline import ros_covariance, solve_window
 from relloc_ros.scenario import Scenario, Window, make_scenario, simulate
 from relloc_ros.sdr import estimate
 
@@ -140,6 +141,60 @@ def table_eta(runs: int) -> None:
     print(f"\nworst joint/TOA rotation RMSE ratio: all runs {worst_all:.3f}, TOA-ok runs {worst_ok:.3f}")
 
 
+def _laplace_row(label: str, method: str, results: list[tuple[float, float]]) -> None:
+    """One row: windows the check ran on, their profile ratios, the NEES under the CRLB of the kept / flagged."""
+    if not results:
+        print(f"| {label} | {method} | 0 | - | - | - | - | - |", flush=True)
+        return
+    ratio, nees = np.array(results).T
+    kept = ratio >= LAPLACE_RATIO
+    print(f"| {label} | {method} | {ratio.size} | {ratio.min():.3f} / {np.median(ratio):.3f} | {kept.sum()} | "
+          f"{_mean_text(nees[kept])} | {(~kept).sum()} | {_mean_text(nees[~kept])} |", flush=True)
+
+
+def _mean_text(x: np.ndarray) -> str:
+    return f"{x.mean():.2f}" if x.size else "-"
+
+
+def _laplace_results(sc: Scenario, method: str, w: Window, noise: NoiseModel, out: list[tuple[float, float]]) -> None:
+    r = solve_window(method, w, noise)
+    if np.isfinite(r.laplace_ratio):  # the check ran: the window would be `ok` without it
+        e = np.concatenate([sc.pose.t_m - r.pose.t_m, so3_log(sc.pose.R @ r.pose.R.T)])
+        out.append((r.laplace_ratio, float(e @ np.linalg.solve(ros_covariance(r.bound), e))))
+
+
+def table_laplace(runs: int, sweep_runs: int) -> None:
+    print("\n## Laplace check per cell (the windows it ran on: `ok` without it)\n")
+    print("ratio: smallest profile NLL rise at the 3-sigma probes / 4.5 nats (a flagged probe stops once below "
+          f"{LAPLACE_RATIO}); NEES under the CRLB at the estimate.\n")
+    print("| cell | method | checked | ratio min / median | kept `ok` | NEES kept | flagged | NEES flagged |")
+    print("|---|---|---|---|---|---|---|---|")
+    for mu in (0.0, 2.0):
+        noise = NoiseModel.from_db(LEVEL_DB, mu=mu, d_ref_m=D_REF_M, eta=0.3)
+        for name in ("s2", "s3", "s4"):
+            sc = make_scenario(name, n_samples=N_SAMPLES)
+            rng = np.random.default_rng(100 + int(mu))
+            res: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
+            for _ in range(runs):
+                w = simulate(sc, noise, rng)
+                for m in METHODS:
+                    _laplace_results(sc, m, _toa_only(w) if m == "sdr_toa" else w, noise, res[m])
+            for m in METHODS:
+                _laplace_row(f"{name} mu {mu:g}", m, res[m])
+    for name in ("s2", "s3", "s4"):
+        for eta in ETAS:
+            noise = NoiseModel.from_db(LEVEL_DB, eta=eta)
+            sc = make_scenario(name, n_samples=N_SAMPLES)
+            rng = np.random.default_rng(200)
+            res = {m: [] for m in ("sdr_toa", JOINT_METHOD)}
+            for _ in range(sweep_runs):
+                w = simulate(sc, noise, rng)
+                _laplace_results(sc, "sdr_toa", _toa_only(w), noise, res["sdr_toa"])
+                _laplace_results(sc, JOINT_METHOD, w, noise, res[JOINT_METHOD])
+            for m, rr in res.items():
+                _laplace_row(f"{name} eta {eta:g}", m, rr)
+
+
 def table_flags(runs: int) -> None:
     print("\n## Flags (sigma = 0.1 m, eta = 0.3, N = 25)\n")
     print("| case | method | flagged % |")
@@ -183,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per cell (efficiency, flags)")
     ap.add_argument("--sweep-runs", type=int, default=100, help="runs per eta in the joint vs TOA sweep")
     ap.add_argument("--latency-runs", type=int, default=50)
-    ap.add_argument("--only", choices=["efficiency", "eta", "flags", "latency"], default=None)
+    ap.add_argument("--only", choices=["efficiency", "eta", "flags", "latency", "laplace"], default=None)
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     if a.only in (None, "latency"):
@@ -194,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         table_efficiency(a.runs)
     if a.only in (None, "eta"):
         table_eta(a.sweep_runs)
+    if a.only in (None, "laplace"):
+        table_laplace(a.runs, a.sweep_runs)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
     return 0
 
