@@ -21,8 +21,9 @@ accepted step lowers the NLL, so a probe point found with a small rise is a proo
 flatness whatever the iteration count; more iterations only find more of them.
 
 Compiled (numba) for every likelihood when :data:`relloc_ros.fastlm.AVAILABLE`
-(ranges: ~15 us, bearings ~25 us for 12 probes on N = 25); otherwise the same
-iteration vectorised over the probes with :meth:`relloc_ros.refine.Likelihood.evaluate_batch`.
+(s3, N = 25, inside the pipeline: ~50 us for ranges, ~56 us with bearings; 34 us warm);
+otherwise the same iteration vectorised over the probes with
+:meth:`relloc_ros.refine.Likelihood.evaluate_batch`.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ __all__ = ["LAPLACE_K", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplac
 LAPLACE_K = 3.0
 #: Smallest admitted profile rise over the prediction ``k^2 / 2`` (see docs/beyond.md for the data).
 LAPLACE_RATIO = 0.5
-#: Trial steps (NLL evaluations) per profile probe.
+#: Trial steps (NLL evaluations) per profile probe: the smallest count after which the bench cells' flags
+#: no longer change (2 / 3 / 4 / 6 / 30: 20 / 136 / 139 / 140 / 140 of 141 windows to flag; docs/beyond.md).
 LAPLACE_ITER = 6
 #: A probe stops when its Newton decrement (nats) in the free coordinates falls below this.
 _DEC_TOL = 0.05
@@ -196,8 +198,8 @@ def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
 def _jacobi_eigh(S):  # pragma: no cover - compiled
     """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric 6 x 6 ``S`` by cyclic Jacobi rotations.
 
-    No LAPACK call: in the pipeline, after the SDP and the search, a cold ``np.linalg.eigh``
-    took ~11 us of the check's budget, these ~40 rotation sweeps' worth of loops ~2 us.
+    No LAPACK call: in the pipeline ``np.linalg.eigh`` runs cold (after the SDP and the search)
+    and made the whole check 61-77 us instead of 50 us (4.6 us warm for this one, 3.6 for eigh).
     """
     A = S.copy()
     V = np.eye(6)
