@@ -36,7 +36,7 @@ from . import fastlm
 from .fastlm import njit
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
-__all__ = ["LAPLACE_K", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check", "sigma_points"]
+__all__ = ["LAPLACE_K", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check", "sigma_points", "warm_up"]
 
 #: Probe distance in standard deviations: the quadratic model predicts ``k^2 / 2 = 4.5`` nats there.
 LAPLACE_K = 3.0
@@ -434,3 +434,16 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
                 lam *= 10.0
         R_out[s], t_out[s], f_out[s] = R, t, f
     return R_out, t_out, f_out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the probe kernel on a tiny problem; a no-op without numba.
+
+    The estimator node calls this in its solver thread at start: the check runs on every
+    method's windows, and its first compile takes ~8 s (~0.5 s from the cache).
+    """
+    if not fastlm.AVAILABLE:
+        return
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    _profile_kernel(np.eye(3), np.ones(3), 0.0, np.eye(6), float(LAPLACE_K), p, p, np.full(4, 2.0), p, np.ones(4),
+                    0.01, 0.0, 1.0, 0.09, True, 1, 0.0, _DEC_TOL, _LAM0)

@@ -362,3 +362,9 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
         a = laplace._profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         b = laplace._profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         assert np.allclose(np.sort(a, 1), np.sort(b, 1), atol=1e-8)  # eigenvector signs may differ: +-k pairs
+
+
+def test_laplace_warm_up_runs() -> None:
+    from relloc_ros import laplace
+
+    laplace.warm_up()  # the estimator node calls it at start; a no-op without numba

@@ -34,7 +34,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import fastlm, pipeline
+from .. import fastlm, laplace, pipeline
 from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
@@ -262,6 +262,7 @@ class EstimatorNode(Node):
     def _work(self) -> None:
         if self._method in ("sdr_toa", "sdr_toa_raw"):
             fastlm.warm_up()  # compile the TOA-only kernels while the first window fills
+        laplace.warm_up()  # the Laplace check's kernel runs on every method's windows
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
