@@ -34,7 +34,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import fastipm, fastlm, pipeline
+from .. import fastipm, fastlm, laplace, pipeline
 from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
@@ -263,6 +263,7 @@ class EstimatorNode(Node):
         fastipm.warm_up()  # compile (or load) the SDP kernel while the first window fills
         if self._method in ("sdr_toa", "sdr_toa_raw"):
             fastlm.warm_up()  # and the TOA-only kernels
+        laplace.warm_up()  # the Laplace check's kernel runs on every method's windows
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
