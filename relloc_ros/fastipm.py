@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fastlm import AVAILABLE, njit
+from .fastlm import AVAILABLE, cho_solve, cholesky, njit
 
 if AVAILABLE:  # pragma: no branch
     import llvmlite.binding
@@ -51,27 +51,6 @@ _JOBZ_N, _RANGE_I, _UPLO_L = (np.array([ord(c)], dtype=np.uint8) for c in "NIL")
 
 
 @njit(cache=True)
-def _cholesky(A):  # pragma: no cover - compiled
-    """Lower Cholesky factor of the symmetric matrix whose lower triangle is ``A``; ``ok`` False if not PD."""
-    n = A.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:  # also NaN
-            return L, False
-        ljj = np.sqrt(s)
-        L[j, j] = ljj
-        for i in range(j + 1, n):
-            s = A[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / ljj
-    return L, True
-
-
-@njit(cache=True)
 def _lower_inverse(L):  # pragma: no cover - compiled
     """Inverse of a lower-triangular matrix (lower triangular)."""
     n = L.shape[0]
@@ -84,25 +63,6 @@ def _lower_inverse(L):  # pragma: no cover - compiled
                 s += L[i, k] * Li[k, j]
             Li[i, j] = -s / L[i, i]
     return Li
-
-
-@njit(cache=True)
-def _cho_solve(L, b):  # pragma: no cover - compiled
-    """Solve ``L L^T x = b``."""
-    n = L.shape[0]
-    z = np.empty(n)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * z[k]
-        z[i] = s / L[i, i]
-    x = np.empty(n)
-    for i in range(n - 1, -1, -1):
-        s = z[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x
 
 
 @njit(cache=True)
@@ -195,8 +155,8 @@ def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, 
         near_end = xz <= refine_gap * gap_tol
         if it == max_iter:
             break
-        Lx, okx = _cholesky(X)
-        Lz, okz = _cholesky(Z)
+        Lx, okx = cholesky(X)
+        Lz, okz = cholesky(Z)
         if not (okx and okz):
             return LOST_PD, X, y, it, gX, gZ, gy, g_it
         gX, gZ, gy, g_it = X, Z, y, it
@@ -204,14 +164,14 @@ def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, 
         Lzi = _lower_inverse(Lz)
         Zi = np.dot(Lzi.T.copy(), Lzi)
         M = _schur(Q2, Qh, X, Zi)
-        Mc, ok = _cholesky(M)
+        Mc, ok = cholesky(M)
         if not ok:  # numerically singular near the end: regularise once
-            Mc, ok = _cholesky(M + (1e-14 * np.trace(M) + 1e-300) * np.eye(r))
+            Mc, ok = cholesky(M + (1e-14 * np.trace(M) + 1e-300) * np.eye(r))
             if not ok:
                 return SINGULAR, X, y, it, gX, gZ, gy, g_it
         rhs = b.copy() if dual_feasible else b + np.dot(A, np.dot(np.dot(X, Rd), Zi).ravel())
         # predictor (sigma = 0, E = 0)
-        dy = _cho_solve(Mc, rhs)
+        dy = cho_solve(Mc, rhs)
         Atdy = np.dot(At, dy).reshape(n, n)
         dZ = -Atdy if dual_feasible else Rd - Atdy
         W = np.dot(dZ, Zi)
@@ -220,14 +180,14 @@ def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, 
         mu = xz / n
         sigma = sigma_start if it == 0 else min(sigma_max, max(sigma_min, (1.0 - min(ap, ad)) ** 2))
         E = np.dot(dX, W) - (sigma * mu) * Zi
-        dy = _cho_solve(Mc, rhs + np.dot(A, E.ravel()))
+        dy = cho_solve(Mc, rhs + np.dot(A, E.ravel()))
         Atdy = np.dot(At, dy).reshape(n, n)
         dZ = -Atdy if dual_feasible else Rd - Atdy
         dX = _sym_neg_half_minus(np.dot(np.dot(X, dZ), Zi) + E, X)
         if near_end:  # one refinement of A(dX) = rp against the Schur solve's error
             res = b - np.dot(A, (X + dX).ravel())
             if np.dot(res, res) > refine_fraction * tol_p:
-                ddy = _cho_solve(Mc, res)
+                ddy = cho_solve(Mc, res)
                 dAt = np.dot(At, ddy).reshape(n, n)
                 dy = dy + ddy
                 Atdy = Atdy + dAt

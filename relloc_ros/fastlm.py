@@ -57,6 +57,8 @@ __all__ = [
     "grid_translations",
     "diverse_picks",
     "warm_up",
+    "cholesky",
+    "cho_solve",
 ]
 
 try:  # pragma: no cover - depends on the installation
@@ -124,42 +126,54 @@ def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _solve(A, b):  # pragma: no cover - compiled
-    """``A x = b`` for the 6 x 6 systems: Cholesky, LU when not positive definite; inf when singular."""
-    n = 6
-    L = np.zeros((6, 6))
-    ok = True
-    for i in range(n):
-        for j in range(i + 1):
+def cholesky(A):  # pragma: no cover - compiled
+    """``(L, ok)``: lower Cholesky factor of a small symmetric matrix (its lower triangle ``A``); ok False if not PD."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also NaN
+            return L, False
+        ljj = np.sqrt(s)
+        L[j, j] = ljj
+        for i in range(j + 1, n):
             s = A[i, j]
             for k in range(j):
                 s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    ok = False
-                    break
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-        if not ok:
-            break
-    if not ok:
-        if np.linalg.matrix_rank(A) < n:
-            return np.full(6, np.inf)
-        return np.linalg.solve(A, b)
-    y = np.empty(6)
+            L[i, j] = s / ljj
+    return L, True
+
+
+@njit(cache=True)
+def cho_solve(L, b):  # pragma: no cover - compiled
+    """Solve ``L L^T x = b``."""
+    n = L.shape[0]
+    z = np.empty(n)
     for i in range(n):
         s = b[i]
         for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    x = np.empty(6)
+            s -= L[i, k] * z[k]
+        z[i] = s / L[i, i]
+    x = np.empty(n)
     for i in range(n - 1, -1, -1):
-        s = y[i]
+        s = z[i]
         for k in range(i + 1, n):
             s -= L[k, i] * x[k]
         x[i] = s / L[i, i]
     return x
+
+
+@njit(cache=True)
+def _solve(A, b):  # pragma: no cover - compiled
+    """``A x = b`` for the 6 x 6 systems: Cholesky, LU when not positive definite; inf when singular."""
+    L, ok = cholesky(A)
+    if not ok:
+        if np.linalg.matrix_rank(A) < A.shape[0]:
+            return np.full(A.shape[0], np.inf)
+        return np.linalg.solve(A, b)
+    return cho_solve(L, b)
 
 
 @njit(cache=True)
