@@ -1,4 +1,4 @@
-"""Issue 6 benchmark: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency, the Laplace check.
+"""Issue 6 benchmark: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency, the Laplace check, long runs.
 
 Usage (from the repository root)::
 
@@ -14,6 +14,7 @@ the ratio is RMSE / sqrt(CRLB trace) at the truth.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ import numpy as np
 from relloc_ros.crlb import crlb
 from relloc_ros.geometry import so3_log
 from relloc_ros.joint import JOINT_METHOD
-from relloc_ros.laplace import LAPLACE_RATIO
+from relloc_ros.laplace import LAPLACE_K_OUTER, LAPLACE_RATIO
 from relloc_ros.noise import NoiseModel
 from relloc_ros.pipeline import ros_covariance, solve_window
 from relloc_ros.scenario import Scenario, Window, make_scenario, simulate
@@ -141,40 +142,46 @@ def table_eta(runs: int) -> None:
     print(f"\nworst joint/TOA rotation RMSE ratio: all runs {worst_all:.3f}, TOA-ok runs {worst_ok:.3f}")
 
 
-def _laplace_row(label: str, method: str, results: list[tuple[float, float]]) -> None:
+def _laplace_row(label: str, method: str, results: list[tuple[float, float, float, bool]]) -> None:
     """One row: windows the check ran on, their profile ratios, the NEES under the CRLB of the kept / flagged."""
     if not results:
-        print(f"| {label} | {method} | 0 | - | - | - | - | - |", flush=True)
+        print(f"| {label} | {method} | 0 | - | - | - | - | - | - |", flush=True)
         return
-    ratio, nees = np.array(results).T
-    kept = ratio >= LAPLACE_RATIO
-    print(f"| {label} | {method} | {ratio.size} | {ratio.min():.3f} / {np.median(ratio):.3f} | {kept.sum()} | "
-          f"{_mean_text(nees[kept])} | {(~kept).sum()} | {_mean_text(nees[~kept])} |", flush=True)
+    ratio, outer, nees, kept = np.array(results).T
+    kept = kept.astype(bool)
+    outer = outer[np.isfinite(outer)]
+    out_text = f"{outer.min():.3f}" if outer.size else "-"
+    print(f"| {label} | {method} | {ratio.size} | {ratio.min():.3f} / {np.median(ratio):.3f} | {out_text} | "
+          f"{kept.sum()} | {_mean_text(nees[kept])} | {(~kept).sum()} | {_mean_text(nees[~kept])} |", flush=True)
 
 
 def _mean_text(x: np.ndarray) -> str:
     return f"{x.mean():.2f}" if x.size else "-"
 
 
-def _laplace_results(sc: Scenario, method: str, w: Window, noise: NoiseModel, out: list[tuple[float, float]]) -> None:
+def _laplace_results(sc: Scenario, method: str, w: Window, noise: NoiseModel,
+                     out: list[tuple[float, float, float, bool]]) -> None:
     r = solve_window(method, w, noise)
     if np.isfinite(r.laplace_ratio):  # the check ran: the window would be `ok` without it
         e = np.concatenate([sc.pose.t_m - r.pose.t_m, so3_log(sc.pose.R @ r.pose.R.T)])
-        out.append((r.laplace_ratio, float(e @ np.linalg.solve(ros_covariance(r.bound), e))))
+        out.append((r.laplace_ratio, r.laplace_ratio_outer, float(e @ np.linalg.solve(ros_covariance(r.bound), e)),
+                    r.status == "ok"))
 
 
 def table_laplace(runs: int, sweep_runs: int) -> None:
     print("\n## Laplace check per cell (the windows it ran on: `ok` without it)\n")
     print("ratio: smallest profile NLL rise at the 3-sigma probes / 4.5 nats (a flagged probe stops once below "
-          f"{LAPLACE_RATIO}); NEES under the CRLB at the estimate.\n")
-    print("| cell | method | checked | ratio min / median | kept `ok` | NEES kept | flagged | NEES flagged |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"{LAPLACE_RATIO}); outer: the same at the {LAPLACE_K_OUTER:g}-sigma probes / "
+          f"{LAPLACE_K_OUTER**2 / 2:g} nats (windows passing the first ring); NEES under the CRLB at the estimate.\n")
+    print("| cell | method | checked | ratio min / median | outer min | kept `ok` | NEES kept | flagged | "
+          "NEES flagged |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for mu in (0.0, 2.0):
         noise = NoiseModel.from_db(LEVEL_DB, mu=mu, d_ref_m=D_REF_M, eta=0.3)
         for name in ("s2", "s3", "s4"):
             sc = make_scenario(name, n_samples=N_SAMPLES)
             rng = np.random.default_rng(100 + int(mu))
-            res: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
+            res: dict[str, list[tuple[float, float, float, bool]]] = {m: [] for m in METHODS}
             for _ in range(runs):
                 w = simulate(sc, noise, rng)
                 for m in METHODS:
@@ -193,6 +200,63 @@ def table_laplace(runs: int, sweep_runs: int) -> None:
                 _laplace_results(sc, JOINT_METHOD, w, noise, res[JOINT_METHOD])
             for m, rr in res.items():
                 _laplace_row(f"{name} eta {eta:g}", m, rr)
+
+
+LONG_SAMPLES = 50  # window length of the estimator node's default (10 s at 5 Hz)
+LONG_WINDOWS = 15  # a 150 s run: 751 samples, windows k = samples [50 k, 50 k + 50)
+LONG_GROUPS = ((0, 5), (5, 10), (10, 15))
+
+
+def _long_windows(name: str) -> tuple[Scenario, list[Scenario]]:
+    """The consecutive windows of one long run, cut as ``relloc_ros.ros.simulator.SimulatedRun`` does."""
+    big = make_scenario(name, n_samples=LONG_SAMPLES * LONG_WINDOWS + 1)
+    subs = []
+    for k in range(LONG_WINDOWS):
+        sl = slice(k * LONG_SAMPLES, (k + 1) * LONG_SAMPLES)
+        subs.append(dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl]))
+    return big, subs
+
+
+def table_longrun(draws: int, scenarios: tuple[str, ...] = ("s3", "s2", "s4")) -> None:
+    print(f"\n## Long run: consecutive N = {LONG_SAMPLES} windows of a 150 s run (sigma = 0.1 m, eta = 0.3, mu = 0)\n")
+    print(f"Windows k = samples [{LONG_SAMPLES} k, {LONG_SAMPLES} k + {LONG_SAMPLES}) of one "
+          f"{LONG_SAMPLES * LONG_WINDOWS + 1}-sample run, {draws} seeded draws per window (generator seed 600 + k,"
+          " the same draws for every method; TOA-only drops the bearings). sep: mean UAV distance of the windows."
+          " NEES and RMSE / sqrt(CRLB) (CRLB at the truth, summed over the windows; windows with an infinite CRLB left"
+          " out) over the `ok` windows.\n")
+    print("| scen | windows | sep (m) | method | ok % | ambiguous % | unobservable % | mean NEES (ok) | "
+          "p95 NEES (ok) | rot ratio (ok) | trans ratio (ok) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    noise = NoiseModel.from_db(LEVEL_DB, eta=0.3)
+    for name in scenarios:
+        big, subs = _long_windows(name)
+        for lo, hi in LONG_GROUPS:
+            out = {m: Runs.empty() for m in METHODS}
+            crlb_sum = {m: np.zeros(2) for m in METHODS}
+            err_sum = {m: np.zeros(2) for m in METHODS}
+            seps = []
+            for k in range(lo, hi):
+                sub = subs[k]
+                seps.append(float(np.mean(np.linalg.norm(big.pose.apply(sub.p2_m) - sub.p1_m, axis=1))))
+                bounds = {m: crlb(big.pose, sub.p1_m, sub.p2_m, noise, m != "sdr_toa") for m in METHODS}
+                rng = np.random.default_rng(600 + k)
+                for _ in range(draws):
+                    w = simulate(sub, noise, rng)
+                    for m in METHODS:
+                        rr = out[m]
+                        _record(rr, sub, m, _toa_only(w) if m == "sdr_toa" else w, noise)
+                        b = bounds[m]
+                        if rr.status[-1] == "ok" and np.isfinite(b.rmse_phi_rad) and np.isfinite(b.rmse_t_m):
+                            crlb_sum[m] += (b.rmse_phi_rad**2, b.rmse_t_m**2)
+                            err_sum[m] += (rr.err_phi[-1] ** 2, rr.err_t[-1] ** 2)
+            for m, rr in out.items():
+                nees = np.asarray(rr.nees)
+                mean = f"{nees.mean():.2f}" if nees.size else "-"
+                p95 = f"{np.percentile(nees, 95):.1f}" if nees.size else "-"
+                ratio = np.sqrt(err_sum[m] / crlb_sum[m]) if crlb_sum[m][0] > 0 else (np.nan, np.nan)
+                print(f"| {name} | {lo}-{hi - 1} | {min(seps):.0f}-{max(seps):.0f} | {m} | {100 * rr.frac('ok'):.0f} | "
+                      f"{100 * rr.frac('ambiguous'):.0f} | {100 * rr.frac('unobservable'):.0f} | {mean} | {p95} | "
+                      f"{ratio[0]:.3f} | {ratio[1]:.3f} |", flush=True)
 
 
 def table_flags(runs: int) -> None:
@@ -238,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs per cell (efficiency, flags)")
     ap.add_argument("--sweep-runs", type=int, default=100, help="runs per eta in the joint vs TOA sweep")
     ap.add_argument("--latency-runs", type=int, default=50)
-    ap.add_argument("--only", choices=["efficiency", "eta", "flags", "latency", "laplace"], default=None)
+    ap.add_argument("--longrun-draws", type=int, default=20, help="draws per window index in the long-run table")
+    ap.add_argument("--only", choices=["efficiency", "eta", "flags", "latency", "laplace", "longrun"], default=None)
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     if a.only in (None, "latency"):
@@ -251,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         table_eta(a.sweep_runs)
     if a.only in (None, "laplace"):
         table_laplace(a.runs, a.sweep_runs)
+    if a.only in (None, "longrun"):
+        table_longrun(a.longrun_draws)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
     return 0
 

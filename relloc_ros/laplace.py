@@ -36,11 +36,18 @@ from . import fastlm
 from .fastlm import njit
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
-__all__ = ["LAPLACE_K", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check", "sigma_points", "warm_up"]
+__all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check",
+           "sigma_points", "warm_up"]
 
 #: Probe distance in standard deviations: the quadratic model predicts ``k^2 / 2 = 4.5`` nats there.
 LAPLACE_K = 3.0
-#: Smallest admitted profile rise over the prediction ``k^2 / 2`` (see docs/beyond.md for the data).
+#: Probe distance of the second (outer) ring, run when the first passes: the model predicts 8 nats there.
+#: The first ring misses banana-shaped likelihoods whose 3-sigma profile is Gaussian and whose profile
+#: then collapses (long s3 runs, N = 50 windows 80-170 m apart: 3-sigma ratio 0.66-0.80, 4-sigma
+#: ratio 0.07-0.27, NEES 10-270); 4 is the largest k at which no window of the bench cells fails
+#: (at 5: 4 of the s3 mu = 2 TOA-only windows; docs/beyond.md).
+LAPLACE_K_OUTER = 4.0
+#: Smallest admitted profile rise over the prediction ``k^2 / 2``, both rings (see docs/beyond.md for the data).
 LAPLACE_RATIO = 0.5
 #: Trial steps (NLL evaluations) per profile probe: the smallest count after which the bench cells' flags
 #: no longer change (2 / 3 / 4 / 6 / 30: 20 / 136 / 139 / 140 / 140 of 141 windows to flag; docs/beyond.md).
@@ -58,15 +65,21 @@ class LaplaceCheck:
     """Outcome of :func:`laplace_check`.
 
     Attributes:
-        ratio: smallest profile rise over ``k^2 / 2`` among the probes (1 for a Gaussian NLL).
-        rises_nats: profile rise of each probe (12,), order ``(+e_0, -e_0, +e_1, ...)``.
+        ratio: smallest profile rise over ``k^2 / 2`` among the probes of the first ring (1 for a Gaussian NLL).
+        rises_nats: profile rise of each probe of the first ring (12,), order ``(+e_0, -e_0, +e_1, ...)``.
         flat: the probe points whose rise is below ``LAPLACE_RATIO k^2 / 2``, flattest first
-            (NLL, pose and Fisher information at the point; not minima: ``converged`` is False).
+            (NLL, pose and Fisher information at the point; not minima: ``converged`` is False),
+            of the ring that failed.
+        ratio_outer: the same ratio for the outer ring at ``k_outer`` (nan when it did not run:
+            the first ring failed, or no outer ring was asked for).
+        k_failed: probe distance of the ring that failed (nan when valid).
     """
 
     ratio: float
     rises_nats: np.ndarray
     flat: tuple[Refined, ...]
+    ratio_outer: float = float("nan")
+    k_failed: float = float("nan")
 
     @property
     def valid(self) -> bool:
@@ -90,18 +103,32 @@ def sigma_points(fisher_left: np.ndarray, k: float) -> tuple[np.ndarray, np.ndar
 
 
 def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: float = LAPLACE_RATIO,
-                  max_iter: int = LAPLACE_ITER) -> LaplaceCheck:
-    """Profile-probe the NLL of ``lik`` at the 12 ``k``-sigma points of ``best``'s Gaussian.
+                  max_iter: int = LAPLACE_ITER, k_outer: float | None = LAPLACE_K_OUTER) -> LaplaceCheck:
+    """Profile-probe the NLL of ``lik`` at the 12 ``k``-sigma points of ``best``'s Gaussian, then at ``k_outer``.
 
     ``best`` must have a positive definite ``fisher_left`` (an observable window). A probe
     stops early once its rise is below ``ratio k^2 / 2`` (it is flat: nothing more to learn).
+    When every ``k`` probe passes, the 12 probes at ``k_outer`` (``None``: no outer ring) are
+    run the same way, from their own straight starts, with the same ``ratio``: a profile can be
+    Gaussian at 3 sigma and collapse beyond (a banana whose 3-sigma profile minima are local
+    ones; the probe at 4 sigma no longer has that local minimum and slides into the valley).
     """
-    stop = ratio * 0.5 * k * k
     profile = _profile_compiled if fastlm.AVAILABLE else _profile_numpy
+    stop = ratio * 0.5 * k * k
     R, t, f = profile(lik, best, k, max_iter, stop)
     rises = f - best.nll
     low = float(rises.min())
-    return LaplaceCheck(low / (0.5 * k * k), rises, _flat_points(lik, R, t, rises, stop) if low < stop else ())
+    if low < stop:
+        return LaplaceCheck(low / (0.5 * k * k), rises, _flat_points(lik, R, t, rises, stop), k_failed=float(k))
+    if k_outer is None:
+        return LaplaceCheck(low / (0.5 * k * k), rises, ())
+    stop_o = ratio * 0.5 * k_outer * k_outer
+    Ro, to, fo = profile(lik, best, k_outer, max_iter, stop_o)
+    rises_o = fo - best.nll
+    low_o = float(rises_o.min())
+    flat = _flat_points(lik, Ro, to, rises_o, stop_o) if low_o < stop_o else ()
+    return LaplaceCheck(low / (0.5 * k * k), rises, flat, low_o / (0.5 * k_outer * k_outer),
+                        float(k_outer) if flat else float("nan"))
 
 
 def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarray, stop: float) -> tuple[Refined, ...]:

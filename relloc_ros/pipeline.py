@@ -19,8 +19,12 @@ Steps of :func:`solve_window` (``refine=True``, the default):
    far outside the best minimum's covariance, see :func:`relloc_ros.ambiguity.search_candidates`),
    else the Laplace check (:func:`relloc_ros.laplace.laplace_check`): the NLL is profile-probed
    at the 12 ``LAPLACE_K = 3`` sigma points of the CRLB along its eigenvectors, where the
-   quadratic model predicts 4.5 nats; a probe that rises less than ``LAPLACE_RATIO = 0.5`` of
-   that (the likelihood much flatter than the Gaussian claims) makes the window ``ambiguous``
+   quadratic model predicts 4.5 nats, and for range-only likelihoods (TOA-only methods, or the
+   bearings all gated out), if they pass, at the 12 ``LAPLACE_K_OUTER = 4`` sigma points (8 nats
+   predicted; catches valleys whose profile is Gaussian at 3 sigma and collapses beyond, e.g.
+   TOA-only N = 50 windows of a long s3 run); a probe that rises less than
+   ``LAPLACE_RATIO = 0.5`` of its prediction (the likelihood much flatter than the Gaussian
+   claims) makes the window ``ambiguous``
    too (the CRLB would be a dishonest covariance; message ``Laplace check failed ...``,
    candidates: the best minimum and the flat probe points), else ``ok``. It is ``ambiguous``
    and not a status of its own: the answer is as little determined as with two minima (poses
@@ -60,7 +64,7 @@ from .ambiguity import (
 from .crlb import Crlb, left_jacobian
 from .geometry import so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
-from .laplace import LAPLACE_K, LaplaceCheck, laplace_check
+from .laplace import LAPLACE_K, LAPLACE_K_OUTER, LaplaceCheck, laplace_check
 from .noise import NoiseModel
 from .refine import Likelihood
 from .scenario import Pose, Window, validate_window
@@ -104,6 +108,8 @@ class WindowResult:
         observability: rank / condition of the length-scaled Fisher information.
         laplace_ratio: smallest profile NLL rise at the 3-sigma probes over the Gaussian's 4.5 nats
             (:func:`relloc_ros.laplace.laplace_check`; nan when the check did not run).
+        laplace_ratio_outer: the same at the 4-sigma probes over 8 nats (nan when that ring did not run:
+            the check did not run or its 3-sigma ring failed).
     """
 
     method: str
@@ -122,6 +128,7 @@ class WindowResult:
     ambiguity_gap_nats: float = float("inf")
     observability: Observability | None = None
     laplace_ratio: float = float("nan")
+    laplace_ratio_outer: float = float("nan")
 
     @property
     def confident(self) -> bool:
@@ -263,15 +270,22 @@ def solve_window(
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
     obs = observability(best.fisher_left, L_m)
-    laplace = laplace_check(lik, best) if obs.observable and not cands.ambiguous else None
+    laplace = None
+    if obs.observable and not cands.ambiguous:
+        # the outer (4-sigma) ring for range-only likelihoods only (bearings absent or all gated out): with
+        # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
+        toa_only = not lik.with_bearings or not np.any(lik.bw)
+        laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
                    obs=obs, laplace=laplace)
 
 
 def _laplace_message(check: LaplaceCheck) -> str:
-    pred = 0.5 * LAPLACE_K**2
-    return (f"Laplace check failed: a {LAPLACE_K:g}-sigma profile probe rises {check.ratio * pred:.2f} nats where the"
-            f" CRLB's Gaussian predicts {pred:g} (ratio {check.ratio:.2f}); {len(check.flat)} flat probe points")
+    k = check.k_failed
+    ratio = check.ratio if k == LAPLACE_K else check.ratio_outer
+    pred = 0.5 * k**2
+    return (f"Laplace check failed: a {k:g}-sigma profile probe rises {ratio * pred:.2f} nats where the"
+            f" CRLB's Gaussian predicts {pred:g} (ratio {ratio:.2f}); {len(check.flat)} flat probe points")
 
 
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
@@ -300,5 +314,6 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     else:
         cov = ros_covariance(bound)
     ratio = laplace.ratio if laplace is not None else float("nan")
+    ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
     return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs, ratio)
+                        cert, path, refined, nll, gap, obs, ratio, ratio_outer)
