@@ -20,6 +20,12 @@ flatter than the Gaussian claims and the CRLB is not an honest covariance. Every
 accepted step lowers the NLL, so a probe point found with a small rise is a proof of
 flatness whatever the iteration count; more iterations only find more of them.
 
+A profile can be Gaussian at 3 sigma and collapse beyond (TOA-only N = 50 windows of a long s3
+run: 3-sigma ratios 0.66-0.80, NEES 20-270; the 3-sigma profile minimum found was a local one).
+So a second, outer ring at :data:`LAPLACE_K_OUTER` = 4 sigma (``k_outer``; same iteration and
+ratio) runs when the first passes; the pipeline asks for it on range-only likelihoods only (with
+bearings it flags far s3 windows whose NEES is in the target; data in docs/beyond.md).
+
 Compiled (numba) for every likelihood when :data:`relloc_ros.fastlm.AVAILABLE`
 (s3, N = 25, inside the pipeline: ~50 us for ranges, ~56 us with bearings; 34 us warm);
 otherwise the same iteration vectorised over the probes with

@@ -368,3 +368,57 @@ def test_laplace_warm_up_runs() -> None:
     from relloc_ros import laplace
 
     laplace.warm_up()  # the estimator node calls it at start; a no-op without numba
+
+
+def _long_s3_window(k: int, draw: int):
+    """TOA-only draw ``draw`` of window ``k`` (samples [50 k, 50 k + 50)) of a 150 s s3 run, generator seed ``k``."""
+    import dataclasses
+
+    big = make_scenario("s3", n_samples=751)
+    sl = slice(50 * k, 50 * k + 50)
+    sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+    rng = np.random.default_rng(k)
+    for _ in range(draw):
+        simulate(sub, NOISE, rng, with_bearings=False)
+    return sub, simulate(sub, NOISE, rng, with_bearings=False)
+
+
+def test_outer_laplace_ring_flags_the_confident_wrong_long_run_window() -> None:
+    """Long s3 run, window 7 (~90 m apart), draw 13: the ML estimate is the truth basin's minimum, no second
+    minimum within 6 nats, the 3-sigma ring is Gaussian (ratio ~0.8), yet NEES 270 under the CRLB (the truth is
+    6.5 nats up, the Gaussian says 135). The 4-sigma profile ring sees the valley (ratio ~0.14)."""
+    from relloc_ros import laplace
+    from relloc_ros.refine import Likelihood, refine_batch
+
+    sub, w = _long_s3_window(7, 13)
+    r = solve_window("sdr_toa", w, NOISE)
+    assert r.ambiguity_gap_nats > 6.0
+    assert r.laplace_ratio >= laplace.LAPLACE_RATIO > r.laplace_ratio_outer  # only the outer ring fails
+    assert r.status == "ambiguous" and r.message.startswith("Laplace check failed: a 4-sigma profile probe")
+    assert np.allclose(r.candidates[0].R, r.pose.R) and len(r.candidates) >= 2
+    lik = Likelihood(w, NOISE, False)
+    best = refine_batch(lik, [r.pose], 0)[0]
+    assert laplace.laplace_check(lik, best, k_outer=None).valid  # without the outer ring: `ok`, NEES 270
+    from relloc_ros.pipeline import ros_covariance
+
+    e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
+    assert e @ np.linalg.solve(ros_covariance(r.bound), e) > 100.0  # the CRLB it would have published
+    c = laplace.laplace_check(lik, best)
+    W, _, _ = laplace.sigma_points(best.fisher_left, laplace.LAPLACE_K_OUTER)
+    for p in c.flat:  # real poses 4 sigma out along their probe axis, within 0.5 * 8 nats of the best
+        a = np.linalg.solve(W, np.concatenate([so3_log(p.R @ best.R.T), p.t_m - best.t_m]))
+        assert np.any(np.isclose(np.abs(a), laplace.LAPLACE_K_OUTER, atol=1e-6))
+        assert p.nll - best.nll < laplace.LAPLACE_RATIO * 8.0
+
+
+def test_outer_laplace_ring_keeps_a_well_posed_long_run_window_and_skips_bearings() -> None:
+    """Window 1 (~38 m apart) of the same run: both rings Gaussian. With bearings the outer ring does not run."""
+    from relloc_ros.laplace import LAPLACE_RATIO
+
+    _, w = _long_s3_window(1, 0)
+    r = solve_window("sdr_toa", w, NOISE)
+    assert r.status == "ok" and r.laplace_ratio_outer > LAPLACE_RATIO and r.laplace_ratio > LAPLACE_RATIO
+    sc = make_scenario("s3", n_samples=N)
+    wb = simulate(sc, NOISE, np.random.default_rng(5))
+    rb = solve_window("sdr_toa_aoa", wb, NOISE)
+    assert rb.status == "ok" and np.isfinite(rb.laplace_ratio) and np.isnan(rb.laplace_ratio_outer)
