@@ -417,7 +417,7 @@ class Candidates:
 _TRACE_005 = 1.0 + 2.0 * float(np.cos(0.05))
 
 
-def _distinct(a: Refined, b: Refined, length_m: float) -> bool:
+def _distinct(a: Refined | Pose, b: Refined | Pose, length_m: float) -> bool:
     """More than 0.05 rad or 0.05 L apart (rotation compared by ``trace(Ra^T Rb)``: no validation, hot path)."""
     return float(np.vdot(a.R, b.R)) < _TRACE_005 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
 
@@ -479,6 +479,13 @@ def search_candidates(
 ) -> Candidates:
     """Refine every start (and the mirror images of the first two); keep the distinct minima, best first.
 
+    Mirror of the best minimum: when it is distinct from every minimum found, it is refined
+    too (a second, one-start batch). The SDR answer of a planar pair often lies in the mirror
+    plane itself (the relaxation averages the two images), so its own mirror is the same
+    point and both descend to the same side; without this step 5-6 % of the N = 50 s4
+    TOA-only windows of a long run were ``ok`` in the wrong image (NEES ~6e5,
+    ``bench_beyond --only longrun``).
+
     Valley evidence: a start's point after the first ``max_iter`` iterations (converged or
     not) that lies within :data:`AMBIGUITY_NATS` of the best minimum, is distinct from it,
     and is more than :data:`AMBIGUITY_NATS` less likely under the best minimum's Gaussian
@@ -494,6 +501,8 @@ def search_candidates(
         starts = [*starts, *[m for p in starts[:2] for m in mirror_poses(p, lik.p1, lik.p2, length_m, planes)]]
     refined, first = _refine_all(lik, starts, max_iter)
     found = _merge_minima(refined, length_m)
+    if found and mirrors:
+        found = _with_best_mirror(lik, found, length_m, planes, max_iter)
     if found:
         best = min(found, key=lambda f: f.nll)
         valley = [p for p in first if np.isfinite(p.nll) and p.nll - best.nll < AMBIGUITY_NATS
@@ -501,6 +510,19 @@ def search_candidates(
         if valley:
             found = _merge_minima(found + valley, length_m)
     return Candidates(tuple(_ranked(found)))
+
+
+def _with_best_mirror(lik: Likelihood, found: list[Refined], length_m: float,
+                      planes: tuple[tuple[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]],
+                      max_iter: int) -> list[Refined]:
+    """``found`` plus the refined mirror image of its best minimum, when that image is a new point."""
+    best = min(found, key=lambda f: f.nll)
+    new = [m for m in mirror_poses(best.pose, lik.p1, lik.p2, length_m, planes)
+           if all(_distinct(m, f, length_m) for f in found)]
+    if not new:
+        return found
+    more, _ = _refine_all(lik, new, max_iter)
+    return _merge_minima(found + more, length_m)
 
 
 def _ranked(found: list[Refined]) -> list[Refined]:

@@ -422,3 +422,29 @@ def test_outer_laplace_ring_keeps_a_well_posed_long_run_window_and_skips_bearing
     wb = simulate(sc, NOISE, np.random.default_rng(5))
     rb = solve_window("sdr_toa_aoa", wb, NOISE)
     assert rb.status == "ok" and np.isfinite(rb.laplace_ratio) and np.isnan(rb.laplace_ratio_outer)
+
+
+def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Long s4 run, window 0 (N = 50), draw 3: the SDR answer lies in UAV 1's track plane (the relaxation
+    averages the two mirror images), so its mirror start is the same point; the truth-side image is only
+    found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`."""
+    import dataclasses
+
+    from relloc_ros import ambiguity
+
+    big = make_scenario("s4", n_samples=751)
+    sub = dataclasses.replace(big, p1_m=big.p1_m[:50], p2_m=big.p2_m[:50], stamps_s=big.stamps_s[:50])
+    rng = np.random.default_rng(600)
+    for _ in range(3):
+        simulate(sub, NOISE, rng)
+    wb = simulate(sub, NOISE, rng)
+    w = Window(wb.p1_m, wb.p2_m, wb.d_m, None, wb.stamps_s)
+    r = solve_window("sdr_toa", w, NOISE)
+    n1, c1, rms1 = ambiguity.fit_plane(w.p1_m)
+    assert rms1 < 1e-9 and abs(n1 @ (r.sdr.t_m - c1)) < 0.01  # the SDR translation sits in the mirror plane
+    assert r.status == "ambiguous" and r.ambiguity_gap_nats < 1e-3
+    z = sorted(float(n1 @ (c.t_m - c1)) for c in r.candidates[:2])
+    assert z[0] < -5.0 and z[1] > 5.0  # one image on each side of the plane (truth: +10 m)
+    monkeypatch.setattr(ambiguity, "_with_best_mirror", lambda lik, found, *args: found)
+    without = solve_window("sdr_toa", w, NOISE)
+    assert without.status == "ok" and float(n1 @ (without.pose.t_m - c1)) < -5.0  # confident, in the wrong image
