@@ -447,7 +447,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[lis
     false "ambiguous" verdicts (seen at eta = 3: a "second minimum" 3.2 nats up with
     Newton decrement 5.5 that descends to the best one).
     """
-    if len(starts) == 1 and (lik.with_bearings or not fastlm.AVAILABLE):  # TOA-only: the compiled batch is faster
+    if len(starts) == 1 and not fastlm.AVAILABLE:  # with numba the compiled batch is faster for one start too
         p = starts[0]
         out = [refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)]  # type: ignore[arg-type]
     else:

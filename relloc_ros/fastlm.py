@@ -52,6 +52,8 @@ import numpy as np
 __all__ = [
     "AVAILABLE",
     "lm_toa_batch",
+    "lm_batch",
+    "evaluate_full",
     "grid_range_cost",
     "polish_toa_gn",
     "grid_translations",
@@ -191,10 +193,89 @@ def _exp_left(w):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def lm_toa_batch(Rs, ts, p1, p2, d, kappa, mu, d_ref, max_iter, tol):  # pragma: no cover - compiled
-    """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the TOA-only NLL.
+def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb):  # pragma: no cover
+    """NLL of :class:`relloc_ros.refine.Likelihood`; its left gradient into ``g`` (6), Fisher information into ``F``.
 
-    Returns ``(Rs, ts, nll, decrement, accepted, fisher_left)`` per start.
+    ``Jb`` (3, 6) is scratch space.
+    The variance through its logarithm, ``log v = log kappa + mu log(r / d_ref)`` (one ``log``
+    and one ``exp`` per sample, none when ``mu = 0``).
+    """
+    f = 0.0
+    g[:] = 0.0
+    F[:] = 0.0
+    logk, log_dref, log_eta2 = np.log(kappa), np.log(d_ref), np.log(eta2) if bearings else 0.0
+    for i in range(d.shape[0]):
+        q0 = R[0, 0] * p2[i, 0] + R[0, 1] * p2[i, 1] + R[0, 2] * p2[i, 2]
+        q1 = R[1, 0] * p2[i, 0] + R[1, 1] * p2[i, 1] + R[1, 2] * p2[i, 2]
+        q2 = R[2, 0] * p2[i, 0] + R[2, 1] * p2[i, 1] + R[2, 2] * p2[i, 2]
+        g0, g1, g2 = q0 + t[0] - p1[i, 0], q1 + t[1] - p1[i, 1], q2 + t[2] - p1[i, 2]
+        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        ir = 1.0 / r
+        h0, h1, h2 = g0 * ir, g1 * ir, g2 * ir
+        if mu == 0.0:
+            logv, iv, rel = logk, 1.0 / kappa, 0.0
+        else:
+            logv = logk + mu * (np.log(r) - log_dref)
+            iv, rel = np.exp(-logv), mu * ir
+        e = d[i] - r
+        ee = e * e * iv
+        f += 0.5 * (ee + logv)
+        dn = -e * iv - 0.5 * ee * rel + 0.5 * rel
+        wd = iv + 0.5 * rel * rel
+        J = (q1 * h2 - q2 * h1, q2 * h0 - q0 * h2, q0 * h1 - q1 * h0, h0, h1, h2)  # ((R p2) x gh, gh)
+        if bearings and bw[i] > 0.0:
+            u0 = R[0, 0] * u[i, 0] + R[0, 1] * u[i, 1] + R[0, 2] * u[i, 2]
+            u1 = R[1, 0] * u[i, 0] + R[1, 1] * u[i, 1] + R[1, 2] * u[i, 2]
+            u2 = R[2, 0] * u[i, 0] + R[2, 1] * u[i, 1] + R[2, 2] * u[i, 2]
+            c0, c1, c2 = h1 * u2 - h2 * u1, h2 * u0 - h0 * u2, h0 * u1 - h1 * u0  # gh x (R u)
+            s = bw[i] * iv / eta2  # bw / vq
+            cc = c0 * c0 + c1 * c1 + c2 * c2
+            f += 0.5 * s * cc + bw[i] * (log_eta2 + logv)
+            dn += bw[i] * (1.0 - 0.5 * cc * iv / eta2) * rel
+            wd += bw[i] * rel * rel
+            # R du0 = Jb dparam, Jb = [[gh]x - ([q]x - gh (gh x q)^T) / r, (I - gh gh^T) / r]
+            hh = (h0, h1, h2)
+            xx = (h1 * q2 - h2 * q1, h2 * q0 - h0 * q2, h0 * q1 - h1 * q0)
+            Hh = ((0.0, -h2, h1), (h2, 0.0, -h0), (-h1, h0, 0.0))
+            Hq = ((0.0, -q2, q1), (q2, 0.0, -q0), (-q1, q0, 0.0))
+            for a in range(3):
+                for b in range(3):
+                    Jb[a, b] = Hh[a][b] - (Hq[a][b] - hh[a] * xx[b]) * ir
+                    Jb[a, 3 + b] = ((1.0 if a == b else 0.0) - hh[a] * hh[b]) * ir
+            w0, w1, w2 = c1 * u2 - c2 * u1, c2 * u0 - c0 * u2, c0 * u1 - c1 * u0  # c x (R u)
+            for a in range(6):
+                g[a] -= s * (w0 * Jb[0, a] + w1 * Jb[1, a] + w2 * Jb[2, a])
+                for b in range(a + 1):
+                    F[a, b] += s * (Jb[0, a] * Jb[0, b] + Jb[1, a] * Jb[1, b] + Jb[2, a] * Jb[2, b])
+        for a in range(6):
+            g[a] += J[a] * dn
+            wa = wd * J[a]
+            for b in range(a + 1):
+                F[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            F[b, a] = F[a, b]
+    return f
+
+
+
+@njit(cache=True)
+def _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings):  # pragma: no cover - compiled
+    """``(nll, g, F)`` of the TOA-only kernel (``full`` False) or of :func:`evaluate_full`."""
+    if not full:
+        return _evaluate(R, t, p1, p2, d, kappa, mu, d_ref)
+    g, F, Jb = np.empty(6), np.empty((6, 6)), np.empty((3, 6))
+    f = evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
+    return f, g, F
+
+
+@njit(cache=True)
+def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, max_iter, tol):  # pragma: no cover
+    """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the NLL.
+
+    ``full`` False: the TOA-only kernel :func:`_evaluate` (ranges; ``u``, ``bw``, ``eta2``,
+    ``bearings`` unused); True: :func:`evaluate_full` (ranges and, when ``bearings``, the
+    bearings with weights ``bw``). Returns ``(Rs, ts, nll, decrement, accepted, fisher_left)``.
     """
     k = Rs.shape[0]
     R_out, t_out = Rs.copy(), ts.copy()
@@ -203,7 +284,7 @@ def lm_toa_batch(Rs, ts, p1, p2, d, kappa, mu, d_ref, max_iter, tol):  # pragma:
     F_out = np.zeros((k, 6, 6))
     for s in range(k):
         R, t = Rs[s].copy(), ts[s].copy()
-        f, g, F = _evaluate(R, t, p1, p2, d, kappa, mu, d_ref)
+        f, g, F = _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings)
         lam, accepted, dec = 1e-6, 0, np.inf
         for _ in range(max_iter):
             mx = -np.inf
@@ -226,7 +307,8 @@ def lm_toa_batch(Rs, ts, p1, p2, d, kappa, mu, d_ref, max_iter, tol):  # pragma:
             if ok:
                 R_new = _exp_left(step[:3]) @ R
                 t_new = t + step[3:]
-                f_new, g_new, F_new = _evaluate(R_new, t_new, p1, p2, d, kappa, mu, d_ref)
+                f_new, g_new, F_new = _evaluate_any(full, R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2,
+                                                    bearings)
                 ok = f_new <= f
             if ok:
                 R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
@@ -238,6 +320,15 @@ def lm_toa_batch(Rs, ts, p1, p2, d, kappa, mu, d_ref, max_iter, tol):  # pragma:
                     break
         R_out[s], t_out[s], f_out[s], dec_out[s], acc_out[s], F_out[s] = R, t, f, dec, accepted, F
     return R_out, t_out, f_out, dec_out, acc_out, F_out
+
+
+_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)
+
+
+def lm_toa_batch(Rs: np.ndarray, ts: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, kappa: float,
+                 mu: float, d_ref: float, max_iter: int, tol: float) -> tuple[np.ndarray, ...]:
+    """:func:`lm_batch` on the TOA-only NLL (positions in m)."""
+    return lm_batch(Rs, ts, p1, p2, d, _NO_U, _NO_BW, kappa, mu, d_ref, 1.0, False, False, max_iter, tol)
 
 
 @njit(cache=True)
@@ -512,8 +603,8 @@ def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
 
-    The estimator node calls this in its solver thread at start, so the first TOA-only
-    window does not wait for the compiler (~20 s cold on the 2-core VM, ~0.7 s from the cache).
+    The estimator node calls this in its solver thread at start, so the first window does
+    not wait for the compiler (~20 s cold on the 2-core VM, ~0.7 s from the cache).
     """
     if not AVAILABLE:
         return
@@ -521,6 +612,8 @@ def warm_up() -> None:
     d = np.full(4, 2.0)
     Rs, ts = np.eye(3)[None].copy(), np.ones((1, 3))
     lm_toa_batch(Rs, ts, p, p, d, 0.01, 0.0, 1.0, 2, 1e-6)
+    u = np.tile([[0.0, 0.0, 1.0]], (4, 1))
+    lm_batch(Rs, ts, p, p, d, u, np.ones(4), 0.01, 0.0, 1.0, 0.09, True, True, 2, 1e-6)  # with bearings
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
     A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
     polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)

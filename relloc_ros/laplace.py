@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fastlm
-from .fastlm import njit
+from .fastlm import evaluate_full, njit
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
 __all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check",
@@ -298,72 +298,6 @@ def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _evaluate_window(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb):  # pragma: no cover
-    """NLL of :class:`relloc_ros.refine.Likelihood`; its left gradient into ``g`` (6), Fisher information into ``F``.
-
-    ``Jb`` (3, 6) is scratch space.
-    The variance through its logarithm, ``log v = log kappa + mu log(r / d_ref)`` (one ``log``
-    and one ``exp`` per sample, none when ``mu = 0``).
-    """
-    f = 0.0
-    g[:] = 0.0
-    F[:] = 0.0
-    logk, log_dref, log_eta2 = np.log(kappa), np.log(d_ref), np.log(eta2) if bearings else 0.0
-    for i in range(d.shape[0]):
-        q0 = R[0, 0] * p2[i, 0] + R[0, 1] * p2[i, 1] + R[0, 2] * p2[i, 2]
-        q1 = R[1, 0] * p2[i, 0] + R[1, 1] * p2[i, 1] + R[1, 2] * p2[i, 2]
-        q2 = R[2, 0] * p2[i, 0] + R[2, 1] * p2[i, 1] + R[2, 2] * p2[i, 2]
-        g0, g1, g2 = q0 + t[0] - p1[i, 0], q1 + t[1] - p1[i, 1], q2 + t[2] - p1[i, 2]
-        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-        ir = 1.0 / r
-        h0, h1, h2 = g0 * ir, g1 * ir, g2 * ir
-        if mu == 0.0:
-            logv, iv, rel = logk, 1.0 / kappa, 0.0
-        else:
-            logv = logk + mu * (np.log(r) - log_dref)
-            iv, rel = np.exp(-logv), mu * ir
-        e = d[i] - r
-        ee = e * e * iv
-        f += 0.5 * (ee + logv)
-        dn = -e * iv - 0.5 * ee * rel + 0.5 * rel
-        wd = iv + 0.5 * rel * rel
-        J = (q1 * h2 - q2 * h1, q2 * h0 - q0 * h2, q0 * h1 - q1 * h0, h0, h1, h2)  # ((R p2) x gh, gh)
-        if bearings and bw[i] > 0.0:
-            u0 = R[0, 0] * u[i, 0] + R[0, 1] * u[i, 1] + R[0, 2] * u[i, 2]
-            u1 = R[1, 0] * u[i, 0] + R[1, 1] * u[i, 1] + R[1, 2] * u[i, 2]
-            u2 = R[2, 0] * u[i, 0] + R[2, 1] * u[i, 1] + R[2, 2] * u[i, 2]
-            c0, c1, c2 = h1 * u2 - h2 * u1, h2 * u0 - h0 * u2, h0 * u1 - h1 * u0  # gh x (R u)
-            s = bw[i] * iv / eta2  # bw / vq
-            cc = c0 * c0 + c1 * c1 + c2 * c2
-            f += 0.5 * s * cc + bw[i] * (log_eta2 + logv)
-            dn += bw[i] * (1.0 - 0.5 * cc * iv / eta2) * rel
-            wd += bw[i] * rel * rel
-            # R du0 = Jb dparam, Jb = [[gh]x - ([q]x - gh (gh x q)^T) / r, (I - gh gh^T) / r]
-            hh = (h0, h1, h2)
-            xx = (h1 * q2 - h2 * q1, h2 * q0 - h0 * q2, h0 * q1 - h1 * q0)
-            Hh = ((0.0, -h2, h1), (h2, 0.0, -h0), (-h1, h0, 0.0))
-            Hq = ((0.0, -q2, q1), (q2, 0.0, -q0), (-q1, q0, 0.0))
-            for a in range(3):
-                for b in range(3):
-                    Jb[a, b] = Hh[a][b] - (Hq[a][b] - hh[a] * xx[b]) * ir
-                    Jb[a, 3 + b] = ((1.0 if a == b else 0.0) - hh[a] * hh[b]) * ir
-            w0, w1, w2 = c1 * u2 - c2 * u1, c2 * u0 - c0 * u2, c0 * u1 - c1 * u0  # c x (R u)
-            for a in range(6):
-                g[a] -= s * (w0 * Jb[0, a] + w1 * Jb[1, a] + w2 * Jb[2, a])
-                for b in range(a + 1):
-                    F[a, b] += s * (Jb[0, a] * Jb[0, b] + Jb[1, a] * Jb[1, b] + Jb[2, a] * Jb[2, b])
-        for a in range(6):
-            g[a] += J[a] * dn
-            wa = wd * J[a]
-            for b in range(a + 1):
-                F[a, b] += wa * J[b]
-    for a in range(6):
-        for b in range(a):
-            F[b, a] = F[a, b]
-    return f
-
-
-@njit(cache=True)
 def _chol_solve(A, b, L, x):  # pragma: no cover - compiled
     """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (``L`` scratch); False when not definite."""
     for i in range(6):
@@ -441,7 +375,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
         a[:] = 0.0
         a[s // 2] = k if s % 2 == 0 else -k
         _pose_at(R_b, t_b, W, a, R, t, Jl)
-        f = _evaluate_window(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
+        f = evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
         lam = lam0
         for _ in range(max_iter):
             if f - f_b < stop:
@@ -457,7 +391,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
             for m in range(6):
                 a_new[m] = a[m] - x[m]
             _pose_at(R_b, t_b, W, a_new, R_new, t_new, Jl_new)
-            f_new = _evaluate_window(R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g_new, F_new, Jb)
+            f_new = evaluate_full(R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g_new, F_new, Jb)
             if f_new < f:
                 f = f_new
                 a, a_new, R, R_new, t, t_new = a_new, a, R_new, R, t_new, t

@@ -300,12 +300,22 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
-    """:func:`refine_batch` for a TOA-only likelihood through the compiled kernel (:mod:`relloc_ros.fastlm`)."""
+    """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.fastlm.lm_batch`.
+
+    TOA-only likelihoods use its ranges-only evaluation (bit for bit the kernel of session 2),
+    likelihoods with bearings :func:`relloc_ros.fastlm.evaluate_full`.
+    """
     nz = lik.noise
-    R, t, f, dec, acc, F = fastlm.lm_toa_batch(
-        np.ascontiguousarray(Rs), np.ascontiguousarray(ts), np.ascontiguousarray(lik.p1),
-        np.ascontiguousarray(lik.p2), np.ascontiguousarray(lik.d), float(nz.kappa_m2), float(nz.mu),
-        float(nz.d_ref_m), int(max_iter), DECREMENT_TOL)
+    c = np.ascontiguousarray
+    if lik.with_bearings:
+        u, bw, eta2 = c(lik.u), c(lik.bw, dtype=float), float(lik.eta2)
+        R, t, f, dec, acc, F = fastlm.lm_batch(
+            c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), u, bw, float(nz.kappa_m2), float(nz.mu),
+            float(nz.d_ref_m), eta2, True, True, int(max_iter), DECREMENT_TOL)
+    else:
+        R, t, f, dec, acc, F = fastlm.lm_toa_batch(
+            c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), float(nz.kappa_m2), float(nz.mu),
+            float(nz.d_ref_m), int(max_iter), DECREMENT_TOL)
     return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
             for i in range(R.shape[0])]
 
@@ -319,8 +329,8 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     damping exceeds 1e8, or after ``max_iter``. All starts are computed every iteration
     (masks keep finished ones unchanged), so the cost is that of the slowest start.
 
-    TOA-only likelihoods run through the compiled twin :func:`relloc_ros.fastlm.lm_toa_batch`
-    when numba is installed (same iteration, ~9x faster).
+    With numba installed every likelihood runs through the compiled twin
+    :func:`relloc_ros.fastlm.lm_batch` (same iteration; TOA-only ~9x faster).
 
     Kept identical to :func:`refine` on purpose: which minimum a far start reaches depends
     on the optimiser, and the ambiguity threshold was calibrated with this one (a variant
@@ -330,7 +340,7 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     """
     Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
-    if not lik.with_bearings and fastlm.AVAILABLE:
+    if fastlm.AVAILABLE:
         return _refine_batch_compiled(lik, Rs, ts, max_iter)
     k = Rs.shape[0]
     f, g, F = lik.evaluate_batch(Rs, ts)

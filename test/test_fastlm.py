@@ -40,6 +40,39 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
         assert np.allclose(F[i], one.fisher_left, rtol=1e-6, atol=1e-9 * np.max(np.abs(one.fisher_left)))
 
 
+@pytest.mark.parametrize(("name", "mu", "eta"), [("s2", 0.0, 0.3), ("s3", 2.0, 0.3), ("s4", 0.0, 3.0)])
+def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu: float, eta: float) -> None:
+    """The bearing likelihood through fastlm.lm_batch / evaluate_full: refine's iterations, its minima and NLLs."""
+    noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=eta)
+    sc = make_scenario(name, n_samples=25)
+    w = simulate(sc, noise, np.random.default_rng(5))
+    lik = Likelihood(w, noise, True)
+    far = Pose(exp_left(np.array([0.3, -0.2, 0.4])) @ sc.pose.R, sc.pose.t_m + 3.0)
+    starts = [sc.pose, far, *grid_starts_toa(lik, top=4)]
+    batch = fastlm_refine_batch(lik, starts)
+    for p, b in zip(starts, batch, strict=True):
+        one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
+        assert b.iterations == one.iterations and b.converged == one.converged
+        assert abs(b.nll - one.nll) < 1e-8 * max(1.0, abs(one.nll))
+        assert np.allclose(b.R, one.R, atol=1e-8) and np.allclose(b.t_m, one.t_m, atol=1e-6)
+        assert np.allclose(b.fisher_left, one.fisher_left, rtol=1e-6, atol=1e-9 * np.max(np.abs(one.fisher_left)))
+    assert batch[1].converged and rotation_gap(batch[1].R, far.R) > 0.1  # the far start did travel
+
+
+def fastlm_refine_batch(lik: Likelihood, starts: list[Pose]) -> list:
+    from relloc_ros.refine import _refine_batch_compiled
+
+    Rs = np.stack([p.R for p in starts])
+    ts = np.stack([p.t_m for p in starts])
+    return _refine_batch_compiled(lik, Rs, ts, 25)
+
+
+def rotation_gap(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    from relloc_ros.geometry import rotation_angle_rad
+
+    return rotation_angle_rad(Ra, Rb)
+
+
 def test_compiled_grid_cost_equals_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
     w, noise = _toa_window("s3", 0.0, 4)
     lik = Likelihood(w, noise, False)

@@ -260,10 +260,10 @@ class EstimatorNode(Node):
         )
 
     def _work(self) -> None:
-        fastipm.warm_up()  # compile (or load) the SDP kernel while the first window fills
-        if self._method in ("sdr_toa", "sdr_toa_raw"):
-            fastlm.warm_up()  # and the TOA-only kernels
-        laplace.warm_up()  # the Laplace check's kernel runs on every method's windows
+        # compile (or load from the cache) the kernels every method uses while the first window fills:
+        fastipm.warm_up()  # the SDP iterations
+        fastlm.warm_up()  # the ML refinement (ranges; ranges and bearings), the TOA polish and grid
+        laplace.warm_up()  # the Laplace check
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
