@@ -351,8 +351,8 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
     n = lik.d.shape[0]
     u, bw = (lik.u, lik.bw) if bearings else (np.zeros((n, 3)), np.zeros(n))
     g, F = np.empty(6), np.empty((6, 6))
-    f = laplace._evaluate_window(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
-                                 noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
+    f = fastlm.evaluate_full(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
+                              noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
     f0, g0, F0 = lik.evaluate(best.R, best.t_m)
     assert abs(f - f0) < 1e-9 and np.allclose(g, g0, atol=1e-8) and np.allclose(F, F0, rtol=1e-10)
     ev, V = laplace._jacobi_eigh(F0)
