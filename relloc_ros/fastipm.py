@@ -11,8 +11,8 @@ iterates agree with the numpy loop's to the solver tolerance, not bit for bit
 (``test/test_ipm.py::test_compiled_loop_matches_numpy_loop``).
 
 numba is optional (:data:`relloc_ros.fastlm.AVAILABLE`): without it ``DenseSdp`` runs the
-numpy loop. The first call compiles the kernel (a few seconds, then cached next to this file
-when writable); :func:`relloc_ros.fastlm.warm_up` includes it.
+numpy loop. The first call compiles the kernel (~10 s on the 2-core VM, then cached next to
+this file when writable); :func:`warm_up` does that on a tiny SDP (the estimator node calls it at start).
 """
 
 from __future__ import annotations
