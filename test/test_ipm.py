@@ -242,3 +242,13 @@ def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
                 assert abs(a.cost - b.cost) < 20 * (ALMOST_TOL if stalled else tol) * np.max(np.abs(D))
                 if tol == 1e-9 and name == "s3":  # a unique, rank-one optimum
                     assert np.max(np.abs(a.X - b.X)) < 1e-4
+
+
+@pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed")
+def test_warm_up_compiles_the_kernel() -> None:
+    from relloc_ros import fastipm
+
+    fastipm.warm_up()  # what the estimator node calls at start
+    assert fastipm.ipm_loop.signatures  # compiled (or loaded from the cache) for the solver's argument types
+    sol = DenseSdp(2, [({(0, 0): 1.0, (1, 1): 1.0}, 1.0)], compiled=True).solve(np.diag([1.0, 2.0]))
+    assert sol.status == "Solved" and sol.cost == pytest.approx(1.0, abs=1e-8)
