@@ -12,6 +12,8 @@
   or after ``max_iter``. Ranges only (``with_bearings=False``).
 * :func:`grid_range_cost`: the range NLL of every rotation-grid pose
   (:func:`relloc_ros.ambiguity._grid_cost` without bearings).
+* :func:`polish_cwls`: :func:`relloc_ros.joint._polish` (Riemannian Newton on the joint 17 x 17
+  and the reduced 10 x 10 TOA-AOA CWLS; equal to rounding, ~1e-8 in the pose).
 * :func:`polish_toa_gn`: :func:`relloc_ros.sdr.polish_toa` (damped Gauss-Newton on the CWLS
   cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations;
   its products through BLAS like numpy's ``@``, the 6 x 6 step by :func:`_solve`). At the
@@ -56,6 +58,7 @@ __all__ = [
     "evaluate_full",
     "grid_range_cost",
     "polish_toa_gn",
+    "polish_cwls",
     "grid_translations",
     "diverse_picks",
     "warm_up",
@@ -446,6 +449,114 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _lift_cwls(R, t, size):  # pragma: no cover - compiled
+    """``y`` and ``dy / d(dtheta, dt)`` of the CWLS liftings (size 17: ``[vec R; t; R^T t; |t|^2; 1]``,
+    size 10: ``[vec R; 1]``, Jacobian over ``dtheta`` only), left perturbation (``relloc_ros.joint``)."""
+    y = np.zeros(size)
+    J = np.zeros((size, 6 if size == 17 else 3))
+    for j in range(3):
+        c0, c1, c2 = R[0, j], R[1, j], R[2, j]
+        y[3 * j], y[3 * j + 1], y[3 * j + 2] = c0, c1, c2
+        J[3 * j, 1], J[3 * j, 2] = c2, -c1  # column j of R moves by -[c_j]x dtheta
+        J[3 * j + 1, 0], J[3 * j + 1, 2] = -c2, c0
+        J[3 * j + 2, 0], J[3 * j + 2, 1] = c1, -c0
+    y[size - 1] = 1.0
+    if size == 17:
+        for j in range(3):
+            y[9 + j] = t[j]
+            J[9 + j, 3 + j] = 1.0
+            y[12 + j] = R[0, j] * t[0] + R[1, j] * t[1] + R[2, j] * t[2]  # (R^T t)_j
+            J[12 + j, 3], J[12 + j, 4], J[12 + j, 5] = R[0, j], R[1, j], R[2, j]
+            J[15, 3 + j] = 2.0 * t[j]
+        y[15] = t[0] * t[0] + t[1] * t[1] + t[2] * t[2]
+        Kt = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        J[12:15, :3] = np.dot(R.T.copy(), Kt)  # R^T [t]x
+    return y, J
+
+
+@njit(cache=True)
+def _cwls_curvature(R, t, z, size):  # pragma: no cover - compiled
+    """``sum_k z_k d^2 y_k`` over ``(dtheta, dt)`` (6 x 6; 3 x 3 for size 10): ``relloc_ros.joint._curvature``."""
+    m = 6 if size == 17 else 3
+    H = np.zeros((m, m))
+    A = np.zeros((3, 3))  # sum_j g_j c_j^T, g_j = z[3j:3j+3], c_j = R[:, j]
+    for j in range(3):
+        for a in range(3):
+            for b in range(3):
+                A[a, b] += z[3 * j + a] * R[b, j]
+    tr = A[0, 0] + A[1, 1] + A[2, 2]
+    for a in range(3):
+        for b in range(3):
+            H[a, b] = 0.5 * (A[a, b] + A[b, a]) - (tr if a == b else 0.0)
+    if size == 17:
+        h = np.dot(R, z[12:15].copy())
+        ht = h[0] * t[0] + h[1] * t[1] + h[2] * t[2]
+        K = np.array([[0.0, -h[2], h[1]], [h[2], 0.0, -h[0]], [-h[1], h[0], 0.0]])
+        for a in range(3):
+            for b in range(3):
+                H[a, b] += 0.5 * (h[a] * t[b] + h[b] * t[a]) - (ht if a == b else 0.0)
+                H[3 + a, b] -= K[a, b]
+                H[a, 3 + b] += K[a, b]
+            H[3 + a, 3 + a] += 2.0 * z[15]
+    return H
+
+
+@njit(cache=True)
+def polish_cwls(D, R, t, size, iters):  # pragma: no cover - compiled
+    """:func:`relloc_ros.joint._polish` for the liftings of size 17 and 10: ``(R, t, cost)``.
+
+    Riemannian Newton (Gauss-Newton + Levenberg-Marquardt fallback) on ``y(R, t)^T D y(R, t)``
+    over SO(3) x R^3 (size 10: SO(3), ``t`` untouched), the same steps and stop rules; the
+    (possibly indefinite) Newton system by :func:`_solve`, a singular one as numpy's
+    ``LinAlgError`` there (switch to damping). Equal to the numpy polish to rounding.
+    """
+    y, _ = _lift_cwls(R, t, size)
+    cost = y @ np.dot(D, y)
+    lam = 0.0
+    m = 6 if size == 17 else 3
+    for _ in range(iters):
+        _, J = _lift_cwls(R, t, size)
+        z = np.dot(D, y)
+        g = np.dot(J.T.copy(), z)
+        Hgn = np.dot(J.T.copy(), np.dot(D, J))
+        base = Hgn + _cwls_curvature(R, t, z, size)
+        if lam != 0.0:
+            base = Hgn.copy()
+            for a in range(m):
+                base[a, a] += lam * (Hgn[a, a] + 1e-15)
+        step = -_solve_n(base, g)
+        if not np.all(np.isfinite(step)):
+            lam = 1e-9
+            continue
+        size_step = np.sqrt(step @ step)
+        if size_step < 1e-10:
+            break
+        R_new = np.dot(_exp_left(step[:3]), R)
+        t_new = t + step[3:] if m == 6 else t.copy()
+        y_new, _ = _lift_cwls(R_new, t_new, size)
+        cost_new = y_new @ np.dot(D, y_new)
+        if cost_new <= cost * (1.0 + 1e-12):
+            R, t, y, cost = R_new, t_new, y_new, cost_new
+            if lam == 0.0 and size_step < 1e-7:
+                break
+            lam = 0.0 if lam < 1e-6 else lam / 10.0
+        else:
+            lam = max(lam * 100.0, 1e-9)
+            if lam > 1e6:
+                break
+    return R, t, cost
+
+
+@njit(cache=True)
+def _solve_n(A, b):  # pragma: no cover - compiled
+    """``A x = b`` (small, possibly indefinite) by LU with partial pivoting (LAPACK gesv); inf when singular."""
+    try:
+        return np.linalg.solve(A, b)
+    except Exception:  # numpy's LinAlgError: exactly singular
+        return np.full(A.shape[0], np.inf)
+
+
+@njit(cache=True)
 def _dot3(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
     """``a . b`` of 3-vectors as OpenBLAS's 3 x 3 ``dgemm`` computes an entry: a product, then two FMAs."""
     return _fma(a2, b2, _fma(a1, b1, a0 * b0))
@@ -617,6 +728,7 @@ def warm_up() -> None:
     grid_range_cost(Rs, ts, p, p, d, np.full(4, 0.01))
     A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
     polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)
+    polish_cwls(np.eye(17), Rs[0], ts[0], 17, 2)  # the TOA-AOA / joint CWLS polish (sizes 17 and 10)
     m3, m33 = np.eye(3), np.ones((3, 3, 3))
     grid_translations(Rs, m3, m3, m3, m3, m33, m33, d[:3], d[:3], d[:3], d[:3], 1.0, 4.0, d[:3], d[:3])
     diverse_picks(Rs, np.zeros(1, np.int64), 1, 2.0)

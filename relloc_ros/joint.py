@@ -27,6 +27,7 @@ from functools import cache
 
 import numpy as np
 
+from . import fastlm
 from .ambiguity import (
     Certificate,
     certify,
@@ -205,8 +206,23 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
     Over SO(3) alone for the reduced problem (``size`` 10, ``t`` eliminated).
 
     Stops when the step is below 1e-10 (rad / scaled length): the first-order
-    conditions then hold to the precision the certificate needs.
+    conditions then hold to the precision the certificate needs. Sizes 17 and 10 run the
+    compiled twin :func:`relloc_ros.fastlm.polish_cwls` when numba is installed (equal to
+    rounding: ~1e-8 in the pose; 0.14 vs 2.6 ms for size 17, 35 vs 350 us for size 10, means
+    over s2-s4 windows), else :func:`_polish_numpy`.
     """
+    if fastlm.AVAILABLE and prob.size in (17, 10):
+        c = np.ascontiguousarray
+        R_c, t_c, cost = fastlm.polish_cwls(c(prob.D, dtype=float), c(R, dtype=float), c(t, dtype=float),
+                                            prob.size, iters)
+        return R_c, t_c, float(cost)
+    return _polish_numpy(prob, R, t, iters)
+
+
+def _polish_numpy(
+    prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`_polish` in numpy (the reference, and every size without numba)."""
     y = prob.lift(R, t)
     cost = float(y @ prob.D @ y)
     lam = 0.0

@@ -201,3 +201,24 @@ def test_compiled_gesv_equals_numpy_solve() -> None:
             A, x = M.copy(), b.copy()
             assert fastlm._gesv_inplace(A, x, np.empty(4, np.int64))
             assert np.allclose(x, np.linalg.solve(M, b), rtol=GRID_TOL, atol=GRID_TOL * np.max(np.abs(x)))
+
+
+@pytest.mark.parametrize(("name", "eta"), [("s2", 0.3), ("s3", 1.0), ("s4", 3.0)])
+def test_compiled_cwls_polish_equals_numpy(name: str, eta: float) -> None:
+    """joint._polish through fastlm.polish_cwls: the joint 17 x 17 and the reduced 10 x 10 TOA-AOA problems."""
+    from relloc_ros import joint
+
+    noise = NoiseModel.from_db(-20, eta=eta)
+    w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(8))
+    sc = sdr.scale_window(w)
+    R0, t0 = joint.linear_aoa_start(w)
+    prob17 = joint._problem(w, noise)
+    prob10 = joint._aoa_problem(sc, joint._aoa_base_rows(sc, np.asarray(w.u, float)), None)
+    for prob, t in ((prob17, prob17.scaled_t(R0, t0)), (prob10, np.zeros(3))):
+        Rc, tc, cc = joint._polish(prob, R0, t)
+        Rn, tn, cn = joint._polish_numpy(prob, R0, t)
+        assert np.max(np.abs(Rc - Rn)) < POLISH_TOL and np.max(np.abs(tc - tn)) < POLISH_TOL
+        assert abs(cc - cn) <= 1e-8 * abs(cn)
+        assert rotation_gap(Rc, R0) > 1e-6  # the polish moved the linear start
+        if prob.size == 10:
+            assert np.array_equal(tc, t)  # t is eliminated: untouched
