@@ -275,6 +275,8 @@ def test_every_bad_input_is_counted_and_the_node_keeps_estimating(rig, spin_unti
         sdr_t = np.array([float(x) for x in diag["sdr_t_m"].strip("[]").split(",")])
         np.testing.assert_allclose(sdr_t, sc.pose.t_m, atol=2e-2)
         assert diag["refined"] == "True" and diag["path"] in ("certified", "sdp") and diag["candidates"] == ""
+        # a confident TOA-AOA answer: its 3-sigma Laplace ring passed; the 4-sigma ring is for range-only likelihoods
+        assert float(diag["laplace_ratio"]) >= 0.5 and diag["laplace_ratio_outer"] == "nan"
         assert any(s.level == DiagnosticStatus.WARN for s in col.diags)
     finally:
         for n in (feed, col):
@@ -332,6 +334,7 @@ def test_ambiguous_window_publishes_no_pose_and_lists_candidates(rig, spin_until
         cands = diag["candidates"].split("; ")
         assert len(cands) >= 2 and all(c.startswith("phi_rad [") and " t_m [" in c for c in cands), cands
         assert float(diag["ambiguity_gap_nats"]) < 6.0
+        assert diag["laplace_ratio"] == "nan"  # no Laplace check on an ambiguous answer
     finally:
         executor.remove_node(col)
         col.destroy_node()

@@ -184,6 +184,8 @@ class EstimatorNode(Node):
             "certified": False,
             "refined": False,
             "ambiguity_gap_nats": float("inf"),
+            "laplace_ratio": float("nan"),
+            "laplace_ratio_outer": float("nan"),
             "candidates": "",
         }
         self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
@@ -361,6 +363,8 @@ class EstimatorNode(Node):
             "latency_s": f"{st['latency_s']:.6f}",
             **{k: st[k] for k in ("sdr_phi_rad", "sdr_t_m", "path", "certified", "refined", "candidates")},
             "ambiguity_gap_nats": f"{st['ambiguity_gap_nats']:.3g}",
+            "laplace_ratio": f"{st['laplace_ratio']:.3g}",
+            "laplace_ratio_outer": f"{st['laplace_ratio_outer']:.3g}",
         }
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s
@@ -407,7 +411,7 @@ def _vec_text(v: np.ndarray, digits: int) -> str:
 
 
 def _answer_details(res: pipeline.WindowResult) -> dict[str, object]:
-    """Diagnostics of one answer: the raw SDR pose, how it was obtained, and the ambiguity candidates.
+    """Diagnostics of one answer: the raw SDR pose, how it was obtained, the Laplace check, the ambiguity candidates.
 
     ``candidates`` lists every likelihood minimum kept for an ambiguous window,
     ``"phi_rad [...] t_m [...]"`` separated by ``"; "``, best first.
@@ -420,6 +424,8 @@ def _answer_details(res: pipeline.WindowResult) -> dict[str, object]:
         "certified": bool(res.certificate.certified),
         "refined": bool(res.refined),
         "ambiguity_gap_nats": float(res.ambiguity_gap_nats),
+        "laplace_ratio": float(res.laplace_ratio),
+        "laplace_ratio_outer": float(res.laplace_ratio_outer),
         "candidates": cands,
     }
 
