@@ -448,3 +448,22 @@ def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setattr(ambiguity, "_with_best_mirror", lambda lik, found, *args: found)
     without = solve_window("sdr_toa", w, NOISE)
     assert without.status == "ok" and float(n1 @ (without.pose.t_m - c1)) < -5.0  # confident, in the wrong image
+
+
+def test_long_run_s4_toa_only_windows_are_never_confident() -> None:
+    """Consecutive N = 50 windows of a 150 s s4 run (planar tracks: an exact mirror): never `ok` in TOA-only.
+
+    Before the mirror of the best minimum was searched, 5-6 % of these were `ok` in the wrong image
+    (NEES ~6e5; ``bench_beyond --only longrun``)."""
+    import dataclasses
+
+    big = make_scenario("s4", n_samples=751)
+    statuses = []
+    for k in (0, 3, 7, 10, 14):
+        sl = slice(50 * k, 50 * k + 50)
+        sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+        rng = np.random.default_rng(600 + k)
+        for _ in range(4):
+            w = simulate(sub, NOISE, rng, with_bearings=False)
+            statuses.append(solve_window("sdr_toa", w, NOISE).status)
+    assert statuses.count("ok") == 0 and statuses.count("ambiguous") == len(statuses), statuses
