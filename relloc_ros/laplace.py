@@ -42,8 +42,8 @@ from . import fastlm
 from .fastlm import evaluate_full, njit
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
-__all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "LaplaceCheck", "laplace_check",
-           "sigma_points", "warm_up"]
+__all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "PROFILE_COV_GATE", "LaplaceCheck",
+           "laplace_check", "profile_covariance", "sigma_points", "warm_up"]
 
 #: Probe distance in standard deviations: the quadratic model predicts ``k^2 / 2 = 4.5`` nats there.
 LAPLACE_K = 3.0
@@ -63,6 +63,14 @@ _DEC_TOL = 0.05
 #: Initial Levenberg-Marquardt damping: half the Gauss-Newton step (in whitened coordinates the quadratic
 #: model's own scale is one standard deviation; undamped steps into a curved valley overshoot and are rejected).
 _LAM0 = 1.0
+#: The profile-likelihood covariance (:func:`profile_covariance`) replaces the CRLB of an ``ok`` window whose
+#: 3-sigma ratio is below this (the profile clearly flatter than the Gaussian). Every bench cell with
+#: bearings has ratio >= 0.94 and TOA-only s3 >= 0.85, so 0.8 leaves them (and their cost) untouched; the
+#: long-run windows below it are the banana ones (s2, s3 windows 10-14; data in docs/beyond.md).
+PROFILE_COV_GATE = 0.8
+#: Smallest profile rise (nats) a probe point is credited with in :func:`profile_covariance` (its 1-sigma
+#: equivalent point is at most ``|delta| / sqrt(2 * 0.5)``, i.e. no closer to the best than the probe itself).
+_RISE_FLOOR = 0.5
 _NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)  # the kernel's bearing arrays of a TOA-only likelihood (never read)
 
 
@@ -79,6 +87,8 @@ class LaplaceCheck:
         ratio_outer: the same ratio for the outer ring at ``k_outer`` (nan when it did not run:
             the first ring failed, or no outer ring was asked for).
         k_failed: probe distance of the ring that failed (nan when valid).
+        probes: the rings that passed, ``(k, R (12, 3, 3), t (12, 3) m, rise (12,) nats)`` each: the final
+            profile probe points (input of :func:`profile_covariance`).
     """
 
     ratio: float
@@ -86,6 +96,7 @@ class LaplaceCheck:
     flat: tuple[Refined, ...]
     ratio_outer: float = float("nan")
     k_failed: float = float("nan")
+    probes: tuple[tuple[float, np.ndarray, np.ndarray, np.ndarray], ...] = ()
 
     @property
     def valid(self) -> bool:
@@ -126,15 +137,65 @@ def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: f
     low = float(rises.min())
     if low < stop:
         return LaplaceCheck(low / (0.5 * k * k), rises, _flat_points(lik, R, t, rises, stop), k_failed=float(k))
+    ring = ((float(k), R, t, rises),)
     if k_outer is None:
-        return LaplaceCheck(low / (0.5 * k * k), rises, ())
+        return LaplaceCheck(low / (0.5 * k * k), rises, (), probes=ring)
     stop_o = ratio * 0.5 * k_outer * k_outer
     Ro, to, fo = profile(lik, best, k_outer, max_iter, stop_o)
     rises_o = fo - best.nll
     low_o = float(rises_o.min())
     flat = _flat_points(lik, Ro, to, rises_o, stop_o) if low_o < stop_o else ()
     return LaplaceCheck(low / (0.5 * k * k), rises, flat, low_o / (0.5 * k_outer * k_outer),
-                        float(k_outer) if flat else float("nan"))
+                        float(k_outer) if flat else float("nan"),
+                        ring if flat else (*ring, (float(k_outer), Ro, to, rises_o)))
+
+
+def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_outer: float = LAPLACE_K_OUTER,
+                       max_iter: int = LAPLACE_ITER) -> tuple[np.ndarray, float]:
+    """Profile-likelihood covariance ``(dtheta, t)`` (left perturbation) of a valid check, and its largest factor.
+
+    Each final profile probe point ``delta_s`` (left perturbation from ``best``, rise ``r_s`` nats) of the
+    passing ``k`` ring and of the ``k_outer`` ring (run here, to the end, if the check did not run it) is
+    mapped to its *1-sigma equivalent point* ``b_s = delta_s / sqrt(2 r_s)``: where a Gaussian with that
+    profile rise along the ray would be 1 sigma out. The covariance is their unscented second moment
+    ``S = (6 / n) sum_s b_s b_s^T`` (n = 24 points), floored at the CRLB ``C = W W^T``:
+    ``C' = W max(W^-1 S W^-T, I) W^T`` (eigenvalues of the whitened moment clipped at 1, so ``C' >= C``).
+    For a Gaussian NLL ``b_s = +-e_i`` in the whitened axes and ``C' = C`` exactly. Unlike a per-axis
+    variance scale it follows a curved valley: the profile points along a flat axis bend into the stiff
+    axes (s2 far windows: the truth 12 CRLB sigmas out along the stiffest axis, only 3.7 nats up), and so
+    does ``C'``. Returns ``(C', f)`` with ``f`` the largest eigenvalue of the clipped whitened moment
+    (the largest variance factor over the CRLB, >= 1).
+    """
+    rings = list(check.probes)
+    if not any(kk == float(k_outer) for kk, *_ in rings):
+        profile = _profile_compiled if fastlm.AVAILABLE else _profile_numpy
+        Ro, to, fo = profile(lik, best, k_outer, max_iter, -np.inf)
+        rings.append((float(k_outer), Ro, to, fo - best.nll))
+    S = np.zeros((6, 6))
+    n = 0
+    for _, R, t, rises in rings:
+        d = np.concatenate([_log_left_batch(R @ best.R.T), t - best.t_m], axis=1)
+        b = d / np.sqrt(2.0 * np.maximum(rises, _RISE_FLOOR))[:, None]
+        S += b.T @ b
+        n += b.shape[0]
+    S *= 6.0 / n
+    W, _, _ = sigma_points(best.fisher_left, 1.0)
+    Wi = np.linalg.inv(W)
+    lam, U = np.linalg.eigh(0.5 * (Wi @ S @ Wi.T + (Wi @ S @ Wi.T).T))
+    lam = np.maximum(lam, 1.0)
+    WU = W @ U
+    C = (WU * lam) @ WU.T
+    return 0.5 * (C + C.T), float(lam.max())
+
+
+def _log_left_batch(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (K, 3) of the rotations ``R`` (K, 3, 3) (small to moderate angles: the probe offsets)."""
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    sin = np.linalg.norm(w, axis=1)
+    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
+    ang = np.arctan2(sin, cos)
+    scale = np.where(sin > 1e-12, ang / np.where(sin > 1e-12, sin, 1.0), 1.0)
+    return w * scale[:, None]
 
 
 def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarray, stop: float) -> tuple[Refined, ...]:

@@ -37,7 +37,10 @@ algorithm with the lead's polish) with the TOA statuses from the Fisher informat
 Covariance convention (ROS ``PoseWithCovariance``): row-major 6 x 6 over
 ``(x, y, z, rot X, rot Y, rot Z)``; the rotation perturbation is applied on the
 left, ``R = exp([dtheta]x) R_hat``, so ``dtheta`` is about the axes of the
-global frame (``frame_id``). ``ok``: the CRLB at the estimate. ``ambiguous``: the
+global frame (``frame_id``). ``ok``: the CRLB at the estimate, or, when the 3-sigma Laplace ratio is
+below ``PROFILE_COV_GATE = 0.8`` (the profile clearly flatter than the Gaussian), the profile-likelihood
+covariance (:func:`relloc_ros.laplace.profile_covariance`: never smaller than the CRLB, larger along the
+curved flat valley; ``covariance_inflation`` is its largest variance factor). ``ambiguous``: the
 covariance of the mixture of the candidates (weights ``exp(-NLL)``) about the
 best one (after a failed Laplace check: of the best minimum and the flat probe
 points). ``unobservable``: ``(F + I / UNINFORMATIVE_VAR)^-1``, i.e. the bound
@@ -64,7 +67,7 @@ from .ambiguity import (
 from .crlb import Crlb, left_jacobian
 from .geometry import so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
-from .laplace import LAPLACE_K, LAPLACE_K_OUTER, LaplaceCheck, laplace_check
+from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
 from .noise import NoiseModel
 from .refine import Likelihood
 from .scenario import Pose, Window, validate_window
@@ -110,6 +113,9 @@ class WindowResult:
             (:func:`relloc_ros.laplace.laplace_check`; nan when the check did not run).
         laplace_ratio_outer: the same at the 4-sigma probes over 8 nats (nan when that ring did not run:
             the check did not run or its 3-sigma ring failed).
+        covariance_inflation: largest variance factor of the published covariance over the CRLB (``ok``
+            only: 1 when ``cov_ros`` is the CRLB, > 1 when it is the profile-likelihood covariance of a window
+            whose 3-sigma ratio is below :data:`relloc_ros.laplace.PROFILE_COV_GATE`; nan for other statuses).
     """
 
     method: str
@@ -129,6 +135,7 @@ class WindowResult:
     observability: Observability | None = None
     laplace_ratio: float = float("nan")
     laplace_ratio_outer: float = float("nan")
+    covariance_inflation: float = float("nan")
 
     @property
     def confident(self) -> bool:
@@ -276,8 +283,12 @@ def solve_window(
         # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
         toa_only = not lik.with_bearings or not np.any(lik.bw)
         laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
+    prof = None
+    if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
+        # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
+        prof = profile_covariance(lik, best, laplace)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
-                   obs=obs, laplace=laplace)
+                   obs=obs, laplace=laplace, prof=prof)
 
 
 def _laplace_message(check: LaplaceCheck) -> str:
@@ -290,11 +301,12 @@ def _laplace_message(check: LaplaceCheck) -> str:
 
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
             cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
-            obs: Observability | None = None, laplace: LaplaceCheck | None = None) -> WindowResult:
+            obs: Observability | None = None, laplace: LaplaceCheck | None = None,
+            prof: tuple[np.ndarray, float] | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
     gap = cands.gap_nats if cands is not None else float("inf")
-    status, message, candidates = "ok", "", ()
+    status, message, candidates, inflation = "ok", "", (), float("nan")
     if not obs.observable:
         status = "unobservable"
         message = f"Fisher information (length-scaled) rank {obs.rank}/6, condition {obs.cond:.2e}"
@@ -311,9 +323,12 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         points = Candidates((cands.best, *laplace.flat))
         candidates = tuple(m.pose for m in points.minima)
         cov = _mixture_covariance(points, len(points.minima))
+    elif prof is not None:
+        c = prof[0][np.ix_(_PERM, _PERM)]
+        cov, inflation = 0.5 * (c + c.T), prof[1]
     else:
-        cov = ros_covariance(bound)
+        cov, inflation = ros_covariance(bound), 1.0
     ratio = laplace.ratio if laplace is not None else float("nan")
     ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
     return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs, ratio, ratio_outer)
+                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation)
