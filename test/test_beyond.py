@@ -467,3 +467,51 @@ def test_long_run_s4_toa_only_windows_are_never_confident() -> None:
             w = simulate(sub, NOISE, rng, with_bearings=False)
             statuses.append(solve_window("sdr_toa", w, NOISE).status)
     assert statuses.count("ok") == 0 and statuses.count("ambiguous") == len(statuses), statuses
+
+
+def test_gaussian_window_publishes_exactly_the_crlb() -> None:
+    """s3, N = 25, TOA-AOA (3-sigma ratio ~0.95, above the gate): the profile covariance does not run and
+    ``cov_ros`` is the CRLB bit for bit. Called anyway, it stays within a few % of the CRLB (the profile is
+    Gaussian: every 1-sigma equivalent point is ~ +-e_i in the whitened axes)."""
+    from relloc_ros import laplace
+    from relloc_ros.pipeline import ros_covariance
+    from relloc_ros.refine import Likelihood, refine_batch
+
+    sc = make_scenario("s3", n_samples=N)
+    w = simulate(sc, NOISE, np.random.default_rng(5))
+    r = solve_window("sdr_toa_aoa", w, NOISE)
+    assert r.status == "ok" and r.laplace_ratio >= laplace.PROFILE_COV_GATE
+    assert r.covariance_inflation == 1.0 and np.array_equal(r.cov_ros, ros_covariance(r.bound))
+    lik = Likelihood(w, NOISE, True)
+    best = refine_batch(lik, [r.pose], 0)[0]
+    C, f = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    assert 1.0 <= f < 1.1
+    W, _, _ = laplace.sigma_points(best.fisher_left, 1.0)
+    assert np.all(np.linalg.eigvalsh(np.linalg.solve(W, np.linalg.solve(W, C).T)) >= 1.0 - 1e-9)  # C >= CRLB
+
+
+def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
+    """Long s2 run, window 5 (~264 m apart), TOA-AOA draw 4: `ok` (3-sigma ratio 0.54, just above 0.5), the
+    ML estimate is the truth basin's minimum, NEES 170 under the CRLB (the truth 12 CRLB sigmas out along the
+    stiffest axis, 3.7 nats up: a curved valley). The profile covariance (ratio < 0.8) covers it: NEES ~15,
+    never below the CRLB, status still `ok`."""
+    import dataclasses
+
+    from relloc_ros import laplace
+    from relloc_ros.pipeline import ros_covariance
+
+    big = make_scenario("s2", n_samples=751)
+    sub = dataclasses.replace(big, p1_m=big.p1_m[250:300], p2_m=big.p2_m[250:300], stamps_s=big.stamps_s[250:300])
+    rng = np.random.default_rng(605)
+    for _ in range(4):
+        simulate(sub, NOISE, rng)
+    w = simulate(sub, NOISE, rng)
+    r = solve_window("sdr_toa_aoa", w, NOISE)
+    assert r.status == "ok" and laplace.LAPLACE_RATIO <= r.laplace_ratio < laplace.PROFILE_COV_GATE
+    crlb_ros = ros_covariance(r.bound)
+    e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
+    nees_crlb, nees = e @ np.linalg.solve(crlb_ros, e), _nees(r, sub.pose)
+    assert nees_crlb > 100.0 and nees < 25.0
+    assert r.covariance_inflation > 5.0
+    assert np.linalg.eigvalsh(r.cov_ros - crlb_ros).min() > -1e-12 * np.abs(crlb_ros).max()  # never below the CRLB
+    assert np.allclose(r.bound.cov_left[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])], crlb_ros)  # bound unchanged

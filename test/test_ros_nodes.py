@@ -277,6 +277,7 @@ def test_every_bad_input_is_counted_and_the_node_keeps_estimating(rig, spin_unti
         assert diag["refined"] == "True" and diag["path"] in ("certified", "sdp") and diag["candidates"] == ""
         # a confident TOA-AOA answer: its 3-sigma Laplace ring passed; the 4-sigma ring is for range-only likelihoods
         assert float(diag["laplace_ratio"]) >= 0.5 and diag["laplace_ratio_outer"] == "nan"
+        assert diag["covariance_inflation"] == "1"  # Gaussian profile: the CRLB is published
         assert any(s.level == DiagnosticStatus.WARN for s in col.diags)
     finally:
         for n in (feed, col):
@@ -335,6 +336,7 @@ def test_ambiguous_window_publishes_no_pose_and_lists_candidates(rig, spin_until
         assert len(cands) >= 2 and all(c.startswith("phi_rad [") and " t_m [" in c for c in cands), cands
         assert float(diag["ambiguity_gap_nats"]) < 6.0
         assert diag["laplace_ratio"] == "nan"  # no Laplace check on an ambiguous answer
+        assert diag["covariance_inflation"] == "nan"
     finally:
         executor.remove_node(col)
         col.destroy_node()

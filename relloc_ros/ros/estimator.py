@@ -186,6 +186,7 @@ class EstimatorNode(Node):
             "ambiguity_gap_nats": float("inf"),
             "laplace_ratio": float("nan"),
             "laplace_ratio_outer": float("nan"),
+            "covariance_inflation": float("nan"),
             "candidates": "",
         }
         self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
@@ -365,6 +366,7 @@ class EstimatorNode(Node):
             "ambiguity_gap_nats": f"{st['ambiguity_gap_nats']:.3g}",
             "laplace_ratio": f"{st['laplace_ratio']:.3g}",
             "laplace_ratio_outer": f"{st['laplace_ratio_outer']:.3g}",
+            "covariance_inflation": f"{st['covariance_inflation']:.3g}",
         }
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s
@@ -426,6 +428,7 @@ def _answer_details(res: pipeline.WindowResult) -> dict[str, object]:
         "ambiguity_gap_nats": float(res.ambiguity_gap_nats),
         "laplace_ratio": float(res.laplace_ratio),
         "laplace_ratio_outer": float(res.laplace_ratio_outer),
+        "covariance_inflation": float(res.covariance_inflation),
         "candidates": cands,
     }
 
