@@ -1,6 +1,7 @@
 """Laplace validity of a confident answer: is the NLL close to its quadratic model at k sigma?
 
-The published covariance of an ``ok`` window is the CRLB at the ML estimate,
+The published covariance of an ``ok`` window is the CRLB at the ML estimate (or, when the 3-sigma ratio
+is below :data:`PROFILE_COV_GATE`, the profile-likelihood covariance of :func:`profile_covariance`),
 ``C = F^-1`` over the left perturbation ``(dtheta, t)`` (rad, m; ``R = exp([dtheta]x) R_hat``,
 global axes). It is honest where the NLL is close to its quadratic (Laplace) model
 ``NLL(best + delta) - NLL(best) = delta^T F delta / 2``. The check probes that model at
