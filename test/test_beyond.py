@@ -515,3 +515,25 @@ def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
     assert r.covariance_inflation > 5.0
     assert np.linalg.eigvalsh(r.cov_ros - crlb_ros).min() > -1e-12 * np.abs(crlb_ros).max()  # never below the CRLB
     assert np.allclose(r.bound.cov_left[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])], crlb_ros)  # bound unchanged
+
+
+def test_profile_covariance_numpy_path_equals_the_compiled_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same far s2 window: the numpy fallback (no numba) gives the same profile covariance."""
+    import dataclasses
+
+    from relloc_ros import fastlm, laplace
+    from relloc_ros.refine import Likelihood, refine_batch
+
+    big = make_scenario("s2", n_samples=751)
+    sub = dataclasses.replace(big, p1_m=big.p1_m[250:300], p2_m=big.p2_m[250:300], stamps_s=big.stamps_s[250:300])
+    rng = np.random.default_rng(605)
+    for _ in range(4):
+        simulate(sub, NOISE, rng)
+    w = simulate(sub, NOISE, rng)
+    r = solve_window("sdr_toa_aoa", w, NOISE)
+    lik = Likelihood(w, NOISE, True)
+    best = refine_batch(lik, [r.pose], 0)[0]
+    C1, f1 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    monkeypatch.setattr(fastlm, "AVAILABLE", False)
+    C2, f2 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    assert np.isclose(f1, f2, rtol=1e-6) and np.allclose(C1, C2, rtol=1e-6, atol=1e-12 * np.abs(C1).max())
