@@ -73,17 +73,6 @@ def rotation_gap(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return rotation_angle_rad(Ra, Rb)
 
 
-def test_compiled_grid_cost_equals_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
-    w, noise = _toa_window("s3", 0.0, 4)
-    lik = Likelihood(w, noise, False)
-    compiled = grid_starts_toa(lik, top=12)
-    monkeypatch.setattr(fastlm, "AVAILABLE", False)
-    plain = grid_starts_toa(lik, top=12)
-    assert len(compiled) == len(plain) == 12
-    for a, b in zip(compiled, plain, strict=True):
-        assert np.array_equal(a.R, b.R) and np.allclose(a.t_m, b.t_m, atol=1e-9)
-
-
 def test_singular_start_is_rejected_not_raised() -> None:
     w, noise = _toa_window("s3", 0.0, 5)
     lik = Likelihood(w, noise, False)
@@ -108,13 +97,6 @@ GRID_TOL = 1e-9
 _EQ_CASES = [("s2", 11), ("s2", 12), ("s3", 11), ("s3", 12), ("s3", 13), ("s4", 11), ("s4", 12)]
 
 
-def _paper_window(name: str, seed: int) -> tuple[Window, NoiseModel]:
-    """A TOA-only window of ``name`` (N = 25) at -20 dB, eta = 0.3, as in the latency table."""
-    noise = NoiseModel.from_db(-20, eta=0.3)
-    w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(seed))
-    return Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise
-
-
 def _polish_problem(w: Window, noise: NoiseModel) -> tuple[np.ndarray, ...]:
     """Lifted rows, reweighted weights and the unpolished SDR answer (scaled units) of a window."""
     sc = sdr.scale_window(w)
@@ -134,7 +116,7 @@ def _polish_both(monkeypatch: pytest.MonkeyPatch, *args: np.ndarray) -> tuple[tu
 
 @pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
 def test_compiled_polish_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
-    A, b, wts, R, t = _polish_problem(*_paper_window(name, seed))
+    A, b, wts, R, t = _polish_problem(*_toa_window(name, 0.0, seed))
     away = (exp_left(np.array([0.3, -0.2, 0.1])) @ R, t + np.array([0.2, -0.1, 0.1]))  # far from the minimum
     for start in ((R, t), away):
         (Rc, tc), (Rn, tn) = _polish_both(monkeypatch, A, b, wts, *start)
@@ -144,7 +126,7 @@ def test_compiled_polish_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: str
 
 @pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
 def test_compiled_sdr_toa_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
-    w, noise = _paper_window(name, seed)
+    w, noise = _toa_window(name, 0.0, seed)
     compiled = sdr.estimate("sdr_toa", w, noise)
     monkeypatch.setattr(fastlm, "AVAILABLE", False)
     plain = sdr.estimate("sdr_toa", w, noise)
@@ -153,16 +135,16 @@ def test_compiled_sdr_toa_equals_numpy(monkeypatch: pytest.MonkeyPatch, name: st
 
 
 def test_compiled_polish_hands_a_nonfinite_input_back() -> None:
-    A, b, wts, R, t = _polish_problem(*_paper_window("s3", 11))
+    A, b, wts, R, t = _polish_problem(*_toa_window("s3", 0.0, 11))
     bad = b.copy()
     bad[3] = np.nan
     _, _, ok = fastlm.polish_toa_gn(A, bad, np.sqrt(wts), R, t, 15)
     assert not ok  # sdr.polish_toa then runs the numpy reference
 
 
-@pytest.mark.parametrize(("name", "seed"), _EQ_CASES)
+@pytest.mark.parametrize(("name", "seed"), [*_EQ_CASES, ("s3", 4)])
 def test_compiled_grid_starts_equal_numpy(monkeypatch: pytest.MonkeyPatch, name: str, seed: int) -> None:
-    w, noise = _paper_window(name, seed)
+    w, noise = _toa_window(name, 0.0, seed)
     lik = Likelihood(w, noise, False)
     compiled = grid_starts_toa(lik, top=12)
     monkeypatch.setattr(fastlm, "AVAILABLE", False)
@@ -185,7 +167,7 @@ def test_compiled_diverse_picks_equal_numpy(monkeypatch: pytest.MonkeyPatch) -> 
 
 
 def test_compiled_grid_translations_report_a_singular_system() -> None:
-    w, _ = _paper_window("s3", 11)
+    w, _ = _toa_window("s3", 0.0, 11)
     p1, p2 = w.p1_m - w.p1_m.mean(0), w.p2_m - w.p2_m.mean(0)
     moments = _grid_moments(p1, p2, w.d_m, np.zeros(w.n))  # zero weights: H = 0
     _, _, ok = fastlm.grid_translations(_rotation_grid(8), *moments, np.zeros(3), np.zeros(3))
