@@ -14,7 +14,6 @@ the ratio is RMSE / sqrt(CRLB trace) at the truth.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -210,11 +209,7 @@ LONG_GROUPS = ((0, 5), (5, 10), (10, 15))
 def _long_windows(name: str) -> tuple[Scenario, list[Scenario]]:
     """The consecutive windows of one long run, cut as ``relloc_ros.ros.simulator.SimulatedRun`` does."""
     big = make_scenario(name, n_samples=LONG_SAMPLES * LONG_WINDOWS + 1)
-    subs = []
-    for k in range(LONG_WINDOWS):
-        sl = slice(k * LONG_SAMPLES, (k + 1) * LONG_SAMPLES)
-        subs.append(dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl]))
-    return big, subs
+    return big, [big.samples(k * LONG_SAMPLES, (k + 1) * LONG_SAMPLES) for k in range(LONG_WINDOWS)]
 
 
 def table_longrun(draws: int, scenarios: tuple[str, ...] = ("s3", "s2", "s4")) -> None:

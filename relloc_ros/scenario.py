@@ -12,7 +12,7 @@ local frame is obtained from its global track through the truth pose.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -136,6 +136,11 @@ class Scenario:
     def v2_mps(self) -> np.ndarray:
         """UAV 2 velocities (its local frame, m/s), same convention as ``v1_mps``."""
         return _velocities(self.p2_m, self.stamps_s)
+
+    def samples(self, start: int, stop: int) -> Scenario:
+        """The samples ``[start, stop)`` as a scenario (same pose): one window of a long run."""
+        sl = slice(start, stop)
+        return replace(self, p1_m=self.p1_m[sl], p2_m=self.p2_m[sl], stamps_s=self.stamps_s[sl])
 
 
 def _velocities(p_m: np.ndarray, stamps_s: np.ndarray) -> np.ndarray:

@@ -258,15 +258,12 @@ def test_long_valley_is_flagged_ambiguous() -> None:
 
 def test_observable_far_lever_arm_gets_a_finite_covariance() -> None:
     """Late 50-sample windows of a long s3 run: raw Fisher condition > 1e10 (m vs rad), yet observable."""
-    import dataclasses
-
     noise = NoiseModel.from_db(-20, eta=0.3)
     big = make_scenario("s3", n_samples=751)
     rng = np.random.default_rng(7)
     conds = []
     for k in (5, 8, 10, 13):
-        sl = slice(50 * k, 50 * (k + 1))
-        sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+        sub = big.samples(50 * k, 50 * (k + 1))
         w = simulate(sub, noise, rng, with_bearings=False)
         r = solve_window("sdr_toa", w, noise)
         assert r.observability.observable
@@ -372,11 +369,8 @@ def test_laplace_warm_up_runs() -> None:
 
 def _long_s3_window(k: int, draw: int):
     """TOA-only draw ``draw`` of window ``k`` (samples [50 k, 50 k + 50)) of a 150 s s3 run, generator seed ``k``."""
-    import dataclasses
-
     big = make_scenario("s3", n_samples=751)
-    sl = slice(50 * k, 50 * k + 50)
-    sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+    sub = big.samples(50 * k, 50 * k + 50)
     rng = np.random.default_rng(k)
     for _ in range(draw):
         simulate(sub, NOISE, rng, with_bearings=False)
@@ -428,12 +422,10 @@ def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch)
     """Long s4 run, window 0 (N = 50), draw 3: the SDR answer lies in UAV 1's track plane (the relaxation
     averages the two mirror images), so its mirror start is the same point; the truth-side image is only
     found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`."""
-    import dataclasses
-
     from relloc_ros import ambiguity
 
     big = make_scenario("s4", n_samples=751)
-    sub = dataclasses.replace(big, p1_m=big.p1_m[:50], p2_m=big.p2_m[:50], stamps_s=big.stamps_s[:50])
+    sub = big.samples(0, 50)
     rng = np.random.default_rng(600)
     for _ in range(3):
         simulate(sub, NOISE, rng)
@@ -455,13 +447,10 @@ def test_long_run_s4_toa_only_windows_are_never_confident() -> None:
 
     Before the mirror of the best minimum was searched, 5-6 % of these were `ok` in the wrong image
     (NEES ~6e5; ``bench_beyond --only longrun``)."""
-    import dataclasses
-
     big = make_scenario("s4", n_samples=751)
     statuses = []
     for k in (0, 3, 7, 10, 14):
-        sl = slice(50 * k, 50 * k + 50)
-        sub = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+        sub = big.samples(50 * k, 50 * k + 50)
         rng = np.random.default_rng(600 + k)
         for _ in range(4):
             w = simulate(sub, NOISE, rng, with_bearings=False)
@@ -495,13 +484,11 @@ def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
     ML estimate is the truth basin's minimum, NEES 170 under the CRLB (the truth 12 CRLB sigmas out along the
     stiffest axis, 3.7 nats up: a curved valley). The profile covariance (ratio < 0.8) covers it: NEES ~15,
     never below the CRLB, status still `ok`."""
-    import dataclasses
-
     from relloc_ros import laplace
     from relloc_ros.pipeline import ros_covariance
 
     big = make_scenario("s2", n_samples=751)
-    sub = dataclasses.replace(big, p1_m=big.p1_m[250:300], p2_m=big.p2_m[250:300], stamps_s=big.stamps_s[250:300])
+    sub = big.samples(250, 300)
     rng = np.random.default_rng(605)
     for _ in range(4):
         simulate(sub, NOISE, rng)
@@ -519,13 +506,11 @@ def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
 
 def test_profile_covariance_numpy_path_equals_the_compiled_one(monkeypatch: pytest.MonkeyPatch) -> None:
     """The same far s2 window: the numpy fallback (no numba) gives the same profile covariance."""
-    import dataclasses
-
     from relloc_ros import fastlm, laplace
     from relloc_ros.refine import Likelihood, refine_batch
 
     big = make_scenario("s2", n_samples=751)
-    sub = dataclasses.replace(big, p1_m=big.p1_m[250:300], p2_m=big.p2_m[250:300], stamps_s=big.stamps_s[250:300])
+    sub = big.samples(250, 300)
     rng = np.random.default_rng(605)
     for _ in range(4):
         simulate(sub, NOISE, rng)

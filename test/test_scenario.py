@@ -133,3 +133,12 @@ def test_validate_window_too_few_samples_and_missing_bearings():
 def test_make_scenario_rejects_unknown_names():
     with pytest.raises(ValueError, match="unknown trajectory"):
         make_scenario("s9")
+
+
+def test_samples_cuts_one_window_of_a_long_run() -> None:
+    big = make_scenario("s3", n_samples=151)
+    sub = big.samples(50, 100)
+    assert sub.pose is big.pose and sub.name == big.name
+    np.testing.assert_array_equal(sub.p1_m, big.p1_m[50:100])
+    np.testing.assert_array_equal(sub.p2_m, big.p2_m[50:100])
+    np.testing.assert_array_equal(sub.stamps_s, big.stamps_s[50:100])

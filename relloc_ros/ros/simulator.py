@@ -17,7 +17,6 @@ generator, so the tracks stay continuous).
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from dataclasses import dataclass
 
@@ -29,7 +28,7 @@ from sensor_msgs.msg import Range
 
 from ..assembler import NS_PER_S
 from ..noise import NoiseModel
-from ..scenario import DEFAULT_PHI_RAD, TRAJECTORIES, Pose, Scenario, make_scenario, simulate
+from ..scenario import DEFAULT_PHI_RAD, TRAJECTORIES, Pose, make_scenario, simulate
 from .conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
@@ -137,7 +136,7 @@ class SimulatedRun:
         s = self.samples
         big = make_scenario(self.trajectory, self.phi_rad, self.t_m, (k + 1) * s + 1, self.rate_hz)
         sl = slice(k * s, (k + 1) * s)
-        sub: Scenario = dataclasses.replace(big, p1_m=big.p1_m[sl], p2_m=big.p2_m[sl], stamps_s=big.stamps_s[sl])
+        sub = big.samples(k * s, (k + 1) * s)
         w = simulate(sub, self.noise, self.rng, with_bearings=self.with_bearings)
         return SimChunk(np.arange(k * s, (k + 1) * s), big.pose, sub.p1_m, sub.p2_m,
                         big.v1_mps[sl], big.v2_mps[sl], w.d_m, w.u)
