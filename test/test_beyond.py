@@ -367,14 +367,18 @@ def test_laplace_warm_up_runs() -> None:
     laplace.warm_up()  # the estimator node calls it at start; a no-op without numba
 
 
-def _long_s3_window(k: int, draw: int):
-    """TOA-only draw ``draw`` of window ``k`` (samples [50 k, 50 k + 50)) of a 150 s s3 run, generator seed ``k``."""
-    big = make_scenario("s3", n_samples=751)
-    sub = big.samples(50 * k, 50 * k + 50)
-    rng = np.random.default_rng(k)
+def _long_window(name: str, k: int, draw: int, seed: int, with_bearings: bool = True):
+    """``(sub, w)``: draw ``draw`` of window ``k`` (samples [50 k, 50 k + 50)) of a 150 s run of ``name``."""
+    sub = make_scenario(name, n_samples=751).samples(50 * k, 50 * k + 50)
+    rng = np.random.default_rng(seed)
     for _ in range(draw):
-        simulate(sub, NOISE, rng, with_bearings=False)
-    return sub, simulate(sub, NOISE, rng, with_bearings=False)
+        simulate(sub, NOISE, rng, with_bearings=with_bearings)
+    return sub, simulate(sub, NOISE, rng, with_bearings=with_bearings)
+
+
+def _long_s3_window(k: int, draw: int):
+    """TOA-only draw ``draw`` of window ``k`` of a 150 s s3 run, generator seed ``k``."""
+    return _long_window("s3", k, draw, k, with_bearings=False)
 
 
 def test_outer_laplace_ring_flags_the_confident_wrong_long_run_window() -> None:
@@ -424,12 +428,7 @@ def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch)
     found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`."""
     from relloc_ros import ambiguity
 
-    big = make_scenario("s4", n_samples=751)
-    sub = big.samples(0, 50)
-    rng = np.random.default_rng(600)
-    for _ in range(3):
-        simulate(sub, NOISE, rng)
-    wb = simulate(sub, NOISE, rng)
+    _, wb = _long_window("s4", 0, 3, 600)
     w = Window(wb.p1_m, wb.p2_m, wb.d_m, None, wb.stamps_s)
     r = solve_window("sdr_toa", w, NOISE)
     n1, c1, rms1 = ambiguity.fit_plane(w.p1_m)
@@ -487,12 +486,7 @@ def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
     from relloc_ros import laplace
     from relloc_ros.pipeline import ros_covariance
 
-    big = make_scenario("s2", n_samples=751)
-    sub = big.samples(250, 300)
-    rng = np.random.default_rng(605)
-    for _ in range(4):
-        simulate(sub, NOISE, rng)
-    w = simulate(sub, NOISE, rng)
+    sub, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
     assert r.status == "ok" and laplace.LAPLACE_RATIO <= r.laplace_ratio < laplace.PROFILE_COV_GATE
     crlb_ros = ros_covariance(r.bound)
@@ -509,12 +503,7 @@ def test_profile_covariance_numpy_path_equals_the_compiled_one(monkeypatch: pyte
     from relloc_ros import fastlm, laplace
     from relloc_ros.refine import Likelihood, refine_batch
 
-    big = make_scenario("s2", n_samples=751)
-    sub = big.samples(250, 300)
-    rng = np.random.default_rng(605)
-    for _ in range(4):
-        simulate(sub, NOISE, rng)
-    w = simulate(sub, NOISE, rng)
+    _, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
     lik = Likelihood(w, NOISE, True)
     best = refine_batch(lik, [r.pose], 0)[0]
