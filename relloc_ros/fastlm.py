@@ -97,6 +97,24 @@ except ImportError:  # pragma: no cover
 
 
 @njit(cache=True)
+def _add_range_term(g, F, J, dn, wd):  # pragma: no cover - compiled
+    """One range sample: ``g += J dnll/dr``, lower triangle of ``F += wd J J^T`` (J over (dtheta, t))."""
+    for a in range(6):
+        g[a] += J[a] * dn
+        wa = wd * J[a]
+        for b in range(a + 1):
+            F[a, b] += wa * J[b]
+
+
+@njit(cache=True)
+def _mirror_lower(F):  # pragma: no cover - compiled
+    """Copy the lower triangle of the 6 x 6 ``F`` to the upper one."""
+    for a in range(6):
+        for b in range(a):
+            F[b, a] = F[a, b]
+
+
+@njit(cache=True)
 def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
     """NLL, gradient (6) and Fisher information (6 x 6) of the ranges, over (dtheta left, t)."""
     f = 0.0
@@ -119,14 +137,8 @@ def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
         wd = 1.0 / v + 0.5 * rel * rel
         J[0], J[1], J[2] = r1 * h2 - r2 * h1, r2 * h0 - r0 * h2, r0 * h1 - r1 * h0  # (R p2) x gh
         J[3], J[4], J[5] = h0, h1, h2
-        for a in range(6):
-            g[a] += J[a] * dn
-            wa = wd * J[a]
-            for b in range(a + 1):
-                F[a, b] += wa * J[b]
-    for a in range(6):
-        for b in range(a):
-            F[b, a] = F[a, b]
+        _add_range_term(g, F, J, dn, wd)
+    _mirror_lower(F)
     return f, g, F
 
 
@@ -250,14 +262,8 @@ def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F
                 g[a] -= s * (w0 * Jb[0, a] + w1 * Jb[1, a] + w2 * Jb[2, a])
                 for b in range(a + 1):
                     F[a, b] += s * (Jb[0, a] * Jb[0, b] + Jb[1, a] * Jb[1, b] + Jb[2, a] * Jb[2, b])
-        for a in range(6):
-            g[a] += J[a] * dn
-            wa = wd * J[a]
-            for b in range(a + 1):
-                F[a, b] += wa * J[b]
-    for a in range(6):
-        for b in range(a):
-            F[b, a] = F[a, b]
+        _add_range_term(g, F, J, dn, wd)
+    _mirror_lower(F)
     return f
 
 
