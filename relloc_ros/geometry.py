@@ -16,6 +16,7 @@ __all__ = [
     "vee",
     "so3_exp",
     "so3_log",
+    "so3_log_batch",
     "is_so3",
     "project_to_so3",
     "quat_from_matrix",
@@ -114,6 +115,20 @@ def so3_log(r: np.ndarray) -> np.ndarray:
     if axis @ w < 0:  # just below pi the skew part still tells the sign
         axis = -axis
     return axis * angle
+
+
+def so3_log_batch(r: np.ndarray) -> np.ndarray:
+    """Rotation vectors (K, 3, rad) of the rotations ``r`` (K, 3, 3): :func:`so3_log` without validation.
+
+    For angles away from pi (the skew part gives the axis; the laplace probes' offsets): no
+    special branch near pi, where :func:`so3_log` reads the axis from the symmetric part.
+    """
+    w = 0.5 * np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
+    sin = np.linalg.norm(w, axis=1)
+    cos = 0.5 * (np.trace(r, axis1=1, axis2=2) - 1.0)
+    ang = np.arctan2(sin, cos)
+    scale = np.where(sin > 1e-12, ang / np.where(sin > 1e-12, sin, 1.0), 1.0)
+    return w * scale[:, None]
 
 
 def project_to_so3(m: np.ndarray) -> np.ndarray:

@@ -41,6 +41,7 @@ import numpy as np
 
 from . import fastlm
 from .fastlm import evaluate_full, njit
+from .geometry import so3_log_batch
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
 __all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "PROFILE_COV_GATE", "LaplaceCheck",
@@ -175,7 +176,7 @@ def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_ou
     S = np.zeros((6, 6))
     n = 0
     for _, R, t, rises in rings:
-        d = np.concatenate([_log_left_batch(R @ best.R.T), t - best.t_m], axis=1)
+        d = np.concatenate([so3_log_batch(R @ best.R.T), t - best.t_m], axis=1)
         b = d / np.sqrt(2.0 * np.maximum(rises, _RISE_FLOOR))[:, None]
         S += b.T @ b
         n += b.shape[0]
@@ -187,16 +188,6 @@ def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_ou
     WU = W @ U
     C = (WU * lam) @ WU.T
     return 0.5 * (C + C.T), float(lam.max())
-
-
-def _log_left_batch(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (K, 3) of the rotations ``R`` (K, 3, 3) (small to moderate angles: the probe offsets)."""
-    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    sin = np.linalg.norm(w, axis=1)
-    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
-    ang = np.arctan2(sin, cos)
-    scale = np.where(sin > 1e-12, ang / np.where(sin > 1e-12, sin, 1.0), 1.0)
-    return w * scale[:, None]
 
 
 def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarray, stop: float) -> tuple[Refined, ...]:

@@ -15,6 +15,7 @@ from relloc_ros.geometry import (
     rotation_angle_rad,
     so3_exp,
     so3_log,
+    so3_log_batch,
     vee,
 )
 
@@ -102,3 +103,14 @@ def test_batched_projection_equals_single() -> None:
     for k in range(6):
         assert is_so3(out[k])
         assert np.allclose(out[k], project_to_so3(m[k]), atol=1e-12)
+
+
+def test_so3_log_batch_matches_so3_log() -> None:
+    rng = np.random.default_rng(4)
+    phis = rng.normal(size=(50, 3)) * 0.8
+    phis = phis[np.linalg.norm(phis, axis=1) < 3.0]  # away from pi (documented limit)
+    Rs = np.stack([so3_exp(p) for p in phis])
+    out = so3_log_batch(Rs)
+    np.testing.assert_allclose(out, np.stack([so3_log(R) for R in Rs]), atol=1e-12)
+    np.testing.assert_allclose(out, phis, atol=1e-9)
+    np.testing.assert_array_equal(so3_log_batch(np.eye(3)[None]), np.zeros((1, 3)))
