@@ -143,10 +143,15 @@ class WindowResult:
         return self.status == "ok"
 
 
+def _ros_order(cov_left: np.ndarray) -> np.ndarray:
+    """A left-perturbation covariance over ``(dtheta, t)`` reordered to ROS ``(t, dtheta)``, symmetrised."""
+    c = cov_left[np.ix_(_PERM, _PERM)]
+    return 0.5 * (c + c.T)
+
+
 def ros_covariance(bound: Crlb) -> np.ndarray:
     """Reorder the left-perturbation CRLB ``(dtheta, t)`` to ROS ``(t, dtheta)``."""
-    c = bound.cov_left[np.ix_(_PERM, _PERM)]
-    return 0.5 * (c + c.T)
+    return _ros_order(bound.cov_left)
 
 
 def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) -> Crlb:
@@ -172,8 +177,7 @@ def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) ->
 
 
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
-    c = np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR)[np.ix_(_PERM, _PERM)]
-    return 0.5 * (c + c.T)
+    return _ros_order(np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR))
 
 
 def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
@@ -324,8 +328,7 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         candidates = tuple(m.pose for m in points.minima)
         cov = _mixture_covariance(points, len(points.minima))
     elif prof is not None:
-        c = prof[0][np.ix_(_PERM, _PERM)]
-        cov, inflation = 0.5 * (c + c.T), prof[1]
+        cov, inflation = _ros_order(prof[0]), prof[1]
     else:
         cov, inflation = ros_covariance(bound), 1.0
     ratio = laplace.ratio if laplace is not None else float("nan")
