@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fastlm
-from .fastlm import evaluate_full, njit
+from .fastlm import cho_solve, cholesky, evaluate_full, njit
 from .geometry import so3_log_batch
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
@@ -351,29 +351,13 @@ def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _chol_solve(A, b, L, x):  # pragma: no cover - compiled
-    """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (``L`` scratch); False when not definite."""
-    for i in range(6):
-        for j in range(i + 1):
-            s = A[i, j]
-            for m in range(j):
-                s -= L[i, m] * L[j, m]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    for i in range(6):
-        s = b[i]
-        for m in range(i):
-            s -= L[i, m] * x[m]
-        x[i] = s / L[i, i]
-    for i in range(5, -1, -1):
-        s = x[i]
-        for m in range(i + 1, 6):
-            s -= L[m, i] * x[m]
-        x[i] = s / L[i, i]
+def _chol_solve(A, b, x):  # pragma: no cover - compiled
+    """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (:func:`relloc_ros.fastlm.cholesky`); False
+    when not definite."""
+    L, ok = cholesky(A)
+    if not ok:
+        return False
+    x[:] = cho_solve(L, b)
     return True
 
 
@@ -422,7 +406,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
     R, R_new, t, t_new = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3)
     Jl, Jl_new, Jb = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 6))
     g, g_new, F, F_new = np.empty(6), np.empty(6), np.empty((6, 6)), np.empty((6, 6))
-    B, FB, Ha, Ad, Lc = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.zeros((6, 6))
+    B, FB, Ha, Ad = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
     ga, x, a, a_new = np.empty(6), np.empty(6), np.empty(6), np.empty(6)
     for s in range(12):
         a[:] = 0.0
@@ -434,12 +418,12 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
             if f - f_b < stop:
                 break
             _whitened(W, Jl, g, F, s // 2, B, FB, ga, Ha)
-            if not _chol_solve(Ha, ga, Lc, x) or ga @ x < dec_tol:
+            if not _chol_solve(Ha, ga, x) or ga @ x < dec_tol:
                 break
             Ad[:] = Ha
             for m in range(6):
                 Ad[m, m] += lam * Ha[m, m]
-            if not _chol_solve(Ad, ga, Lc, x):
+            if not _chol_solve(Ad, ga, x):
                 break
             for m in range(6):
                 a_new[m] = a[m] - x[m]
