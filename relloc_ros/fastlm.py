@@ -200,11 +200,7 @@ def _exp_left(w):  # pragma: no cover - compiled
     ``|w|^2`` is summed left to right like :func:`relloc_ros.refine.exp_left_batch` (the LM
     twin's reference); :func:`polish_toa_gn` takes ``|w|`` from a BLAS dot as ``exp_left`` does.
     """
-    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + K + 0.5 * (K @ K)
-    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+    return _exp_left_th(w, np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
 
 
 @njit(cache=True)
@@ -370,7 +366,7 @@ def _all_finite(a):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _exp_left_th(w, th):  # pragma: no cover - compiled
-    """Rodrigues ``exp([w]x)`` given ``th = |w|`` (rad): the formula and branches of :func:`_exp_left`."""
+    """Rodrigues ``exp([w]x)`` given ``th = |w|`` (rad): the formula and branches of ``geometry.exp_left``."""
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-8:
         return np.eye(3) + K + np.dot(0.5 * K, K)
