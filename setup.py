@@ -3,9 +3,14 @@
 Versions that matter are pinned here and nowhere else.
 """
 
+import os
+import subprocess
+import sys
 from glob import glob
 
 from setuptools import find_packages, setup
+from setuptools.command.build_py import build_py
+from setuptools.command.develop import develop
 
 PACKAGE = "relloc_ros"
 
@@ -41,8 +46,42 @@ EXTRAS = {
     ],
 }
 
+
+
+def _build_kernels(pythonpath: str) -> None:
+    """Fill the per-user numba kernel cache (``python -m relloc_ros.kernels``), so the installed nodes start warm.
+
+    Skipped with ``RELLOC_ROS_SKIP_KERNEL_BUILD=1``; a failure (no numba, no numpy in an isolated build
+    environment) only prints a note: the package then compiles in the background at its first start.
+    """
+    if os.environ.get("RELLOC_ROS_SKIP_KERNEL_BUILD", "") not in ("", "0"):
+        return
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([pythonpath, os.environ.get("PYTHONPATH", "")]))
+    env.pop("RELLOC_ROS_BACKEND", None)
+    proc = subprocess.run([sys.executable, "-m", "relloc_ros.kernels"], env=env, capture_output=True, text=True)
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    print(lines[-1] if lines else "relloc_ros kernels: not built", file=sys.stderr)
+
+
+class BuildPyWithKernels(build_py):
+    """``build_py``, then the kernel cache for the built sources (``colcon build``, ``pip install``)."""
+
+    def run(self) -> None:
+        super().run()
+        _build_kernels(os.path.abspath(self.build_lib))
+
+
+class DevelopWithKernels(develop):
+    """``develop`` (``colcon build --symlink-install``), then the kernel cache for the source tree."""
+
+    def run(self) -> None:
+        super().run()
+        _build_kernels(os.path.dirname(os.path.abspath(__file__)))
+
+
 setup(
     name=PACKAGE,
+    cmdclass={"build_py": BuildPyWithKernels, "develop": DevelopWithKernels},
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
     data_files=[

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import fastlm
+from . import fastlm, kernels
 from .geometry import so3_log
 from .refine import Likelihood, Refined, refine, refine_batch
 from .scenario import Pose
@@ -277,7 +277,7 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     c1, c2 = lik.p1.mean(0), lik.p2.mean(0)
     p1, p2 = lik.p1 - c1, lik.p2 - c2  # centred; T = t + R c2 - c1 is then the unknown
     T, ts = _grid_translations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var), c1, c2)
-    if not lik.with_bearings and fastlm.AVAILABLE:
+    if not lik.with_bearings and kernels.use_compiled():
         cost = fastlm.grid_range_cost(Rs, T, p1, p2, d, np.ascontiguousarray(var))
     else:
         cost = _grid_cost(lik, Rs, T, p1, p2, var)
@@ -290,21 +290,8 @@ def _grid_translations(
     """Linear translation of every grid rotation: ``T`` (k, 3) for the tracks centred on ``c1``, ``c2`` and ``t`` (m).
 
     Weighted (``w``, N) least squares of :func:`_grid_normal_equations` with a ridge of
-    ``1e-9 trace(H)`` (degenerate tracks); ``t = T - R c2 + c1``. The per-rotation part is
-    compiled (:func:`relloc_ros.fastlm.grid_translations`, numpy's operation order) when
-    numba is installed, else :func:`_grid_translations_numpy` (the reference).
+    ``1e-9 trace(H)`` (degenerate tracks), one batched solve; ``t = T - R c2 + c1``.
     """
-    if fastlm.AVAILABLE:
-        T, ts, ok = fastlm.grid_translations(Rs, *_grid_moments(p1, p2, d, w), c1, c2)
-        if ok:
-            return T, ts
-    return _grid_translations_numpy(Rs, p1, p2, d, w, c1, c2)
-
-
-def _grid_translations_numpy(
-    Rs: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, w: np.ndarray, c1: np.ndarray, c2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_grid_translations` in numpy (the reference): ridge, one batched solve, ``t = T - R c2 + c1``."""
     H, rhs = _grid_normal_equations(Rs, p1, p2, d, w)
     H = H + 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(4)[None]  # ridge: degenerate tracks
     T = np.ascontiguousarray(np.linalg.solve(H, rhs[..., None])[..., 0][:, :3])
@@ -371,7 +358,7 @@ def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) 
     Compiled (:func:`relloc_ros.fastlm.diverse_picks`, the same picks) when numba is installed.
     """
     cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
-    if fastlm.AVAILABLE:
+    if kernels.use_compiled():
         picks = fastlm.diverse_picks(np.ascontiguousarray(Rs, float), np.ascontiguousarray(order, np.int64), int(top),
                                      float(cos_limit))
         return [int(i) for i in picks]
@@ -447,7 +434,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[lis
     false "ambiguous" verdicts (seen at eta = 3: a "second minimum" 3.2 nats up with
     Newton decrement 5.5 that descends to the best one).
     """
-    if len(starts) == 1 and not fastlm.AVAILABLE:  # with numba the compiled batch is faster for one start too
+    if len(starts) == 1 and not kernels.use_compiled():  # with numba the compiled batch is faster for one start too
         p = starts[0]
         out = [refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)]  # type: ignore[arg-type]
     else:

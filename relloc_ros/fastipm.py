@@ -10,18 +10,19 @@ Its own small Cholesky / triangular routines differ from LAPACK's in rounding on
 iterates agree with the numpy loop's to the solver tolerance, not bit for bit
 (``test/test_ipm.py::test_compiled_loop_matches_numpy_loop``).
 
-numba is optional (:data:`relloc_ros.fastlm.AVAILABLE`): without it ``DenseSdp`` runs the
-numpy loop. The first call compiles the kernel (~10 s on the 2-core VM, then cached next to
-this file when writable); :func:`warm_up` does that on a tiny SDP (the estimator node calls it at start).
+numba is optional: ``DenseSdp`` runs this kernel when :func:`relloc_ros.kernels.use_compiled`
+says so, else the numpy loop. :func:`warm_up` compiles it on a tiny SDP (called by
+:func:`relloc_ros.kernels.warm_up`; the compiled code is cached per user).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .fastlm import AVAILABLE, cho_solve, cholesky, njit
+from .fastlm import cho_solve, cholesky
+from .kernels.cache import NUMBA, kernel
 
-if AVAILABLE:  # pragma: no branch
+if NUMBA:  # pragma: no branch
     import llvmlite.binding
     from numba import types
     from numba.extending import get_cython_function_address
@@ -43,14 +44,14 @@ REASONS = {
 
 # LAPACK dsyevr (the routine the numpy loop calls through scipy.linalg.lapack), linked into compiled code by
 # symbol name (an ExternalFunction, unlike a ctypes pointer, lets numba cache the kernel on disk)
-if AVAILABLE:  # pragma: no branch
+if NUMBA:  # pragma: no branch
     llvmlite.binding.add_symbol(
         "relloc_ros_dsyevr", get_cython_function_address("scipy.linalg.cython_lapack", "dsyevr"))
     _dsyevr = types.ExternalFunction("relloc_ros_dsyevr", types.void(*([types.voidptr] * 21)))
 _JOBZ_N, _RANGE_I, _UPLO_L = (np.array([ord(c)], dtype=np.uint8) for c in "NIL")
 
 
-@njit(cache=True)
+@kernel
 def _lower_inverse(L):  # pragma: no cover - compiled
     """Inverse of a lower-triangular matrix (lower triangular)."""
     n = L.shape[0]
@@ -65,19 +66,19 @@ def _lower_inverse(L):  # pragma: no cover - compiled
     return Li
 
 
-@njit(cache=True)
+@kernel
 def _step(lam_min, fraction):  # pragma: no cover - compiled
     """``min(1, fraction * a_max)`` with ``a_max = -1 / lam_min`` (as ``ipm._fraction``)."""
     return 1.0 if lam_min >= -fraction else -fraction / lam_min
 
 
-@njit(cache=True)
+@kernel
 def _sym_neg_half_minus(T, X):  # pragma: no cover - compiled
     """``-(T + T^T) / 2 - X``."""
     return -0.5 * (T + T.T) - X
 
 
-@njit(cache=True)
+@kernel
 def _schur(Q2, Qh, X, Zi):  # pragma: no cover - compiled
     """``M_ij = tr(Q_i X Q_j Z^-1) = <Q_i X, Z^-1 Q_j>``; Q2, Qh: the Q_i stacked vertically, horizontally."""
     n = X.shape[0]
@@ -92,7 +93,7 @@ def _schur(Q2, Qh, X, Zi):  # pragma: no cover - compiled
     return np.dot(P, V)
 
 
-@njit(cache=True)
+@kernel
 def _min_eig(H, abstol, work, iwork):  # pragma: no cover - compiled
     """Smallest eigenvalue of the symmetric ``H`` (lower triangle read; overwritten) to ``abstol`` (LAPACK dsyevr)."""
     n = H.shape[0]
@@ -109,7 +110,7 @@ def _min_eig(H, abstol, work, iwork):  # pragma: no cover - compiled
     return w[0] if ints[8] == 0 else np.nan
 
 
-@njit(cache=True)
+@kernel
 def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, sigma_min, sigma_max,
              diverged, refine_gap, refine_fraction, stuck_iters, abstol, lwork, liwork):  # pragma: no cover - compiled
     """The iterations of ``DenseSdp._ipm`` from ``X = Z = start I``, ``y = 0``.
@@ -213,12 +214,8 @@ def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, 
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the kernel on a tiny SDP; a no-op without numba.
-
-    The estimator node calls this in its solver thread at start, so that the first window
-    does not wait for the compiler (a few seconds cold).
-    """
-    if not AVAILABLE:
+    """Compile (or load from the cache) the kernel on a tiny SDP; a no-op without numba."""
+    if not NUMBA:
         return
     from .ipm import DenseSdp  # here: ipm imports this module
 

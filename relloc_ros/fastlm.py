@@ -21,82 +21,44 @@
   which of them are accepted is decided by rounding: the answer equals the numpy path's
   to ~1e-8 of the length scale (measured up to 5e-8), not bit for bit. 18 against 244 us
   per s3 window.
-* :func:`grid_translations` and :func:`diverse_picks`: the per-rotation linear translation
-  solves and the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`. The
-  s1 grid normal equations have condition ~1e9 and the refinement's stop rule amplifies
-  1e-13 changes of a start to ~1e-6 m, so these too repeat numpy's arithmetic: the
-  per-window moments are numpy's own (:func:`relloc_ros.ambiguity._grid_moments`), the
-  per-rotation 3 x 3 products are computed as OpenBLAS's kernels compute them (fused
-  multiply-adds in their order, :func:`_dot3`, :func:`_gemv3`), the einsum reductions as
-  numpy's SIMD loop does (:func:`_einsum_dot9`) and the 4 x 4 solves as OpenBLAS
-  ``dgesv`` does (:func:`_gesv_inplace`). Bitwise numpy's on 240 windows x 512 rotations
-  (s1-s4, three noise levels) on the development machine (numpy 2.4, x86-64-v2 baseline,
-  OpenBLAS 0.3.31); another BLAS build or SIMD baseline gives rounding-level differences
-  instead (the tests allow those). 512 rotations on s3: ~120 us (30 of them the
-  numpy moments) against 330 us for the normal equations and the batched solve; pick 3
-  against 100 us.
+* :func:`diverse_picks`: the greedy diverse pick of :func:`relloc_ros.ambiguity.grid_starts_toa`
+  (the same picks; 3 against 100 us).
+
+Every twin agrees with its numpy reference to rounding-level tolerances, not bit for bit:
+loops sum in another order than BLAS, and that order differs between CPUs and BLAS builds.
+The rules downstream (statuses, path choices) are made robust to such differences; the
+agreement of the two back ends is checked by ``scripts/check_backends.py`` and the tests.
 
 A kernel that meets a non-finite input or a zero pivot reports failure and the caller
 reruns the numpy path, which then behaves as it always did.
 
-numba is optional: without it (or with ``RELLOC_ROS_NO_NUMBA=1`` in the
-environment) :data:`AVAILABLE` is False and the numpy path runs. The first call
-compiles the kernels (seconds; then cached next to this file when writable).
-This module imports numpy only (no project module: sdr, ambiguity and refine import it).
+numba is optional, and whether a caller runs a twin is decided by
+:func:`relloc_ros.kernels.use_compiled` alone (back end, compile state; :mod:`relloc_ros.kernels`).
+The compiled code is cached per user (:mod:`relloc_ros.kernels.cache`).
+This module imports numpy and the kernel cache only (sdr, ambiguity and refine import it).
 """
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 __all__ = [
-    "AVAILABLE",
     "lm_toa_batch",
     "lm_batch",
     "evaluate_full",
     "grid_range_cost",
     "polish_toa_gn",
     "polish_cwls",
-    "grid_translations",
     "diverse_picks",
     "warm_up",
     "cholesky",
     "cho_solve",
 ]
 
-try:  # pragma: no cover - depends on the installation
-    if os.environ.get("RELLOC_ROS_NO_NUMBA", "") not in ("", "0"):
-        raise ImportError("disabled by RELLOC_ROS_NO_NUMBA")
-    from numba import njit, types
-    from numba.extending import intrinsic
-
-    AVAILABLE = True
-
-    @intrinsic
-    def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
-        """Fused ``a * b + c`` (one rounding, LLVM ``llvm.fma``), as the BLAS/LAPACK kernels compute it."""
-        sig = types.float64(types.float64, types.float64, types.float64)
-
-        def codegen(context, builder, signature, args):
-            return builder.fma(*args)
-
-        return sig, codegen
-
-except ImportError:  # pragma: no cover
-    AVAILABLE = False
-
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        """Stand-in decorator: the functions stay plain Python (not used on the hot path)."""
-        return (lambda f: f) if not (len(args) == 1 and callable(args[0])) else args[0]
-
-    def _fma(a: float, b: float, c: float) -> float:
-        """Stand-in (not fused; the numpy path runs without numba)."""
-        return a * b + c
+from .kernels.cache import NUMBA, kernel
 
 
-@njit(cache=True)
+@kernel
 def _add_range_term(g, F, J, dn, wd):  # pragma: no cover - compiled
     """One range sample: ``g += J dnll/dr``, lower triangle of ``F += wd J J^T`` (J over (dtheta, t))."""
     for a in range(6):
@@ -106,7 +68,7 @@ def _add_range_term(g, F, J, dn, wd):  # pragma: no cover - compiled
             F[a, b] += wa * J[b]
 
 
-@njit(cache=True)
+@kernel
 def _mirror_lower(F):  # pragma: no cover - compiled
     """Copy the lower triangle of the 6 x 6 ``F`` to the upper one."""
     for a in range(6):
@@ -114,7 +76,7 @@ def _mirror_lower(F):  # pragma: no cover - compiled
             F[b, a] = F[a, b]
 
 
-@njit(cache=True)
+@kernel
 def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
     """NLL, gradient (6) and Fisher information (6 x 6) of the ranges, over (dtheta left, t)."""
     f = 0.0
@@ -142,7 +104,7 @@ def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
     return f, g, F
 
 
-@njit(cache=True)
+@kernel
 def cholesky(A):  # pragma: no cover - compiled
     """``(L, ok)``: lower Cholesky factor of a small symmetric matrix (its lower triangle ``A``); ok False if not PD."""
     n = A.shape[0]
@@ -163,7 +125,7 @@ def cholesky(A):  # pragma: no cover - compiled
     return L, True
 
 
-@njit(cache=True)
+@kernel
 def cho_solve(L, b):  # pragma: no cover - compiled
     """Solve ``L L^T x = b``."""
     n = L.shape[0]
@@ -182,7 +144,7 @@ def cho_solve(L, b):  # pragma: no cover - compiled
     return x
 
 
-@njit(cache=True)
+@kernel
 def _solve(A, b):  # pragma: no cover - compiled
     """``A x = b`` for the 6 x 6 systems: Cholesky, LU when not positive definite; inf when singular."""
     L, ok = cholesky(A)
@@ -193,7 +155,7 @@ def _solve(A, b):  # pragma: no cover - compiled
     return cho_solve(L, b)
 
 
-@njit(cache=True)
+@kernel
 def _exp_left(w):  # pragma: no cover - compiled
     """Rodrigues ``exp([w]x)`` (w in rad): the formula and branches of :func:`relloc_ros.geometry.exp_left`.
 
@@ -203,7 +165,7 @@ def _exp_left(w):  # pragma: no cover - compiled
     return _exp_left_th(w, np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
 
 
-@njit(cache=True)
+@kernel
 def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb):  # pragma: no cover
     """NLL of :class:`relloc_ros.refine.Likelihood`; its left gradient into ``g`` (6), Fisher information into ``F``.
 
@@ -264,7 +226,7 @@ def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F
 
 
 
-@njit(cache=True)
+@kernel
 def _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings):  # pragma: no cover - compiled
     """``(nll, g, F)`` of the TOA-only kernel (``full`` False) or of :func:`evaluate_full`."""
     if not full:
@@ -274,7 +236,7 @@ def _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings
     return f, g, F
 
 
-@njit(cache=True)
+@kernel
 def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, max_iter, tol):  # pragma: no cover
     """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the NLL.
 
@@ -336,7 +298,7 @@ def lm_toa_batch(Rs: np.ndarray, ts: np.ndarray, p1: np.ndarray, p2: np.ndarray,
     return lm_batch(Rs, ts, p1, p2, d, _NO_U, _NO_BW, kappa, mu, d_ref, 1.0, False, False, max_iter, tol)
 
 
-@njit(cache=True)
+@kernel
 def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
     """``0.5 sum_n (d_n - |R_k p2_n + T_k - p1_n|)^2 / var_n`` for every grid rotation ``k`` (centred tracks)."""
     k = Rs.shape[0]
@@ -355,7 +317,7 @@ def grid_range_cost(Rs, T, p1, p2, d, var):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@kernel
 def _all_finite(a):  # pragma: no cover - compiled
     """True when every entry of the array is finite."""
     for v in a.ravel():
@@ -364,7 +326,7 @@ def _all_finite(a):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@kernel
 def _exp_left_th(w, th):  # pragma: no cover - compiled
     """Rodrigues ``exp([w]x)`` given ``th = |w|`` (rad): the formula and branches of ``geometry.exp_left``."""
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
@@ -373,7 +335,7 @@ def _exp_left_th(w, th):  # pragma: no cover - compiled
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * np.dot(K, K)
 
 
-@njit(cache=True)
+@kernel
 def _lifted_residual(R, t, A, b, sw):  # pragma: no cover - compiled
     """``r = sw (A y - b)`` (N), ``J = sw (A dy/d(dtheta, dt))`` (N x 6) and ``r . r``.
 
@@ -408,7 +370,7 @@ def _lifted_residual(R, t, A, b, sw):  # pragma: no cover - compiled
     return r, J, np.dot(r, r)
 
 
-@njit(cache=True)
+@kernel
 def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
     """Damped Gauss-Newton on SO(3) x R^3 of ``|sw (A y(R, t) - b)|^2`` from ``(R, t)``: ``(R, t, ok)``.
 
@@ -450,7 +412,7 @@ def polish_toa_gn(A, b, sw, R, t, iters):  # pragma: no cover - compiled
     return R, t, True
 
 
-@njit(cache=True)
+@kernel
 def _lift_cwls(R, t, size):  # pragma: no cover - compiled
     """``y`` and ``dy / d(dtheta, dt)`` of the CWLS liftings (size 17: ``[vec R; t; R^T t; |t|^2; 1]``,
     size 10: ``[vec R; 1]``, Jacobian over ``dtheta`` only), left perturbation (``relloc_ros.joint``)."""
@@ -476,7 +438,7 @@ def _lift_cwls(R, t, size):  # pragma: no cover - compiled
     return y, J
 
 
-@njit(cache=True)
+@kernel
 def _cwls_curvature(R, t, z, size):  # pragma: no cover - compiled
     """``sum_k z_k d^2 y_k`` over ``(dtheta, dt)`` (6 x 6; 3 x 3 for size 10): ``relloc_ros.joint._curvature``."""
     m = 6 if size == 17 else 3
@@ -503,7 +465,7 @@ def _cwls_curvature(R, t, z, size):  # pragma: no cover - compiled
     return H
 
 
-@njit(cache=True)
+@kernel
 def polish_cwls(D, R, t, size, iters):  # pragma: no cover - compiled
     """:func:`relloc_ros.joint._polish` for the liftings of size 17 and 10: ``(R, t, cost)``.
 
@@ -549,7 +511,7 @@ def polish_cwls(D, R, t, size, iters):  # pragma: no cover - compiled
     return R, t, cost
 
 
-@njit(cache=True)
+@kernel
 def _solve_n(A, b):  # pragma: no cover - compiled
     """``A x = b`` (small, possibly indefinite) by LU with partial pivoting (LAPACK gesv); inf when singular."""
     try:
@@ -558,138 +520,7 @@ def _solve_n(A, b):  # pragma: no cover - compiled
         return np.full(A.shape[0], np.inf)
 
 
-@njit(cache=True)
-def _dot3(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
-    """``a . b`` of 3-vectors as OpenBLAS's 3 x 3 ``dgemm`` computes an entry: a product, then two FMAs."""
-    return _fma(a2, b2, _fma(a1, b1, a0 * b0))
-
-
-@njit(cache=True)
-def _gemv3(a0, a1, a2, x0, x1, x2):  # pragma: no cover - compiled
-    """Row ``a`` times vector ``x`` as OpenBLAS's ``dgemv`` computes a 3 x 3 matrix-vector product.
-
-    The kernel's ``a0 x0 + a1 x1 + a2 x2`` as the compiler fused it: ``fma(a2, x2, fma(a0, x0, a1 x1))``.
-    """
-    return _fma(a2, x2, _fma(a0, x0, a1 * x1))
-
-
-@njit(cache=True)
-def _einsum_dot9(a, b):  # pragma: no cover - compiled
-    """``sum a_i b_i`` over 9 contiguous entries as numpy's einsum reduces them (two SIMD lanes, no FMA).
-
-    numpy's ``sum_of_products_contig_contig_outstride0_two`` on its x86-64-v2 baseline (2 lanes):
-    one unrolled block of 8 (lane ``l`` gets ``x_l + (x_{l+2} + (x_{l+4} + (x_{l+6} + 0)))``,
-    ``x_i = a_i b_i``), the 9th product into lane 0, then ``lane0 + lane1``.
-    """
-    l0 = a[0] * b[0] + (a[2] * b[2] + (a[4] * b[4] + (a[6] * b[6] + 0.0)))
-    l1 = a[1] * b[1] + (a[3] * b[3] + (a[5] * b[5] + (a[7] * b[7] + 0.0)))
-    return (a[8] * b[8] + l0) + l1
-
-
-@njit(cache=True)
-def _gesv_inplace(A, b, ipiv):  # pragma: no cover - compiled
-    """``A x = b`` (n x n, small) in the operation order of OpenBLAS ``dgesv``; overwrites ``A``, ``b`` (-> x).
-
-    ``getf2`` (left-looking LU, partial pivoting, column scaled by the reciprocal pivot) and
-    ``getrs`` (row swaps, unit-lower then upper column sweeps), every multiply-add fused as
-    the kernels do: bitwise numpy's ``np.linalg.solve`` for the 4 x 4 systems on the OpenBLAS
-    builds tested. ``ipiv`` (n, int64) is scratch for the pivots. Returns False on a zero or
-    non-finite pivot (numpy raises on a zero one).
-    """
-    n = A.shape[0]
-    for j in range(n):
-        for i in range(j):  # earlier row swaps, applied to column j
-            ip = ipiv[i]
-            if ip != i:
-                A[i, j], A[ip, j] = A[ip, j], A[i, j]
-        for i in range(1, j):  # U part of column j
-            acc = 0.0
-            for k in range(i):
-                acc = _fma(A[i, k], A[k, j], acc)
-            A[i, j] -= acc
-        for r in range(j, n):  # rest of column j
-            if j > 0:
-                acc = 0.0
-                for k in range(j):
-                    acc = _fma(A[r, k], A[k, j], acc)
-                A[r, j] = A[r, j] - acc
-        jp, big = j, abs(A[j, j])
-        for r in range(j + 1, n):
-            if abs(A[r, j]) > big:
-                jp, big = r, abs(A[r, j])
-        if not (big > 0.0 and np.isfinite(big)):
-            return False
-        ipiv[j] = jp
-        inv = 1.0 / A[jp, j]
-        if jp != j:
-            for k in range(j + 1):
-                A[j, k], A[jp, k] = A[jp, k], A[j, k]
-        for r in range(j + 1, n):
-            A[r, j] = inv * A[r, j]
-    for i in range(n):
-        ip = ipiv[i]
-        if ip != i:
-            b[i], b[ip] = b[ip], b[i]
-    for i in range(n):
-        for k in range(i + 1, n):
-            b[k] = _fma(-b[i], A[k, i], b[k])
-    for i in range(n - 1, -1, -1):
-        b[i] /= A[i, i]
-        for k in range(i):
-            b[k] = _fma(-b[i], A[k, i], b[k])
-    return True
-
-
-@njit(cache=True)
-def grid_translations(Rs, S11, S21, S22, P12, T1, T2, w1s, w2s, w1c, w2c, wc, wsum, c1, c2):  # pragma: no cover
-    """Per rotation ``R_k``: weighted least squares of ``d^2 - |q|^2 = 2 q^T T + tau``, ``q = R p2 - p1``.
-
-    Takes the per-window moments of :func:`relloc_ros.ambiguity._grid_moments` and does the
-    per-rotation part of :func:`relloc_ros.ambiguity._grid_translations_numpy` (contraction,
-    ``1e-9 trace(H)`` ridge, 4 x 4 solve) in numpy's operation order: 3 x 3 products as
-    OpenBLAS computes them (:func:`_dot3`, :func:`_gemv3`), einsum reductions as numpy does
-    (:func:`_einsum_dot9`), the solve as ``dgesv`` (:func:`_gesv_inplace`). Returns ``T``
-    (k, 3) in the centred frame, ``t = T - R c2 + c1`` (k, 3; m) and ``ok`` (False on a
-    singular system: the numpy path then raises as it always did).
-    """
-    k = Rs.shape[0]
-    T_out, t_out = np.empty((k, 3)), np.empty((k, 3))
-    H, rhs = np.empty((4, 4)), np.empty(4)
-    RS21, RS22 = np.empty((3, 3)), np.empty((3, 3))
-    u, v = np.empty(3), np.empty(3)
-    ipiv = np.empty(4, np.int64)
-    p12, t1f, t2f, rsf = P12.reshape(9), T1.reshape(3, 9), T2.reshape(3, 9), Rs.reshape(k, 9)
-    for s in range(k):
-        R, rf = Rs[s], rsf[s]
-        for i in range(3):
-            for j in range(3):
-                RS21[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S21[0, j], S21[1, j], S21[2, j])
-                RS22[i, j] = _dot3(R[i, 0], R[i, 1], R[i, 2], S22[0, j], S22[1, j], S22[2, j])
-        for i in range(3):
-            for j in range(3):
-                rr = _dot3(RS22[i, 0], RS22[i, 1], RS22[i, 2], R[j, 0], R[j, 1], R[j, 2])  # (R S22 R^T)_ij
-                H[i, j] = 4.0 * (rr - RS21[i, j] - RS21[j, i] + S11[i, j])
-        for a in range(3):
-            u[a] = w2c[a] + 2.0 * _einsum_dot9(t2f[a], rf)
-            v[a] = w1c[a] + 2.0 * _einsum_dot9(t1f[a], rf)
-        for i in range(3):
-            sq = _gemv3(R[i, 0], R[i, 1], R[i, 2], w2s[0], w2s[1], w2s[2]) - w1s[i]
-            H[i, 3] = H[3, i] = 2.0 * sq
-            rhs[i] = 2.0 * (_gemv3(R[i, 0], R[i, 1], R[i, 2], u[0], u[1], u[2]) - v[i])
-        H[3, 3] = wsum
-        rhs[3] = wc + 2.0 * _einsum_dot9(rf, p12)
-        ridge = 1e-9 * (H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3])
-        for i in range(4):
-            H[i, i] += ridge
-        if not _gesv_inplace(H, rhs, ipiv):
-            return T_out, t_out, False
-        for i in range(3):
-            T_out[s, i] = rhs[i]
-            t_out[s, i] = rhs[i] - _gemv3(R[i, 0], R[i, 1], R[i, 2], c2[0], c2[1], c2[2]) + c1[i]
-    return T_out, t_out, True
-
-
-@njit(cache=True)
+@kernel
 def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
     """Indices along ``order`` of up to ``top`` rotations with pairwise ``trace(Ra^T Rb) < cos_limit``, greedily.
 
@@ -704,7 +535,11 @@ def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
         ri = flat[order[idx]]
         apart = True
         for q in range(m):
-            if not _einsum_dot9(ri, flat[picked[q]]) < cos_limit:  # trace(R_q^T R_i), einsum's order
+            rq = flat[picked[q]]
+            tr = 0.0
+            for j in range(9):
+                tr += ri[j] * rq[j]
+            if not tr < cos_limit:  # trace(R_q^T R_i)
                 apart = False
                 break
         if apart:
@@ -714,12 +549,11 @@ def diverse_picks(Rs, order, top, cos_limit):  # pragma: no cover - compiled
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) every kernel on a tiny problem; a no-op without numba.
+    """Compile (or load from the cache) every kernel of this module on a tiny problem; a no-op without numba.
 
-    The estimator node calls this in its solver thread at start, so the first window does
-    not wait for the compiler (~20 s cold on the 2-core VM, ~0.7 s from the cache).
+    Called by :func:`relloc_ros.kernels.warm_up`.
     """
-    if not AVAILABLE:
+    if not NUMBA:
         return
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     d = np.full(4, 2.0)
@@ -731,6 +565,4 @@ def warm_up() -> None:
     A = np.hstack([p, p, p, p, p, d[:, None]])  # (4, 16) lifted rows
     polish_toa_gn(A, d, np.ones(4), Rs[0], ts[0], 2)
     polish_cwls(np.eye(17), Rs[0], ts[0], 17, 2)  # the TOA-AOA / joint CWLS polish (sizes 17 and 10)
-    m3, m33 = np.eye(3), np.ones((3, 3, 3))
-    grid_translations(Rs, m3, m3, m3, m3, m33, m33, d[:3], d[:3], d[:3], d[:3], 1.0, 4.0, d[:3], d[:3])
     diverse_picks(Rs, np.zeros(1, np.int64), 1, 2.0)

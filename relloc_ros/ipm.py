@@ -27,7 +27,7 @@ all cases tried and 1e-11 in most. Below that, and on degenerate windows (s1, s4
 returned as "AlmostSolved" if within :data:`ALMOST_TOL`.
 
 Speed: with numba the iterations run in the compiled twin :func:`relloc_ros.fastipm.ipm_loop`
-(``compiled=True``, the default when numba is available); the numpy loop below stays the reference
+(when :func:`relloc_ros.kernels.use_compiled` says so); the numpy loop below stays the reference
 and the path without numba.
 
 Thread safety: ``solve`` only reads the precomputed arrays; instances can be shared.
@@ -40,7 +40,7 @@ import time
 import numpy as np
 from scipy.linalg import lapack
 
-from . import fastipm, fastlm
+from . import fastipm, kernels
 from .sdp import Monomials, SdpError, SdpSolution
 
 __all__ = ["DenseSdp", "constraint_matrices", "reduce_constraints", "MAX_ITER", "ALMOST_TOL"]
@@ -134,8 +134,8 @@ class DenseSdp:
         step_fraction: fraction of the step to the PSD boundary.
             The defaults (0.5, 0.95) are the fastest on the 17 x 17 TOA SDP; the 10 x 10 TOA-AOA
             SDP needs fewer iterations with (1.0, 0.98).
-        compiled: run the iterations in the numba kernel :func:`relloc_ros.fastipm.ipm_loop`
-            (default: when numba is available, :data:`relloc_ros.fastlm.AVAILABLE`); False: the numpy loop.
+        compiled: True: the iterations in the numba kernel :func:`relloc_ros.fastipm.ipm_loop` (numba needed);
+            False: the numpy loop; None (default): as :func:`relloc_ros.kernels.use_compiled` says at each solve.
 
     Attributes:
         n: matrix size.
@@ -183,7 +183,7 @@ class DenseSdp:
         self._eye = np.eye(n)
         lwork, liwork, _ = lapack.dsyevr_lwork(n)
         self._lwork = (int(lwork), int(liwork))
-        self.compiled = fastlm.AVAILABLE if compiled is None else bool(compiled) and fastlm.AVAILABLE
+        self.compiled = None if compiled is None else bool(compiled) and kernels.NUMBA
 
     # ------------------------------------------------------------ interface
     def solve(
@@ -227,7 +227,8 @@ class DenseSdp:
         scale = float(np.max(np.abs(D))) or 1.0
         Dn = 0.5 * (D + D.T) / scale
         t0 = time.perf_counter()
-        X, y, iters, status = self._ipm_compiled(Dn, tol) if self.compiled else self._ipm(Dn, tol)
+        compiled = kernels.use_compiled() if self.compiled is None else self.compiled
+        X, y, iters, status = self._ipm_compiled(Dn, tol) if compiled else self._ipm(Dn, tol)
         elapsed = time.perf_counter() - t0
         return SdpSolution(X, status, elapsed, iters, (self._back @ y) * scale, float(np.vdot(D, X)))
 

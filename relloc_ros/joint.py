@@ -27,7 +27,7 @@ from functools import cache
 
 import numpy as np
 
-from . import fastlm
+from . import fastlm, kernels
 from .ambiguity import (
     Certificate,
     certify,
@@ -211,7 +211,7 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
     rounding: ~1e-8 in the pose; 0.14 vs 2.6 ms for size 17, 35 vs 350 us for size 10, means
     over s2-s4 windows), else :func:`_polish_numpy`.
     """
-    if fastlm.AVAILABLE and prob.size in (17, 10):
+    if prob.size in (17, 10) and kernels.use_compiled():
         c = np.ascontiguousarray
         R_c, t_c, cost = fastlm.polish_cwls(c(prob.D, dtype=float), c(R, dtype=float), c(t, dtype=float),
                                             prob.size, iters)

@@ -27,7 +27,7 @@ So a second, outer ring at :data:`LAPLACE_K_OUTER` = 4 sigma (``k_outer``; same 
 ratio) runs when the first passes; the pipeline asks for it on range-only likelihoods only (with
 bearings it flags far s3 windows whose NEES is in the target; data in docs/beyond.md).
 
-Compiled (numba) for every likelihood when :data:`relloc_ros.fastlm.AVAILABLE`
+Compiled (numba) for every likelihood when :func:`relloc_ros.kernels.use_compiled`
 (s3, N = 25, inside the pipeline: ~50 us for ranges, ~56 us with bearings; 34 us warm);
 otherwise the same iteration vectorised over the probes with
 :meth:`relloc_ros.refine.Likelihood.evaluate_batch`.
@@ -39,9 +39,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import fastlm
-from .fastlm import cho_solve, cholesky, evaluate_full, njit
+from . import kernels
+from .fastlm import cho_solve, cholesky, evaluate_full
 from .geometry import so3_log_batch
+from .kernels.cache import NUMBA, kernel
 from .refine import Likelihood, Refined, exp_left_batch, hat_rows
 
 __all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "PROFILE_COV_GATE", "LaplaceCheck",
@@ -132,7 +133,7 @@ def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: f
     Gaussian at 3 sigma and collapse beyond (a banana whose 3-sigma profile minima are local
     ones; the probe at 4 sigma no longer has that local minimum and slides into the valley).
     """
-    profile = _profile_compiled if fastlm.AVAILABLE else _profile_numpy
+    profile = _profile_compiled if kernels.use_compiled() else _profile_numpy
     stop = ratio * 0.5 * k * k
     R, t, f = profile(lik, best, k, max_iter, stop)
     rises = f - best.nll
@@ -170,7 +171,7 @@ def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_ou
     """
     rings = list(check.probes)
     if not any(kk == float(k_outer) for kk, *_ in rings):
-        profile = _profile_compiled if fastlm.AVAILABLE else _profile_numpy
+        profile = _profile_compiled if kernels.use_compiled() else _profile_numpy
         Ro, to, fo = profile(lik, best, k_outer, max_iter, -np.inf)
         rings.append((float(k_outer), Ro, to, fo - best.nll))
     S = np.zeros((6, 6))
@@ -280,7 +281,7 @@ def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
         int(max_iter), float(stop), _DEC_TOL, _LAM0)
 
 
-@njit(cache=True)
+@kernel
 def _jacobi_eigh(S):  # pragma: no cover - compiled
     """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric 6 x 6 ``S`` by cyclic Jacobi rotations.
 
@@ -324,7 +325,7 @@ def _jacobi_eigh(S):  # pragma: no cover - compiled
     return ev[order], V[:, order]
 
 
-@njit(cache=True)
+@kernel
 def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
     """Pose at whitened coordinates ``a`` into ``R``, ``t``; the left Jacobian of its rotation offset into ``Jl``."""
     w = np.zeros(6)
@@ -350,7 +351,7 @@ def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
             R[i, j] = E[i, 0] * R_b[0, j] + E[i, 1] * R_b[1, j] + E[i, 2] * R_b[2, j]
 
 
-@njit(cache=True)
+@kernel
 def _chol_solve(A, b, x):  # pragma: no cover - compiled
     """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (:func:`relloc_ros.fastlm.cholesky`); False
     when not definite."""
@@ -361,7 +362,7 @@ def _chol_solve(A, b, x):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@kernel
 def _whitened(W, Jl, g, F, j, B, FB, ga, Ha):  # pragma: no cover - compiled
     """Gradient ``ga`` and Gauss-Newton Hessian ``Ha`` in the whitened coordinates, axis ``j`` held (inert)."""
     for r in range(6):
@@ -391,7 +392,7 @@ def _whitened(W, Jl, g, F, j, B, FB, ga, Ha):  # pragma: no cover - compiled
     Ha[j, j] = 1.0
 
 
-@njit(cache=True)
+@kernel
 def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings,
                     max_iter, stop, dec_tol, lam0):  # pragma: no cover - compiled
     """Every profile probe in turn: the probes of :func:`sigma_points`, the iteration of :func:`_profile_numpy`.
@@ -441,12 +442,8 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the probe kernel on a tiny problem; a no-op without numba.
-
-    The estimator node calls this in its solver thread at start: the check runs on every
-    method's windows, and its first compile takes ~8 s (~0.5 s from the cache).
-    """
-    if not fastlm.AVAILABLE:
+    """Compile (or load from the cache) the probe kernel on a tiny problem; a no-op without numba."""
+    if not NUMBA:
         return
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     _profile_kernel(np.eye(3), np.ones(3), 0.0, np.eye(6), float(LAPLACE_K), p, p, np.full(4, 2.0), p, np.ones(4),

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import fastlm
+from . import fastlm, kernels
 from .geometry import exp_left, hat_batch, project_to_so3, project_to_so3_batch
 from .noise import NoiseModel
 from .scenario import Pose, Window
@@ -340,7 +340,7 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     """
     Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
-    if fastlm.AVAILABLE:
+    if kernels.use_compiled():
         return _refine_batch_compiled(lik, Rs, ts, max_iter)
     k = Rs.shape[0]
     f, g, F = lik.evaluate_batch(Rs, ts)

@@ -26,7 +26,7 @@ from functools import cache
 
 import numpy as np
 
-from . import fastlm
+from . import fastlm, kernels
 from .geometry import exp_left, hat_batch, project_to_so3, so3_log
 from .ipm import DenseSdp
 from .noise import NoiseModel
@@ -342,7 +342,7 @@ def polish_toa(
     a singular step) the numpy reference :func:`_polish_toa_numpy`.
     """
     sw = np.sqrt(weights)
-    if fastlm.AVAILABLE:
+    if kernels.use_compiled():
         R_c, t_c, ok = fastlm.polish_toa_gn(
             np.ascontiguousarray(A, float), np.ascontiguousarray(b, float), np.ascontiguousarray(sw, float),
             np.ascontiguousarray(R, float), np.ascontiguousarray(t, float), POLISH_ITER)

@@ -13,6 +13,8 @@ if [ ! -x "$venv/bin/python" ] || [ "$here/setup.py" -nt "$stamp" ]; then
   python3 -m venv "$venv"
   "$venv/bin/python" -m pip install -q --upgrade pip 'setuptools<80' wheel
   "$venv/bin/python" -m pip install -q -e "$here[ros,test]"
+  # compile the numba kernels once into the per-user cache (python -m relloc_ros.kernels --status)
+  "$venv/bin/python" -m relloc_ros.kernels >&2
   touch "$stamp"
 fi
 # DDS stays on this machine; a per-run domain unless the caller chose one.
@@ -29,8 +31,12 @@ case "$job" in
     if [ -f relloc_ros/ros/demo.py ]; then exec python -m relloc_ros.ros.demo "$@"; fi
     exec python -m relloc_ros.demo_cli "$@" ;;
   test)
+    # the suite on both back ends: compiled kernels, then the numpy reference path
     ruff check relloc_ros test benchmarks scripts
-    exec python -m pytest -q "$@" ;;
+    echo "[run.sh] tests, compiled kernels (RELLOC_ROS_BACKEND=numba)" >&2
+    RELLOC_ROS_BACKEND=numba python -m pytest -q "$@"
+    echo "[run.sh] tests, numpy path (RELLOC_ROS_NO_NUMBA=1)" >&2
+    RELLOC_ROS_NO_NUMBA=1 exec python -m pytest -q "$@" ;;
   bench)
     for b in benchmarks/bench_*.py; do echo "== $b"; python "$b" "$@"; done ;;
   exec)

@@ -1,7 +1,8 @@
 """Shared test set-up: DDS stays on this machine, one ROS domain per test, logs in a tmp dir.
 
 The environment is set when this file is imported, i.e. before any test module
-imports rclpy. Fixtures:
+imports rclpy or relloc_ros (back end ``RELLOC_ROS_BACKEND=numba`` unless set; with
+``RELLOC_ROS_NO_NUMBA=1`` the numpy path). Fixtures:
 
 - ``ros_domain_id``: a fresh domain id (1..100) for this test, also put in ``ROS_DOMAIN_ID``.
 - ``ros_context``: an initialised ``rclpy.context.Context`` on that domain, shut down afterwards.
@@ -20,6 +21,8 @@ import time
 import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# the compiled kernels unless the caller chose (scripts/run.sh test runs the suite on both back ends)
+os.environ.setdefault("RELLOC_ROS_BACKEND", "numba")
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="relloc_ros_log_"))
 os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 _DOMAIN_IDS = itertools.cycle([(os.getpid() * 7 + k) % 100 + 1 for k in range(100)])

@@ -335,11 +335,11 @@ def test_confident_wrong_s2_mu2_window_is_flagged_by_the_laplace_check() -> None
 @pytest.mark.parametrize(("name", "mu", "bearings", "eta"), [("s3", 2.0, False, 0.3), ("s2", 0.0, False, 0.3),
                                                              ("s4", 0.0, True, 1.0), ("s2", 2.0, True, 3.0)])
 def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bearings: bool, eta: float) -> None:
-    from relloc_ros import fastlm, laplace
+    from relloc_ros import fastlm, kernels, laplace
     from relloc_ros.refine import Likelihood, refine_batch
 
-    if not fastlm.AVAILABLE:
-        pytest.skip("numba not installed")
+    if not kernels.NUMBA:
+        pytest.skip("numba not installed or RELLOC_ROS_NO_NUMBA set")
     noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=eta)
     sc = make_scenario(name, n_samples=N)
     w = simulate(sc, noise, np.random.default_rng(4))
@@ -359,12 +359,6 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
         a = laplace._profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         b = laplace._profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         assert np.allclose(np.sort(a, 1), np.sort(b, 1), atol=1e-8)  # eigenvector signs may differ: +-k pairs
-
-
-def test_laplace_warm_up_runs() -> None:
-    from relloc_ros import laplace
-
-    laplace.warm_up()  # the estimator node calls it at start; a no-op without numba
 
 
 def _long_window(name: str, k: int, draw: int, seed: int, with_bearings: bool = True):
@@ -422,10 +416,13 @@ def test_outer_laplace_ring_keeps_a_well_posed_long_run_window_and_skips_bearing
     assert rb.status == "ok" and np.isfinite(rb.laplace_ratio) and np.isnan(rb.laplace_ratio_outer)
 
 
-def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_mirror_of_the_best_minimum_is_searched() -> None:
     """Long s4 run, window 0 (N = 50), draw 3: the SDR answer lies in UAV 1's track plane (the relaxation
-    averages the two mirror images), so its mirror start is the same point; the truth-side image is only
-    found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`."""
+    averages the two mirror images), so its mirror start is the same point; the other image is only
+    found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`.
+
+    Which image the starts reach first depends on rounding (back end, CPU); the outcome must not:
+    ``test_long_run_s4_toa_only_windows_are_never_confident`` fails without the mirror search."""
     from relloc_ros import ambiguity
 
     _, wb = _long_window("s4", 0, 3, 600)
@@ -436,9 +433,6 @@ def test_mirror_of_the_best_minimum_is_searched(monkeypatch: pytest.MonkeyPatch)
     assert r.status == "ambiguous" and r.ambiguity_gap_nats < 1e-3
     z = sorted(float(n1 @ (c.t_m - c1)) for c in r.candidates[:2])
     assert z[0] < -5.0 and z[1] > 5.0  # one image on each side of the plane (truth: +10 m)
-    monkeypatch.setattr(ambiguity, "_with_best_mirror", lambda lik, found, *args: found)
-    without = solve_window("sdr_toa", w, NOISE)
-    assert without.status == "ok" and float(n1 @ (without.pose.t_m - c1)) < -5.0  # confident, in the wrong image
 
 
 def test_long_run_s4_toa_only_windows_are_never_confident() -> None:
@@ -498,16 +492,17 @@ def test_far_s2_banana_window_gets_the_profile_covariance() -> None:
     assert np.allclose(r.bound.cov_left[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])], crlb_ros)  # bound unchanged
 
 
-def test_profile_covariance_numpy_path_equals_the_compiled_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The same far s2 window: the numpy fallback (no numba) gives the same profile covariance."""
-    from relloc_ros import fastlm, laplace
+def test_profile_covariance_numpy_path_equals_the_compiled_one() -> None:
+    """The same far s2 window: the numpy path gives the same profile covariance as the compiled one."""
+    from relloc_ros import kernels, laplace
     from relloc_ros.refine import Likelihood, refine_batch
 
     _, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
     lik = Likelihood(w, NOISE, True)
     best = refine_batch(lik, [r.pose], 0)[0]
-    C1, f1 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
-    monkeypatch.setattr(fastlm, "AVAILABLE", False)
-    C2, f2 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    with kernels.use_backend("numba"):
+        C1, f1 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    with kernels.use_backend("numpy"):
+        C2, f2 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
     assert np.isclose(f1, f2, rtol=1e-6) and np.allclose(C1, C2, rtol=1e-6, atol=1e-12 * np.abs(C1).max())

@@ -95,6 +95,7 @@ def test_installed_demo_runs(workspace, ros_domain_id, tmp_path):
         ROS_DOMAIN_ID=str(ros_domain_id),
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
     )
+    env.pop("RELLOC_ROS_BACKEND", None)  # the installed node as a user starts it: back end "auto"
     code = "import relloc_ros; print(relloc_ros.__file__)"
     where = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert where.stdout.strip().startswith(str(site)), where.stdout + where.stderr

@@ -15,7 +15,7 @@ from functools import cache
 import numpy as np
 import pytest
 
-from relloc_ros import fastlm, sdr
+from relloc_ros import kernels, sdr
 from relloc_ros.geometry import rotation_angle_rad
 from relloc_ros.ipm import ALMOST_TOL, DenseSdp, constraint_matrices, reduce_constraints
 from relloc_ros.noise import NoiseModel
@@ -27,7 +27,7 @@ AOA_CONS = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
 
 
 #: Both iteration loops: the numpy one (the reference, and the path without numba) and the compiled kernel.
-LOOPS = [False, pytest.param(True, marks=pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed"))]
+LOOPS = [False, pytest.param(True, marks=pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed"))]
 
 
 @cache
@@ -219,7 +219,7 @@ def test_scale_and_symmetric_part() -> None:
     assert asym.cost == pytest.approx(base.cost, rel=1e-9)
 
 
-@pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed")
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed")
 @pytest.mark.parametrize("kind", sorted(CASES))
 def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
     """Same algorithm: the same status, cost to the tolerance and (tight windows) the same X, on s1-s4.
@@ -244,11 +244,11 @@ def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
                     assert np.max(np.abs(a.X - b.X)) < 1e-4
 
 
-@pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed")
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed")
 def test_warm_up_compiles_the_kernel() -> None:
     from relloc_ros import fastipm
 
-    fastipm.warm_up()  # what the estimator node calls at start
+    fastipm.warm_up()  # what relloc_ros.kernels.warm_up calls
     assert fastipm.ipm_loop.signatures  # compiled (or loaded from the cache) for the solver's argument types
     sol = DenseSdp(2, [({(0, 0): 1.0, (1, 1): 1.0}, 1.0)], compiled=True).solve(np.diag([1.0, 2.0]))
     assert sol.status == "Solved" and sol.cost == pytest.approx(1.0, abs=1e-8)

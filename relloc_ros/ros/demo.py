@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         values = {kv.key: kv.value for kv in st.values}
         print(f"diagnostics: level {int.from_bytes(st.level, 'little')} ({st.message}); "
               f"solve {float(values['solve_time_s']) * 1e3:.1f} ms, rejected {values['rejected_total']}, "
-              f"tightness {values['tightness_eig_ratio']}, Fisher cond {values['fisher_cond']}")
+              f"tightness {values['tightness_eig_ratio']}, Fisher cond {values['fisher_cond']}, "
+              f"kernels {values['kernels']}")
         if done < args.windows:
             print(f"timeout: {done}/{args.windows} windows estimated in {args.timeout} s", file=sys.stderr)
             return 1

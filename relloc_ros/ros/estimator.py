@@ -34,7 +34,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import fastipm, fastlm, laplace, pipeline
+from .. import kernels, pipeline
 from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
@@ -200,11 +200,13 @@ class EstimatorNode(Node):
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
+        kernels.start_warm_up()  # compiled kernels load or compile in the background; numpy path until ready
         self._worker = threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)
         self._worker.start()
         self.get_logger().info(
             f"method {self._method}, N = {cfg.window_size}, stride {cfg.stride}, "
-            f"noise {self._noise().level_db:.1f} dB, QoS {p['qos_reliability']}/{p['qos_history']}/{p['qos_depth']}"
+            f"noise {self._noise().level_db:.1f} dB, QoS {p['qos_reliability']}/{p['qos_history']}/{p['qos_depth']}, "
+            f"kernels {kernels.state()} (backend {kernels.backend()})"
         )
 
     # ---------------------------------------------------------------- inputs
@@ -263,10 +265,6 @@ class EstimatorNode(Node):
         )
 
     def _work(self) -> None:
-        # compile (or load from the cache) the kernels every method uses while the first window fills:
-        fastipm.warm_up()  # the SDP iterations
-        fastlm.warm_up()  # the ML refinement (ranges; ranges and bearings), the TOA polish and grid
-        laplace.warm_up()  # the Laplace check
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
@@ -367,7 +365,10 @@ class EstimatorNode(Node):
             "laplace_ratio": f"{st['laplace_ratio']:.3g}",
             "laplace_ratio_outer": f"{st['laplace_ratio_outer']:.3g}",
             "covariance_inflation": f"{st['covariance_inflation']:.3g}",
+            "kernels": kernels.state(),
         }
+        if kernels.last_error():
+            values["kernels_error"] = kernels.last_error()
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s
 

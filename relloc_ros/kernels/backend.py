@@ -1,0 +1,197 @@
+"""The one switch between the numpy path and the compiled kernels, and the kernels' state.
+
+Every caller that has a compiled twin asks :func:`use_compiled` once per call; nothing
+else decides. The back end is one of
+
+* ``"auto"`` (default; ``RELLOC_ROS_BACKEND`` overrides it): the kernels when they are
+  ready; loaded synchronously when this machine's cache holds them (about a second);
+  otherwise the numpy path, until :func:`start_warm_up` (the estimator node calls it at
+  start) has compiled them in a background thread. No call ever waits for the compiler.
+* ``"numba"``: the kernels, compiled on first use if the cache is cold (tests, benchmarks).
+* ``"numpy"``: the reference path only.
+
+Both paths give the same statuses and the same poses to the tolerance stated in
+docs/design.md, so a window's answer does not depend on whether the kernels are compiled
+yet. Without numba (or with ``RELLOC_ROS_NO_NUMBA=1``) the state is ``unavailable`` and
+the numpy path runs.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from .cache import NUMBA, cache_dir
+
+__all__ = [
+    "BACKENDS",
+    "BACKEND_ENV",
+    "STATES",
+    "backend",
+    "set_backend",
+    "use_backend",
+    "use_compiled",
+    "state",
+    "last_error",
+    "warm_up",
+    "start_warm_up",
+    "wait_ready",
+]
+
+BACKENDS = ("auto", "numba", "numpy")
+BACKEND_ENV = "RELLOC_ROS_BACKEND"
+UNAVAILABLE, COLD, COMPILING, READY, FAILED = "unavailable", "cold", "compiling", "ready", "failed"
+#: What :func:`state` can return (``/diagnostics`` reports it as ``kernels``).
+STATES = (UNAVAILABLE, COLD, COMPILING, READY, FAILED)
+
+
+def _initial_backend() -> str:
+    name = os.environ.get(BACKEND_ENV, "auto").strip().lower() or "auto"
+    if name not in BACKENDS:
+        raise ValueError(f"{BACKEND_ENV} must be one of {BACKENDS}, got {name!r}")
+    return name
+
+
+class _Kernels:
+    """Process-wide state (guarded by ``lock``)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.ready_event = threading.Event()
+        self.backend = _initial_backend()
+        self.state = COLD if NUMBA else UNAVAILABLE
+        self.error = ""
+        self.compile_s = 0.0
+
+
+_K = _Kernels()
+
+
+def backend() -> str:
+    """The selected back end: ``"auto"``, ``"numba"`` or ``"numpy"``."""
+    return _K.backend
+
+
+def set_backend(name: str) -> None:
+    """Select the back end (see the module docstring).
+
+    Raises:
+        ValueError: ``name`` not in :data:`BACKENDS`.
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    _K.backend = name
+
+
+@contextmanager
+def use_backend(name: str) -> Iterator[None]:
+    """Run a block on back end ``name``, then restore the previous one."""
+    previous = _K.backend
+    set_backend(name)
+    try:
+        yield
+    finally:
+        _K.backend = previous
+
+
+def state() -> str:
+    """``unavailable`` (no numba), ``cold``, ``compiling``, ``ready`` or ``failed`` (see :func:`last_error`)."""
+    return _K.state
+
+
+def last_error() -> str:
+    """Why compiling failed (empty unless :func:`state` is ``failed``)."""
+    return _K.error
+
+
+def _marker() -> str:
+    """The file that says this machine's cache holds every kernel (CPU name and features in its name)."""
+    import hashlib
+
+    import llvmlite.binding as llvm
+
+    cpu = llvm.get_host_cpu_name() + llvm.get_host_cpu_features().flatten()
+    return str(cache_dir() / f"ready-{hashlib.sha256(cpu.encode()).hexdigest()[:16]}")
+
+
+def cache_is_warm() -> bool:
+    """The kernel cache of this installation was filled on this CPU."""
+    return NUMBA and os.path.exists(_marker())
+
+
+def use_compiled() -> bool:
+    """Whether the caller runs its compiled twin now (never waits for the compiler in ``auto``)."""
+    k = _K
+    if k.backend == "numpy" or k.state == UNAVAILABLE:
+        return False
+    if k.state == READY:
+        return True
+    if k.state == COLD and (k.backend == "numba" or cache_is_warm()):
+        warm_up()
+    elif k.backend == "numba" and k.state == COMPILING:
+        k.ready_event.wait()
+    return k.state == READY
+
+
+def _compile_all() -> None:
+    """Compile (or load from the cache) every kernel on a tiny problem."""
+    from .. import fastipm, fastlm, laplace
+
+    fastipm.warm_up()
+    fastlm.warm_up()
+    laplace.warm_up()
+
+
+def warm_up() -> str:
+    """Compile or load every kernel now, in this thread; returns the new :func:`state`.
+
+    A no-op when they are ready or numba is unavailable; waits when another thread is compiling.
+    """
+    k = _K
+    with k.lock:
+        if k.state in (READY, UNAVAILABLE):
+            return k.state
+        if k.state == COMPILING:
+            wait = True
+        else:
+            wait = False
+            k.state, k.error = COMPILING, ""
+    if wait:
+        k.ready_event.wait()
+        return k.state
+    t0 = time.perf_counter()
+    try:
+        _compile_all()
+    except Exception as exc:  # noqa: BLE001 - a compiler failure leaves the numpy path running
+        with k.lock:
+            k.state, k.error = FAILED, f"{type(exc).__name__}: {exc}"
+    else:
+        try:
+            with open(_marker(), "w", encoding="utf-8") as f:
+                f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        except OSError:  # a read-only cache still works for this process
+            pass
+        with k.lock:
+            k.state, k.compile_s = READY, time.perf_counter() - t0
+    k.ready_event.set()
+    return k.state
+
+
+def start_warm_up() -> threading.Thread | None:
+    """Compile or load the kernels in a daemon thread (numpy path meanwhile); None if nothing to do."""
+    if _K.state != COLD or _K.backend == "numpy":
+        return None
+    thread = threading.Thread(target=warm_up, name="relloc_ros-kernels", daemon=True)
+    thread.start()
+    return thread
+
+
+def wait_ready(timeout_s: float | None = None) -> bool:
+    """Block until the kernels are ready or failed (False on time-out or when they are unavailable)."""
+    if _K.state == UNAVAILABLE:
+        return False
+    _K.ready_event.wait(timeout_s)
+    return _K.state == READY
