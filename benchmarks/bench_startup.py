@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=3, help="runs per row (default 3)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the blocking-compile baseline (about a minute)")
     args = ap.parse_args(argv)
-    subprocess.run([sys.executable, "-m", "relloc_ros.kernels"], cwd=ROOT, check=False,
-                   env={k: v for k, v in os.environ.items() if k not in ("RELLOC_ROS_CACHE_DIR", "RELLOC_ROS_NO_NUMBA")})
+    warm_env = {k: v for k, v in os.environ.items() if k not in ("RELLOC_ROS_CACHE_DIR", "RELLOC_ROS_NO_NUMBA")}
+    subprocess.run([sys.executable, "-m", "relloc_ros.kernels"], cwd=ROOT, check=False, env=warm_env)
     modes = ["cold", "warm", "numpy"] + ([] if args.no_baseline else ["blocking"])
     print(f"\n{args.runs} runs per row; seconds from process start to the first pose (min / median / max)\n")
     print("| kernels | method | cores | first pose s | kernels at exit |")
