@@ -7,10 +7,12 @@ Usage (from the repository root)::
 
 Cells: trajectories s1-s4 x noise -30 / -20 / -10 dB x mu 0 / 2 (``d_ref`` 30 m) x the four
 pipeline methods (N = 25, eta 0.3). Each window is solved by :func:`relloc_ros.solve_window` once
-per back end. Agreement: identical status and path; for every published (``ok``) window the
-rotation within :data:`ROT_TOL_RAD` and the translation within :data:`T_TOL_REL` of the window's
-length scale. Prints one Markdown row per method (worst differences, mismatches, median time per
-back end and the ratio) and exits 1 on any disagreement.
+per back end. Agreement: identical status and path; for every published (``ok``) window the two
+poses within :data:`SIGMA_TOL` standard deviations of each other (Mahalanobis distance with the
+published covariance: the refinement stops at a Newton decrement of 1e-6, so two back ends that
+sum in another order stop ~1e-3 sigma apart at most). The absolute differences are printed too.
+Prints one Markdown row per method (worst differences, mismatches, median time per back end and
+the ratio) and exits 1 on any disagreement.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from relloc_ros import kernels
-from relloc_ros.geometry import rotation_angle_rad
+from relloc_ros.geometry import rotation_angle_rad, so3_log
 from relloc_ros.noise import NoiseModel
 from relloc_ros.pipeline import BEARING_METHODS, PIPELINE_METHODS, solve_window
 from relloc_ros.scenario import Window, make_scenario, simulate
@@ -31,9 +33,8 @@ from relloc_ros.scenario import Window, make_scenario, simulate
 SCENARIOS = ("s1", "s2", "s3", "s4")
 LEVELS_DB = (-30.0, -20.0, -10.0)
 MUS = (0.0, 2.0)
-#: Published poses of the two back ends agree to these (rotation, rad; translation, relative to the length scale).
-ROT_TOL_RAD = 1e-6
-T_TOL_REL = 1e-6
+#: Published poses of the two back ends agree to this many standard deviations (Mahalanobis distance).
+SIGMA_TOL = 1e-3
 
 
 @dataclass
@@ -46,12 +47,12 @@ class Agreement:
     path_mismatch: list[str] = field(default_factory=list)
     max_rot_rad: float = 0.0
     max_t_rel: float = 0.0
+    max_sigma: float = 0.0
     time_s: dict[str, list[float]] = field(default_factory=lambda: {"numba": [], "numpy": []})
 
     @property
     def ok(self) -> bool:
-        return (not self.status_mismatch and not self.path_mismatch
-                and self.max_rot_rad <= ROT_TOL_RAD and self.max_t_rel <= T_TOL_REL)
+        return not self.status_mismatch and not self.path_mismatch and self.max_sigma <= SIGMA_TOL
 
 
 def cell_windows(name: str, level_db: float, mu: float, count: int) -> tuple[list[Window], NoiseModel]:
@@ -61,6 +62,12 @@ def cell_windows(name: str, level_db: float, mu: float, count: int) -> tuple[lis
     rng = np.random.default_rng(seed)
     sc = make_scenario(name, n_samples=25)
     return [simulate(sc, noise, rng) for _ in range(count)], noise
+
+
+def sigma_distance(a, b) -> float:
+    """Mahalanobis distance of ``a``'s pose from ``b``'s with ``b``'s published covariance (ROS order, left)."""
+    e = np.concatenate([a.pose.t_m - b.pose.t_m, so3_log(a.pose.R @ b.pose.R.T)])
+    return float(np.sqrt(e @ np.linalg.solve(b.cov_ros, e)))
 
 
 def _solve(backend: str, method: str, w: Window, noise: NoiseModel):
@@ -91,6 +98,7 @@ def compare(method: str, windows: list[Window], noise: NoiseModel, label: str, a
             scale_m = max(1.0, float(np.linalg.norm(b.pose.t_m)))
             agg.max_rot_rad = max(agg.max_rot_rad, rotation_angle_rad(a.pose.R, b.pose.R))
             agg.max_t_rel = max(agg.max_t_rel, float(np.linalg.norm(a.pose.t_m - b.pose.t_m)) / scale_m)
+            agg.max_sigma = max(agg.max_sigma, sigma_distance(a, b))
 
 
 def run(windows: int, methods: tuple[str, ...] = PIPELINE_METHODS,
@@ -116,15 +124,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     res = run(args.windows)
     print(f"{args.windows} windows per cell, {len(SCENARIOS) * len(LEVELS_DB) * len(MUS)} cells per method; "
-          f"tolerances {ROT_TOL_RAD:g} rad, {T_TOL_REL:g} x length scale\n")
+          f"published poses within {SIGMA_TOL:g} sigma\n")
     print("| method | windows | published | status diff | path diff | max rot diff (rad) | max t diff (rel) "
-          "| median numba ms | median numpy ms | numpy / numba |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| max diff (sigma) | median numba ms | median numpy ms | numpy / numba |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     bad = False
     for m, a in res.items():
         tn, tp = (1e3 * float(np.median(a.time_s[k])) for k in ("numba", "numpy"))
         print(f"| {m} | {a.windows} | {a.published} | {len(a.status_mismatch)} | {len(a.path_mismatch)} | "
-              f"{a.max_rot_rad:.1e} | {a.max_t_rel:.1e} | {tn:.2f} | {tp:.2f} | {tp / tn:.1f}x |")
+              f"{a.max_rot_rad:.1e} | {a.max_t_rel:.1e} | {a.max_sigma:.1e} | {tn:.2f} | {tp:.2f} | {tp / tn:.1f}x |")
         bad |= not a.ok
     for a in res.values():
         for line in a.status_mismatch + a.path_mismatch:
