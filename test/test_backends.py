@@ -47,8 +47,8 @@ def test_the_cache_lives_in_one_per_user_directory_keyed_by_the_sources() -> Non
     """The compiled code sits under ``cache_dir()`` (not next to the sources) with a marker for this CPU."""
     assert kernels.warm_up() == "ready" and kernels.cache_is_warm()
     d = kernels.cache_dir()
-    assert d.name.startswith("kernels-") and (d / "fastlm").is_dir()
-    assert any(p.suffix == ".nbi" for p in (d / "fastlm").iterdir())
+    assert d.name.startswith("kernels-") and d.is_dir()
+    assert any(p.suffix == ".nbi" for p in d.rglob("*"))  # numba's index files, one folder per kernel module
 
 
 def test_cache_directory_follows_the_environment(tmp_path, monkeypatch) -> None:
