@@ -278,8 +278,8 @@ def test_every_bad_input_is_counted_and_the_node_keeps_estimating(rig, spin_unti
         # a confident TOA-AOA answer: its 3-sigma Laplace ring passed; the 4-sigma ring is for range-only likelihoods
         assert float(diag["laplace_ratio"]) >= 0.5 and diag["laplace_ratio_outer"] == "nan"
         assert diag["covariance_inflation"] == "1"  # Gaussian profile: the CRLB is published
-        # the compiled kernels' state: loading/compiling in the background, ready, or unavailable without numba
-        assert diag["kernels"] in (("compiling", "ready") if kernels.NUMBA else ("unavailable",))
+        # the compiled kernels' state: loading or compiling in the background, ready, or unavailable without numba
+        assert diag["kernels"] in (("loading", "compiling", "ready") if kernels.NUMBA else ("unavailable",))
         assert any(s.level == DiagnosticStatus.WARN for s in col.diags)
     finally:
         for n in (feed, col):

@@ -43,9 +43,9 @@ __all__ = [
 
 BACKENDS = ("auto", "numba", "numpy")
 BACKEND_ENV = "RELLOC_ROS_BACKEND"
-UNAVAILABLE, COLD, COMPILING, READY, FAILED = "unavailable", "cold", "compiling", "ready", "failed"
-#: What :func:`state` can return (``/diagnostics`` reports it as ``kernels``).
-STATES = (UNAVAILABLE, COLD, COMPILING, READY, FAILED)
+UNAVAILABLE, COLD, LOADING, COMPILING, READY, FAILED = "unavailable", "cold", "loading", "compiling", "ready", "failed"
+#: What :func:`state` can return (``/diagnostics`` reports it as ``kernels``); ``loading``: from a warm cache.
+STATES = (UNAVAILABLE, COLD, LOADING, COMPILING, READY, FAILED)
 
 
 def _initial_backend() -> str:
@@ -98,7 +98,7 @@ def use_backend(name: str) -> Iterator[None]:
 
 
 def state() -> str:
-    """``unavailable`` (no numba), ``cold``, ``compiling``, ``ready`` or ``failed`` (see :func:`last_error`)."""
+    """``unavailable`` (no numba), ``cold``, ``loading`` (warm cache), ``compiling``, ``ready`` or ``failed``."""
     return _K.state
 
 
@@ -131,7 +131,7 @@ def use_compiled() -> bool:
         return True
     if k.state == COLD and (k.backend == "numba" or cache_is_warm()):
         warm_up()
-    elif k.backend == "numba" and k.state == COMPILING:
+    elif k.backend == "numba" and k.state in (LOADING, COMPILING):
         k.ready_event.wait()
     return k.state == READY
 
@@ -154,11 +154,11 @@ def warm_up() -> str:
     with k.lock:
         if k.state in (READY, UNAVAILABLE):
             return k.state
-        if k.state == COMPILING:
+        if k.state in (LOADING, COMPILING):
             wait = True
         else:
             wait = False
-            k.state, k.error = COMPILING, ""
+            k.state, k.error = (LOADING if cache_is_warm() else COMPILING), ""
     if wait:
         k.ready_event.wait()
         return k.state
