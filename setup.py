@@ -1,6 +1,8 @@
 """relloc_ros: ament_python package; also installs with pip (ROS from PyPI wheels via the ``ros`` extra).
 
-Versions that matter are pinned here and nowhere else.
+Requirements here are compatible ranges; the exact versions the test suite runs with are
+pinned in ``constraints.txt`` (``pip install -c constraints.txt -e .[ros,test]``, what
+``scripts/run.sh`` does).
 """
 
 from glob import glob
@@ -10,34 +12,38 @@ from setuptools import find_packages, setup
 PACKAGE = "relloc_ros"
 
 INSTALL_REQUIRES = [
-    "numpy==2.4.6",
-    "scipy==1.17.1",
-    "cvxpy==1.9.3",
-    "clarabel==0.11.1",
-    "matplotlib==3.11.2",
-    "mcap==1.6.0",
-    "mcap-ros2-support==0.6.0",
-    "rosbags==0.11.9",
-    "tqdm==4.70.1",
-    # compiled TOA-only search (relloc_ros/fastlm.py); optional at run time: without it numpy runs
-    "numba==0.68.1",
-    "llvmlite==0.50.0",
+    "numpy>=2.0,<3",
+    "scipy>=1.13,<2",
+    "clarabel>=0.11,<1",
+    "matplotlib>=3.8,<4",
+    "pillow>=10,<14",  # the figures' PNG palette (relloc_ros/experiments.py); matplotlib needs it too
+    "rosbags>=0.11,<0.12",
+    "tqdm>=4.60,<5",
+    # compiled kernels (relloc_ros/fastipm.py, fastlm.py, the Laplace probes); optional at run time:
+    # without numba (or with RELLOC_ROS_NO_NUMBA=1) the numpy path runs
+    "numba>=0.60,<1",
+    "llvmlite>=0.43,<1",
 ]
 EXTRAS = {
     # ROS 2 Jazzy from PyPI wheels; leave out in a workspace with ROS from apt.
     "ros": [
-        "ros-jazzy-rclpy==7.1.6",
-        "ros-jazzy-common-interfaces==5.3.6",
-        "ros-jazzy-rmw-fastrtps-cpp==8.4.3",
+        "ros-jazzy-rclpy>=7.1,<8",
+        "ros-jazzy-common-interfaces>=5.3,<6",
+        "ros-jazzy-rmw-fastrtps-cpp>=8.4,<9",
     ],
     "test": [
-        "pytest==9.2.0",
-        "ruff==0.17.7",
-        "colcon-core==0.21.3",
-        "colcon-ros==0.5.0",
-        "colcon-python-setup-py==0.2.9",
-        "colcon-bash==0.5.0",
-        "catkin-pkg==1.1.1",
+        "pytest>=8,<10",
+        "ruff>=0.17,<0.18",
+        "colcon-core>=0.21,<0.22",
+        "colcon-ros>=0.5,<0.6",
+        "colcon-python-setup-py>=0.2.9,<0.3",
+        "colcon-bash>=0.5,<0.6",
+        "catkin-pkg>=1.0,<2",
+        # bag tests: reference MCAP reader / writer (the package itself reads and writes bags with rosbags)
+        "mcap>=1.2,<2",
+        "mcap-ros2-support>=0.5,<0.7",
+        # benchmarks/bench_core.py: the cvxpy-rebuild baseline
+        "cvxpy>=1.5,<2",
     ],
 }
 
@@ -49,16 +55,16 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/bags", sorted(glob("bags/*/*.mcap") + glob("bags/*/*.yaml"))),
+        ("share/" + PACKAGE + "/config", sorted(glob("config/*.yaml"))),
     ],
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS,
     python_requires=">=3.10",
     zip_safe=True,
-    maintainer="relloc_ros developers",
+    maintainer="relloc_ros maintainers",
     maintainer_email="relloc@example.com",
     description="Relative pose of two UAVs from TOA/AOA: SDR estimators, CRLB, ROS 2 nodes",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "estimator = relloc_ros.ros.estimator:main",

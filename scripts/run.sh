@@ -8,11 +8,11 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 venv=${RELLOC_VENV:-$here/.venv}
 stamp="$venv/.relloc_installed"
-if [ ! -x "$venv/bin/python" ] || [ "$here/setup.py" -nt "$stamp" ]; then
-  echo "[run.sh] preparing $venv (pinned versions from setup.py)" >&2
+if [ ! -x "$venv/bin/python" ] || [ "$here/setup.py" -nt "$stamp" ] || [ "$here/constraints.txt" -nt "$stamp" ]; then
+  echo "[run.sh] preparing $venv (versions pinned in constraints.txt)" >&2
   python3 -m venv "$venv"
   "$venv/bin/python" -m pip install -q --upgrade pip 'setuptools<80' wheel
-  "$venv/bin/python" -m pip install -q -e "$here[ros,test]"
+  "$venv/bin/python" -m pip install -q -c "$here/constraints.txt" -e "$here[ros,test]"
   touch "$stamp"
 fi
 # DDS stays on this machine; a per-run domain unless the caller chose one.

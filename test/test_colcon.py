@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "relloc_ros", "bags")
+SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "relloc_ros", "bags", "config")
 EXECUTABLES = ("estimator", "simulator", "demo")
 
 
@@ -81,6 +81,7 @@ def test_ament_index_resolves_the_prefix(workspace):
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [str(prefix), str(prefix / "share" / "relloc_ros")]
     assert (prefix / "share" / "relloc_ros" / "package.xml").is_file()
+    assert (prefix / "share" / "relloc_ros" / "config" / "estimator.yaml").is_file()
 
 
 @pytest.mark.ros
