@@ -99,9 +99,11 @@ def test_installed_demo_runs(workspace, ros_domain_id, tmp_path):
     code = "import relloc_ros; print(relloc_ros.__file__)"
     where = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert where.stdout.strip().startswith(str(site)), where.stdout + where.stderr
+    # The fresh install compiles the numba kernels cold before the first window is solved (~30 s on an idle
+    # 2-core machine, about a minute under load): the demo gets a generous deadline.
     out = subprocess.run(
-        [str(prefix / "lib" / "relloc_ros" / "demo"), "--windows", "1", "--speedup", "20"],
-        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120,
+        [str(prefix / "lib" / "relloc_ros" / "demo"), "--windows", "1", "--speedup", "20", "--timeout", "180"],
+        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300,
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "window 1" in out.stdout and "error" in out.stdout
