@@ -73,6 +73,7 @@ class BuildPyWithKernels(build_py):
     """``build_py``, then the kernel cache for the built sources (``colcon build``, ``pip install``)."""
 
     def run(self) -> None:
+        """Build the modules, then compile their kernels."""
         super().run()
         _build_kernels(os.path.abspath(self.build_lib))
 
@@ -81,6 +82,7 @@ class DevelopWithKernels(develop):
     """``develop`` (``colcon build --symlink-install``), then the kernel cache for the source tree."""
 
     def run(self) -> None:
+        """Link the sources, then compile their kernels."""
         super().run()
         _build_kernels(os.path.dirname(os.path.abspath(__file__)))
 
@@ -111,9 +113,9 @@ setup(
             "demo = relloc_ros.ros.demo:main",
             "record = relloc_ros.ros.bag:record_main",
             "replay = relloc_ros.ros.bag:replay_main",
-            "evaluate = relloc_ros.evaluate:main",
-            "experiments = relloc_ros.experiments:main",
-            "demo_cli = relloc_ros.demo_cli:main",
+            "evaluate = relloc_ros.experiments.evaluate:main",
+            "experiments = relloc_ros.experiments.figures:main",
+            "demo_cli = relloc_ros.experiments.demo_cli:main",
         ],
     },
 )

@@ -6,7 +6,7 @@
 # Parameters marked "run time" can also be changed with `ros2 param set`; the others are read-only.
 /**/relloc_estimator:
   ros__parameters:
-    # estimator, one of relloc_ros.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, sdr_toa_aoa, joint_toa_aoa
+    # estimator, one of relloc_ros.estimation.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, sdr_toa_aoa, joint_toa_aoa
     #   (these two need bearings: BEARING_METHODS)
     method: "sdr_toa"
     # samples per window N (>= 6)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from relloc_ros.geometry import so3_log
+from relloc_ros.core.so3 import so3_log
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
