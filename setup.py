@@ -6,6 +6,7 @@ pinned in ``constraints.txt`` (``pip install -c constraints.txt -e .[ros,test]``
 """
 
 import os
+import re
 import subprocess
 import sys
 from glob import glob
@@ -15,6 +16,10 @@ from setuptools.command.build_py import build_py
 from setuptools.command.develop import develop
 
 PACKAGE = "relloc_ros"
+#: The version, from its one home (relloc_ros/version.py).
+_HERE = os.path.dirname(os.path.abspath(__file__))
+with open(os.path.join(_HERE, PACKAGE, "version.py"), encoding="utf-8") as _f:
+    VERSION = re.search(r'__version__ = "([^"]+)"', _f.read()).group(1)
 
 INSTALL_REQUIRES = [
     "numpy>=2.0,<3",
@@ -90,7 +95,7 @@ class DevelopWithKernels(develop):
 setup(
     name=PACKAGE,
     cmdclass={"build_py": BuildPyWithKernels, "develop": DevelopWithKernels},
-    version="0.1.0",
+    version=VERSION,
     packages=find_packages(exclude=["test", "test.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),

@@ -6,10 +6,9 @@ one window::
     from relloc_ros import solve_window, NoiseModel, make_scenario, simulate
 """
 
-__version__ = "0.1.0"
-
-from relloc_ros.core.noise import NoiseModel  # noqa: E402 - after __version__, which the kernel cache reads
-from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
-from relloc_ros.sim.scenario import make_scenario, simulate  # noqa: E402
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.sim.scenario import make_scenario, simulate
+from relloc_ros.version import __version__
 
 __all__ = ["NoiseModel", "make_scenario", "simulate", "solve_window", "__version__"]

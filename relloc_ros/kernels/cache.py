@@ -57,7 +57,7 @@ def kernel_sources() -> list[Path]:
 
 
 def _version() -> str:
-    from relloc_ros import __version__
+    from relloc_ros.version import __version__
 
     return __version__
 
