@@ -20,7 +20,7 @@ from relloc_ros.estimation.ambiguity import (
     rotation_constraint_matrices,
     toa_lifting_constraint_matrices,
 )
-from relloc_ros.estimation.joint import JOINT_METHOD, fast_sdr, joint_cwls, lift
+from relloc_ros.estimation.joint import JOINT_METHOD, certified_sdr, joint_cwls, lift
 from relloc_ros.estimation.laplace import (
     LAPLACE_ITER,
     LAPLACE_K_OUTER,
@@ -64,7 +64,7 @@ def test_joint_cwls_noise_free_is_certified_and_exact(name: str) -> None:
 def test_fast_path_equals_sdp_answer() -> None:
     sc = make_scenario("s3", n_samples=N)
     w = simulate(sc, NOISE, np.random.default_rng(1))
-    fast = fast_sdr("sdr_toa_aoa", w, NOISE)
+    fast = certified_sdr("sdr_toa_aoa", w, NOISE)
     assert fast.estimate is not None and fast.certificate.certified
     sdp = estimate("sdr_toa_aoa", w, NOISE)
     assert rotation_angle_rad(fast.estimate.R, sdp.R) < 1e-4

@@ -30,7 +30,7 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import hat_batch, hat_rows, project_to_so3, so3_log
+from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, project_to_so3, so3_log
 from relloc_ros.core.types import Window, validate_window
 from relloc_ros.estimation.ambiguity import (
     Certificate,
@@ -53,9 +53,9 @@ from relloc_ros.estimation.sdr import (
     toa_weights,
 )
 from relloc_ros.kernels.polish import polish_cwls
-from relloc_ros.solvers.lm import exp_left
 
-__all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "FastSdr", "fast_sdr", "JOINT_METHOD"]
+__all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "CertifiedSdr", "certified_sdr",
+           "JOINT_METHOD"]
 
 JOINT_METHOD = "joint_toa_aoa"
 MIN_SAMPLES = 6
@@ -343,17 +343,17 @@ def _aoa_problem(sc: ScaledWindow, base: np.ndarray, W: np.ndarray | None) -> _P
 
 
 @dataclass(frozen=True)
-class FastSdr:
+class CertifiedSdr:
     """Result of the certified fast path for SDR-TOA(-RAW) / SDR-TOA-AOA; ``None`` fields when it failed."""
 
     estimate: Estimate | None
     certificate: Certificate
 
 
-def fast_sdr(
+def certified_sdr(
     method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray, np.ndarray] | None = None,
     validated: bool = False,
-) -> FastSdr:
+) -> CertifiedSdr:
     """The paper's CWLS answer of ``method`` without an SDP, when a dual certificate proves it global.
 
     Each pass (``W = I``, then reweighted at the estimate; one pass for ``sdr_toa_raw``)
@@ -368,7 +368,7 @@ def fast_sdr(
         validate_window(w, MIN_SAMPLES, need_bearings=aoa)
     if start is None:
         if not aoa:
-            raise ValueError("fast_sdr for TOA methods needs a start pose")
+            raise ValueError("certified_sdr for TOA methods needs a start pose")
         start = linear_aoa_start(w)
     R_m, t_m = start
     passes = 1 if method == "sdr_toa_raw" else 2
@@ -386,7 +386,7 @@ def fast_sdr(
         R, t, _ = _polish(prob, R_m, prob.scaled_t(R_m, t_m))
         cert = certify(prob.D, prob.lift(R, t), Cs)
         if not cert.certified:
-            return FastSdr(None, cert)
+            return CertifiedSdr(None, cert)
         R_m, t_m = prob.pose_m(R, t)
     e = Estimate(method, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
-    return FastSdr(e, cert)
+    return CertifiedSdr(e, cert)

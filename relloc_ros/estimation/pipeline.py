@@ -7,7 +7,7 @@ Steps of :func:`solve_window` (``refine=True``, the default):
 
 1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw`` the
    paper's SDP; for ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
-   (:func:`relloc_ros.estimation.joint.fast_sdr`), the SDP only when the certificate fails;
+   (:func:`relloc_ros.estimation.joint.certified_sdr`), the SDP only when the certificate fails;
    for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.estimation.joint.joint_cwls`);
 2. maximum-likelihood refinement (:mod:`relloc_ros.solvers.lm`) from that answer;
    unless a method with bearings got a certified convex answer, also from extra
@@ -65,11 +65,10 @@ from relloc_ros.estimation.ambiguity import (
     Certificate,
     Observability,
     grid_starts_toa,
-    length_scale_m,
     observability,
     search_candidates,
 )
-from relloc_ros.estimation.joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
+from relloc_ros.estimation.joint import JOINT_METHOD, certified_sdr, joint_cwls, linear_aoa_start
 from relloc_ros.estimation.laplace import (
     LAPLACE_K,
     LAPLACE_K_OUTER,
@@ -78,7 +77,7 @@ from relloc_ros.estimation.laplace import (
     laplace_check,
     profile_covariance,
 )
-from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
+from relloc_ros.estimation.sdr import METHODS, Estimate, estimate, length_scale_m
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
@@ -233,7 +232,7 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     extra: list[Pose] = []
     fast = None
     if method == "sdr_toa_aoa" and constraints == "tight":
-        fast = fast_sdr(method, w, noise, validated=True)  # solve_window validated w
+        fast = certified_sdr(method, w, noise, validated=True)  # solve_window validated w
     elif method != "sdr_toa_aoa":
         # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
         # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP

@@ -27,13 +27,13 @@ if NUMBA:  # pragma: no branch
     from numba import types
     from numba.extending import get_cython_function_address
 
-__all__ = ["ipm_loop", "warm_up", "REASONS", "SOLVED", "DIVERGED", "NO_PROGRESS", "LOST_PD", "SINGULAR",
+__all__ = ["ipm_loop", "warm_up", "EXIT_MESSAGES", "SOLVED", "DIVERGED", "NO_PROGRESS", "LOST_PD", "SINGULAR",
            "MAX_ITER_REACHED"]
 
 #: Exit codes of :func:`ipm_loop`.
 SOLVED, DIVERGED, NO_PROGRESS, LOST_PD, SINGULAR, MAX_ITER_REACHED = range(6)
 #: Messages of the exit codes other than SOLVED (as the numpy loop's).
-REASONS = {
+EXIT_MESSAGES = {
     DIVERGED: "diverging iterates (infeasible or unbounded?)",
     NO_PROGRESS: "no progress on feasibility",
     LOST_PD: "lost positive definiteness",

@@ -31,11 +31,13 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Range
 
+from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_from_quat, project_to_so3, quat_from_matrix, so3_log
 from relloc_ros.core.types import NS_PER_S, Pose
 
 __all__ = [
     "ConversionError",
+    "noise_from_params",
     "stamp_to_ns",
     "ns_to_stamp",
     "vector3_to_array",
@@ -218,6 +220,13 @@ def qos_profile(reliability: str, history: str = "keep_last", depth: int = 100) 
     return QoSProfile(
         reliability=rel[reliability], history=hist[history], depth=int(depth), durability=DurabilityPolicy.VOLATILE
     )
+
+
+def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: float, eta: float) -> NoiseModel:
+    """The noise model: ``kappa_m2`` when > 0, else ``10^(noise_db/10)``."""
+    if kappa_m2 > 0:
+        return NoiseModel(kappa_m2, mu, d_ref_m, eta)
+    return NoiseModel.from_db(noise_db, mu, d_ref_m, eta)
 
 
 @dataclass(frozen=True)

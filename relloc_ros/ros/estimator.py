@@ -46,6 +46,7 @@ from relloc_ros.ros.conversions import (
     in_range,
     int_at_least,
     is_bool,
+    noise_from_params,
     one_of,
     param_values,
     pose_with_covariance_msg,
@@ -56,7 +57,7 @@ from relloc_ros.ros.conversions import (
     vector3_to_array,
 )
 
-__all__ = ["EstimatorNode", "WindowReport", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
+__all__ = ["EstimatorNode", "WindowReport", "ESTIMATOR_PARAMS", "main"]
 
 
 def _window_stride(v: object) -> str | None:
@@ -110,13 +111,6 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("warn_throttle_s", 5.0, "min time between two warnings of the same rejection reason (s)",
               in_range(0.0, 3600.0), read_only=False),
 )
-
-
-def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: float, eta: float) -> NoiseModel:
-    """The noise model: ``kappa_m2`` when > 0, else ``10^(noise_db/10)``."""
-    if kappa_m2 > 0:
-        return NoiseModel(kappa_m2, mu, d_ref_m, eta)
-    return NoiseModel.from_db(noise_db, mu, d_ref_m, eta)
 
 
 @dataclass(frozen=True)

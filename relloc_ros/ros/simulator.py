@@ -37,6 +37,7 @@ from relloc_ros.ros.conversions import (
     in_range,
     int_at_least,
     is_bool,
+    noise_from_params,
     one_of,
     param_values,
     pose_stamped_msg,
@@ -46,7 +47,6 @@ from relloc_ros.ros.conversions import (
     twist_msg,
     vec3,
 )
-from relloc_ros.ros.estimator import noise_from_params
 from relloc_ros.sim.scenario import DEFAULT_PHI_RAD, TRAJECTORIES, make_scenario, simulate
 
 __all__ = ["SimulatorNode", "SimulatedRun", "SimChunk", "SIMULATOR_PARAMS", "main"]

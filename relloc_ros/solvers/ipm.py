@@ -256,7 +256,7 @@ class DenseSdp:
             STUCK_ITERS, self._abstol, *self._lwork)
         if code == ipm_kernel.SOLVED:
             return X, y, it, "Solved"
-        return self._stalled(Dn, (gX, gZ, gy, g_it), tol, ipm_kernel.REASONS[code])
+        return self._stalled(Dn, (gX, gZ, gy, g_it), tol, ipm_kernel.EXIT_MESSAGES[code])
 
     def _ipm(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
         """Iterate from ``X = Z = start I``, ``y = 0``; returns ``(X, y, iterations, status)``.
