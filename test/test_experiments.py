@@ -262,3 +262,17 @@ def test_clarabel_solver_is_a_separate_cell_with_the_same_answers_on_s3(tmp_path
     assert "clarabel SDP" in (tmp_path / "fig3_summary.md").read_text()
     with pytest.raises(ex.ExperimentError, match="solver"):
         _small_settings(tmp_path, solver="mosek")
+
+
+def test_cache_key_covers_every_numeric_source_file() -> None:
+    """The Monte Carlo cache key hashes every file of the numeric sub-packages (nested ones too), not one folder."""
+    from pathlib import Path
+
+    from relloc_ros.experiments import montecarlo
+
+    pkg = Path(montecarlo.__file__).resolve().parents[1]
+    names = {str(f.relative_to(pkg)) for f in montecarlo.code_files()}
+    for must in ("estimation/pipeline.py", "kernels/lm.py", "core/likelihood.py", "solvers/ipm.py", "sim/scenario.py",
+                 "experiments/montecarlo.py"):
+        assert must in names, must
+    assert not any(n.startswith(("ros/", "io/")) for n in names)

@@ -68,16 +68,23 @@ __all__ = [
     "run_seed",
 ]
 
-#: Files whose edits cannot change the numbers (plots, CLI, ROS nodes, bag I/O) stay out of the code digest.
-_NOT_NUMERIC = {"experiments.py", "demo_cli.py", "bagio.py", "__init__.py"}
+#: The sub-packages whose sources can change the numbers (plots, CLI, ROS nodes and bag I/O cannot).
+NUMERIC_PACKAGES = ("core", "kernels", "solvers", "estimation", "sim")
+
+
+def code_files() -> list[Path]:
+    """Every source file of :data:`NUMERIC_PACKAGES`, and this module."""
+    pkg = Path(__file__).resolve().parents[1]
+    files = [f for sub in NUMERIC_PACKAGES for f in (pkg / sub).rglob("*.py")]
+    return sorted([*files, Path(__file__).resolve()])
 
 
 def _code_digest() -> str:
-    """SHA-1 (12 hex) of the core sources: any edit to them invalidates every cache cell."""
+    """SHA-1 (12 hex) of :func:`code_files`: any edit to them invalidates every cache cell."""
+    pkg = Path(__file__).resolve().parents[1]
     h = hashlib.sha1()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        if f.name not in _NOT_NUMERIC:
-            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    for f in code_files():
+        h.update(str(f.relative_to(pkg)).encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:12]
 
 
