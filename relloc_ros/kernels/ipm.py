@@ -8,7 +8,7 @@ handling (see the :mod:`relloc_ros.solvers.ipm` docstring), the same Schur compl
 only, to the same absolute tolerance, called by symbol so that the kernel can be cached).
 Its own small Cholesky / triangular routines differ from LAPACK's in rounding only, so the
 iterates agree with the numpy loop's to the solver tolerance, not bit for bit
-(``test/test_ipm.py::test_compiled_loop_matches_numpy_loop``).
+(``test/solvers/test_ipm.py::test_compiled_loop_matches_numpy_loop``).
 
 numba is optional: ``DenseSdp`` runs this kernel when :func:`relloc_ros.kernels.use_compiled`
 says so, else the numpy loop. :func:`warm_up` compiles it on a tiny SDP (called by

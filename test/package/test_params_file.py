@@ -15,7 +15,7 @@ from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
 
 from relloc_ros.ros.estimator import ESTIMATOR_PARAMS, EstimatorNode  # noqa: E402
 
-PARAMS_FILE = Path(__file__).resolve().parents[1] / "config" / "estimator.yaml"
+PARAMS_FILE = Path(__file__).resolve().parents[2] / "config" / "estimator.yaml"
 NODE_KEY = "/**/relloc_estimator"
 _NAMESPACES = (f"/params_file_{k}" for k in itertools.count())
 

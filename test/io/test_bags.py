@@ -29,7 +29,7 @@ from relloc_ros.io.bag_writer import BagWriter, range_msg, string_msg, twist_msg
 from relloc_ros.io.topics import CONFIG_KEY, CONTRACT_TYPES, stamp_ns_of, typestore
 from relloc_ros.sim.scenario import make_scenario, simulate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BAGS = ROOT / "bags"
 SAMPLE_TOPICS = ("/range", "/bearing", "/uav1/twist", "/uav2/twist", "/ground_truth")
 INPUTS = ["range", "bearing", "uav1/twist", "uav2/twist"]

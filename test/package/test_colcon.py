@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "relloc_ros", "bags", "config")
 EXECUTABLES = ("estimator", "simulator", "demo")
 

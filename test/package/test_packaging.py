@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 #: Third-party modules imported by the package -> (rosdep key in package.xml or None for pip-only, pip name).
 PYTHON_DEPS: dict[str, tuple[str | None, str]] = {

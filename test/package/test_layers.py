@@ -5,7 +5,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PKG_DIR = Path(__file__).resolve().parents[1] / "relloc_ros"
+PKG_DIR = Path(__file__).resolve().parents[2] / "relloc_ros"
 
 #: Each sub-package imports only its own modules and those of lower layers.
 LAYERS = {

@@ -10,7 +10,7 @@ from scipy.stats import chi2
 
 from relloc_ros.core.so3 import so3_log
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def _example() -> str:
