@@ -26,10 +26,10 @@ INSTALL_REQUIRES = [
     "scipy>=1.13,<2",
     "clarabel>=0.11,<1",
     "matplotlib>=3.8,<4",
-    "pillow>=10,<14",  # the figures' PNG palette (relloc_ros/experiments.py); matplotlib needs it too
+    "pillow>=10,<14",  # the figures' PNG palette (relloc_ros/experiments/figures.py); matplotlib needs it too
     "rosbags>=0.11,<0.12",
     "tqdm>=4.60,<5",
-    # compiled kernels (relloc_ros/fastipm.py, fastlm.py, the Laplace probes); optional at run time:
+    # compiled kernels (relloc_ros/kernels/ipm.py, fastlm.py, the Laplace probes); optional at run time:
     # without numba (or with RELLOC_ROS_NO_NUMBA=1) the numpy path runs
     "numba>=0.60,<1",
     "llvmlite>=0.43,<1",

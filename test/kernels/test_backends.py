@@ -7,6 +7,7 @@ import pytest
 
 from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Window
 from relloc_ros.estimation.pipeline import solve_window
 from relloc_ros.sim.scenario import make_scenario, simulate
 
@@ -59,3 +60,26 @@ def test_cache_directory_follows_the_environment(tmp_path, monkeypatch) -> None:
     monkeypatch.delenv(cache.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert cache.cache_root() == tmp_path / "xdg" / "relloc_ros"
+
+
+@needs_numba
+def test_warm_up_compiles_every_signature_the_pipeline_uses() -> None:
+    """After ``warm_up`` no window compiles anything: the warm-ups use the real calls' argument types."""
+    import importlib
+
+    from relloc_ros.estimation.pipeline import PIPELINE_METHODS
+
+    assert kernels.warm_up() == "ready"
+    mods = [importlib.import_module(f"relloc_ros.kernels.{m}") for m in ("ipm", "lm", "linalg", "polish", "grid",
+                                                                         "laplace")]
+    dispatchers = {f"{m.__name__}.{k}": v for m in mods for k, v in vars(m).items() if hasattr(v, "signatures")}
+    before = {k: len(v.signatures) for k, v in dispatchers.items()}
+    noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)
+    with kernels.use_backend("numba"):
+        for name in ("s2", "s3", "s4"):
+            w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(1))
+            for method in PIPELINE_METHODS:
+                solve_window(method, w, noise)
+            solve_window("sdr_toa", Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise)  # bearings dropped
+    after = {k: len(v.signatures) for k, v in dispatchers.items()}
+    assert after == before, {k: (before[k], after[k]) for k in after if after[k] != before[k]}

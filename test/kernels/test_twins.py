@@ -54,7 +54,7 @@ def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu
     lik = Likelihood(w, noise, True)
     far = Pose(exp_left(np.array([0.3, -0.2, 0.4])) @ sc.pose.R, sc.pose.t_m + 3.0)
     starts = [sc.pose, far, *grid_starts_toa(lik, top=4)]
-    batch = fastlm_refine_batch(lik, starts)
+    batch = compiled_refine_batch(lik, starts)
     for p, b in zip(starts, batch, strict=True):
         one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
         assert b.iterations == one.iterations and b.converged == one.converged
@@ -64,7 +64,7 @@ def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu
     assert batch[1].converged and rotation_gap(batch[1].R, far.R) > 0.1  # the far start did travel
 
 
-def fastlm_refine_batch(lik: Likelihood, starts: list[Pose]) -> list:
+def compiled_refine_batch(lik: Likelihood, starts: list[Pose]) -> list:
     from relloc_ros.solvers.lm import _refine_batch_compiled
 
     Rs = np.stack([p.R for p in starts])

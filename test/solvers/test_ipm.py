@@ -248,9 +248,12 @@ def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
 
 @pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed")
 def test_warm_up_compiles_the_kernel() -> None:
-    from relloc_ros.kernels import ipm as fastipm
+    from relloc_ros.kernels import ipm as ipm_kernel
 
-    fastipm.warm_up()  # what relloc_ros.kernels.warm_up calls
-    assert fastipm.ipm_loop.signatures  # compiled (or loaded from the cache) for the solver's argument types
+    ipm_kernel.warm_up()  # what relloc_ros.kernels.warm_up calls
+    compiled = list(ipm_kernel.ipm_loop.signatures)
+    assert compiled  # compiled (or loaded from the cache)
     sol = DenseSdp(2, [({(0, 0): 1.0, (1, 1): 1.0}, 1.0)], compiled=True).solve(np.diag([1.0, 2.0]))
     assert sol.status == "Solved" and sol.cost == pytest.approx(1.0, abs=1e-8)
+    toa_dense(compiled=True).solve(np.eye(17))
+    assert list(ipm_kernel.ipm_loop.signatures) == compiled  # the warm-up built the solver's very signature
