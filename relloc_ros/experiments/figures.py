@@ -378,6 +378,18 @@ def _run_cells(s: Settings, cells: list[Cell]) -> tuple[dict[Cell, CellResult], 
     return mc.run(cells), mc
 
 
+def _sweep_output(name: str, s: Settings, rows: list[dict], axis: tuple, title: str, summary_md: str,
+                  mc: MonteCarlo, t0: float) -> FigureOutput:
+    """Write a sweep figure's PNG, CSV and Markdown summary; ``axis`` = (x key, x label, x values, log x)."""
+    s.out.mkdir(parents=True, exist_ok=True)
+    png, csv_path, summary = s.out / f"{name}.png", s.out / f"{name}.csv", s.out / f"{name}_summary.md"
+    xkey, xlabel, xs, logx = axis
+    _sweep_figure(rows, s.trajectories, xkey, xlabel, xs, logx, title, png)
+    _write_csv(csv_path, SWEEP_COLUMNS, rows)
+    summary.write_text(summary_md)
+    return FigureOutput(name, png, csv_path, rows, mc.n_solves, mc.n_cached, time.perf_counter() - t0, [summary])
+
+
 def fig3(s: Settings) -> FigureOutput:
     """Fig. 3: RMSE(phi), RMSE(t) against the noise level, per trajectory, with both CRLBs."""
     t0 = time.perf_counter()
@@ -387,15 +399,10 @@ def fig3(s: Settings) -> FigureOutput:
     for tr in s.trajectories:
         for lv in s.levels_db:
             rows += _crlb_rows("fig3", s, tr, lv, s.eta)
-    s.out.mkdir(parents=True, exist_ok=True)
-    png, csv_path = s.out / "fig3.png", s.out / "fig3.csv"
     title = (f"Fig. 3: RMSE vs noise level (kappa = 10^(L/10) m^2, mu = {s.mu:g}), eta = {s.eta:g}, "
              f"N = {s.samples}, {s.runs} runs, {s.label}")
-    _sweep_figure(rows, s.trajectories, "level_db", "noise level L (dB)", s.levels_db, False, title, png)
-    _write_csv(csv_path, SWEEP_COLUMNS, rows)
-    summary = s.out / "fig3_summary.md"
-    summary.write_text(fig3_summary(rows, s))
-    return FigureOutput("fig3", png, csv_path, rows, mc.n_solves, mc.n_cached, time.perf_counter() - t0, [summary])
+    return _sweep_output("fig3", s, rows, ("level_db", "noise level L (dB)", s.levels_db, False), title,
+                         fig3_summary(rows, s), mc, t0)
 
 
 def _fig4_methods(methods: Sequence[str]) -> list[str]:
@@ -420,15 +427,9 @@ def fig4(s: Settings) -> FigureOutput:
             for r in _crlb_rows("fig4", s, tr, lv, eta):
                 if r["method"] == "crlb_toa_aoa" or eta == s.etas[0]:
                     rows.append(r)
-    s.out.mkdir(parents=True, exist_ok=True)
-    png, csv_path = s.out / "fig4.png", s.out / "fig4.csv"
     title = (f"Fig. 4: RMSE vs eta (sigma_q = eta sigma_d) at {lv:+g} dB, N = {s.samples}, {s.runs} runs, "
              f"{s.label}; TOA does not depend on eta (flat)")
-    _sweep_figure(rows, s.trajectories, "eta", "eta (rad/m)", s.etas, True, title, png)
-    _write_csv(csv_path, SWEEP_COLUMNS, rows)
-    summary = s.out / "fig4_summary.md"
-    summary.write_text(fig4_summary(rows, s))
-    return FigureOutput("fig4", png, csv_path, rows, mc.n_solves, mc.n_cached, time.perf_counter() - t0, [summary])
+    return _sweep_output("fig4", s, rows, ("eta", "eta (rad/m)", s.etas, True), title, fig4_summary(rows, s), mc, t0)
 
 
 def fig5(s: Settings) -> FigureOutput:
