@@ -4,7 +4,9 @@ The environment is set when this file is imported, i.e. before any test module
 imports rclpy or relloc_ros (back end ``RELLOC_ROS_BACKEND=numba`` unless set; with
 ``RELLOC_ROS_NO_NUMBA=1`` the numpy path). Fixtures:
 
-- ``ros_domain_id``: a fresh domain id (1..100) for this test, also put in ``ROS_DOMAIN_ID``.
+- ``ros_domain_id``: a domain id (1..100) of this test's own, also put in ``ROS_DOMAIN_ID``: claimed with a
+  lock file (``$TMPDIR/relloc_ros_domains/<id>.lock``) for the test's duration, so two test runs on one
+  machine never share a domain.
 - ``ros_context``: an initialised ``rclpy.context.Context`` on that domain, shut down afterwards.
   Create nodes with ``context=ros_context`` and executors with ``context=ros_context``.
 - ``spin_until``: ``spin_until(executor, predicate, timeout_s=20.0) -> bool`` spins until the predicate holds.
@@ -12,8 +14,9 @@ imports rclpy or relloc_ros (back end ``RELLOC_ROS_BACKEND=numba`` unless set; w
 
 from __future__ import annotations
 
-import itertools
+import fcntl
 import os
+import random
 import sys
 import tempfile
 import time
@@ -25,8 +28,32 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RELLOC_ROS_BACKEND", "numba")
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="relloc_ros_log_"))
 os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
-_DOMAIN_IDS = itertools.cycle([(os.getpid() * 7 + k) % 100 + 1 for k in range(100)])
-os.environ["ROS_DOMAIN_ID"] = str(next(_DOMAIN_IDS))
+_LOCK_DIR = os.path.join(tempfile.gettempdir(), "relloc_ros_domains")
+
+
+def _claim_domain() -> tuple[int, int]:
+    """A ROS domain id no other process on this machine holds, and the lock's file descriptor."""
+    os.makedirs(_LOCK_DIR, exist_ok=True)
+    for _ in range(200):
+        for domain_id in random.sample(range(1, 101), 100):
+            fd = os.open(os.path.join(_LOCK_DIR, f"{domain_id}.lock"), os.O_CREAT | os.O_RDWR, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                continue
+            return domain_id, fd
+        time.sleep(0.1)
+    raise RuntimeError(f"no free ROS domain id in 1..100 (locks in {_LOCK_DIR})")
+
+
+def _release_domain(fd: int) -> None:
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+
+
+_SESSION_DOMAIN, _SESSION_LOCK = _claim_domain()  # held for the whole session (the default domain)
+os.environ["ROS_DOMAIN_ID"] = str(_SESSION_DOMAIN)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -37,12 +64,13 @@ def _ros_environment():
 
 
 @pytest.fixture
-def ros_domain_id(monkeypatch) -> int:
-    """A domain id of this test's own, exported as ``ROS_DOMAIN_ID``."""
-    domain_id = next(_DOMAIN_IDS)
+def ros_domain_id(monkeypatch):
+    """A domain id of this test's own (no other process holds it), exported as ``ROS_DOMAIN_ID``."""
+    domain_id, fd = _claim_domain()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    return domain_id
+    yield domain_id
+    _release_domain(fd)
 
 
 @pytest.fixture
