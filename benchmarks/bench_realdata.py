@@ -109,12 +109,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--window-s", type=float, default=20.0)
     ap.add_argument("--stride-s", type=float, default=10.0)
     ap.add_argument("--range-std-m", type=float, default=0.15)
-    ap.add_argument("--scale-error", type=float, default=0.05)
-    ap.add_argument("--heading-drift", type=float, default=0.0035)
-    ap.add_argument("--corr", type=float, default=1.0, help="odometry error model correlation_samples")
+    ap.add_argument("--scale-error", type=float, default=0.1, help="odometry scale error std")
+    ap.add_argument("--heading-drift", type=float, default=0.007, help="odometry heading drift std (rad/s)")
+    ap.add_argument("--floor-m", type=float, default=0.02, help="odometry per-sample std (m)")
+    ap.add_argument("--scale-mean", type=float, default=0.0, help="odometry scale error prior mean")
     ap.add_argument("--no-bias", action="store_true")
-    ap.add_argument("--yaw-rate", type=float, default=0.004)
-    ap.add_argument("--t-rate", type=float, default=0.01)
+    ap.add_argument("--bias-prior-m", type=float, default=0.2)
+    ap.add_argument("--yaw-rate", type=float, default=0.01, help="fused track: heading drift rad/sqrt(s)")
+    ap.add_argument("--t-rate", type=float, default=0.02, help="fused track: position drift m/sqrt(s)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")
     a = ap.parse_args(argv)
@@ -124,10 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     run = read_run(a.bag)
     rate = 10.0
     n, stride = int(round(a.window_s * rate)), int(round(a.stride_s * rate))
-    model = OdomErrorModel(a.scale_error, a.heading_drift, 0.01, a.corr)
-    ws, asm = windows(run, n, stride, model)
+    model = OdomErrorModel(a.scale_error, a.heading_drift, a.floor_m, a.scale_mean)
+    ws, asm = windows(run, n, stride)
     noise = NoiseModel(a.range_std_m**2)
-    cfg = Dof4Config(bias=not a.no_bias, tz_prior_m=0.0, tz_prior_std_m=0.05)
+    cfg = Dof4Config(bias=not a.no_bias, bias_prior_std_m=a.bias_prior_m, tz_prior_m=0.0, tz_prior_std_m=0.05,
+                     odom_model=model)
     track = FusedTrack(TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n)))
     t_first = ws[0].stamps_ns[0]
     rows, fused = [], []
@@ -140,13 +143,13 @@ def main(argv: list[str] | None = None) -> int:
         nees = float(e @ np.linalg.solve(sol.cov, e))
         rows.append((k, (mid - t_first) / 1e9, res.status, abs(e[0]), float(np.hypot(e[1], e[2])), nees,
                      float(np.sqrt(sol.cov[0, 0])), float(np.sqrt(sol.cov[1, 1] + sol.cov[2, 2])), res.message))
+        track.set_positions(w.p1_m[w.n // 2], w.p2_m[w.n // 2])
         if res.status == "ok":
             track.update(mid, sol.yaw_rad, sol.t_m, sol.cov)
         if track.x is not None:
-            ty2, tt2 = truth_at(run, int(w.stamps_ns[-1]))
-            x, P = track.predicted(int(w.stamps_ns[-1]))
-            ef = np.r_[_wrap(x[0] - ty2), x[1:] - tt2]
-            fused.append(((int(w.stamps_ns[-1]) - t_first) / 1e9, abs(ef[0]), float(np.hypot(ef[1], ef[2])),
+            x, P = track.predicted(mid)
+            ef = np.r_[_wrap(x[0] - ty), x[1:] - tt]
+            fused.append(((mid - t_first) / 1e9, abs(ef[0]), float(np.hypot(ef[1], ef[2])),
                           float(ef @ np.linalg.solve(P, ef))))
     if not a.quiet:
         print(f"{'win':>3} {'t_s':>6} {'status':>12} {'yaw_err_deg':>11} {'h_err_m':>8} {'nees4':>7} "
@@ -157,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     pub = [r for r in rows if r[2] == "ok"]
     print(f"\nrun {a.bag.name}: {len(ws)} windows of {a.window_s:g} s (stride {a.stride_s:g} s), "
           f"rejections {asm.rejections or 'none'}; range std {a.range_std_m} m, odometry scale "
-          f"{a.scale_error}, heading drift {a.heading_drift} rad/s, corr {a.corr}, bias {'on' if cfg.bias else 'off'}")
+          f"{a.scale_error}, heading drift {a.heading_drift} rad/s, floor {a.floor_m} m, bias "
+          f"{'prior std ' + str(a.bias_prior_m) + ' m' if cfg.bias else 'off'}")
     allw = np.array([[r[3], r[4]] for r in rows])
     print(f"all windows (published or not): yaw median {np.degrees(np.median(allw[:, 0])):.2f} deg, "
           f"horizontal median {np.median(allw[:, 1]):.3f} m")
@@ -169,9 +173,9 @@ def main(argv: list[str] | None = None) -> int:
               f"median NEES {np.median(pa[:, 2]):.2f}")
     late = np.array([f[1:] for f in fused if f[0] >= 30.0])
     if late.size:
-        print(f"fused track after 30 s ({late.shape[0]} points): yaw median {np.degrees(np.median(late[:, 0])):.2f} deg "
-              f"(<= 3), horizontal median {np.median(late[:, 1]):.3f} m (<= 0.3), mean NEES(4) {np.mean(late[:, 2]):.2f}; "
-              f"updates {track.updates}, gated {track.gated}, resets {track.resets}")
+        print(f"fused track after 30 s ({late.shape[0]} points): yaw median {np.degrees(np.median(late[:, 0])):.2f}"
+              f" deg (<= 3), horizontal median {np.median(late[:, 1]):.3f} m (<= 0.3), mean NEES(4)"
+              f" {np.mean(late[:, 2]):.2f}; updates {track.updates}, gated {track.gated}, resets {track.resets}")
     if a.fast:
         return 0
     # 6-DoF on the same windows: what it says
@@ -187,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     t4, t6 = [], []
     for w in short:
         t0 = time.perf_counter()
-        solve_window_4dof(w, noise, Dof4Config(tz_prior_m=0.0, profile_check=True))
+        solve_window_4dof(w, noise, Dof4Config(tz_prior_m=0.0))
         t4.append(time.perf_counter() - t0)
     for w in short[:8]:
         t0 = time.perf_counter()

@@ -39,6 +39,7 @@ __all__ = [
     "OdomAssemblerConfig",
     "ODOM_REASONS",
     "slerp_xyzw",
+    "matrix_xyzw",
     "yaw_of",
     "rot_z",
 ]
@@ -67,7 +68,8 @@ def yaw_of(R: np.ndarray) -> np.ndarray | float:
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
-def _matrix_xyzw(q: np.ndarray) -> np.ndarray:
+def matrix_xyzw(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``(x, y, z, w)`` (no validation: the assembler checked it)."""
     x, y, z, w = q
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -157,7 +159,7 @@ class OdomTrack:
         st = self.stamps
         i = bisect.bisect_left(st, stamp_ns)
         if i < len(st) and st[i] == stamp_ns:
-            return self.p_m[i], _matrix_xyzw(self.q_xyzw[i]), self.cov_m2[i]
+            return self.p_m[i], matrix_xyzw(self.q_xyzw[i]), self.cov_m2[i]
         if 0 < i < len(st):
             a, b = i - 1, i
             if min(stamp_ns - st[a], st[b] - stamp_ns) > tol_ns:
@@ -167,10 +169,10 @@ class OdomTrack:
             q = slerp_xyzw(self.q_xyzw[a], self.q_xyzw[b], f)
             ca, cb = self.cov_m2[a], self.cov_m2[b]
             cov = None if ca is None or cb is None else (1 - f) * ca + f * cb
-            return p, _matrix_xyzw(q), cov
+            return p, matrix_xyzw(q), cov
         j = 0 if i == 0 else len(st) - 1
         if st and abs(st[j] - stamp_ns) <= tol_ns:
-            return self.p_m[j], _matrix_xyzw(self.q_xyzw[j]), self.cov_m2[j]
+            return self.p_m[j], matrix_xyzw(self.q_xyzw[j]), self.cov_m2[j]
         return None
 
     def prune(self, keep: int) -> None:
@@ -325,6 +327,11 @@ class OdomAssembler:
     def pending(self) -> int:
         """Ranges waiting for odometry."""
         return len(self._pending)
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejections.values())
 
     # -------------------------------------------------------------- internal
     def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:

@@ -3,8 +3,12 @@
 The transform ``odom1_T_odom2`` is nearly constant: it changes only as the odometries drift. The track
 keeps ``x = (yaw, tx, ty, tz)`` and its covariance ``P`` and, per window estimate ``(z, C)`` at stamp s:
 
-1. predicts with a random walk: ``P += diag(q_yaw, q_t, q_t, q_t) * dt`` (``q = rate^2``, rates in
-   rad / sqrt(s) and m / sqrt(s): the odometry drift), the mean unchanged;
+1. predicts with the odometries' drift, a random walk: each UAV's heading drifts (rate ``yaw_rate_std_rad``,
+   rad / sqrt(s)) about the UAV's *current* position, which turns the transform about that point:
+   UAV 2's drift ``dpsi2`` moves ``(yaw, t)`` by ``(1, -ez x (Rz p2))`` per radian, UAV 1's ``dpsi1`` by
+   ``(-1, -ez x (t - p1))``; positions drift by ``t_rate_std_m`` (m / sqrt(s)) in each axis (scale errors):
+   ``P += dt (q_psi (j1 j1^T + j2 j2^T) + q_t diag(0, 1, 1, 1))``, the mean unchanged. Far from its origin an
+   odometry frame's small heading drift is a large translation drift: the model says so;
 2. gates: an innovation whose Mahalanobis norm exceeds the chi^2(4) 99.9 % point (18.5) is rejected and
    counted; after ``reset_after`` consecutive rejections the track restarts from the window (a jump the
    drift model cannot explain: a relocalised odometry, a wrong window);
@@ -41,15 +45,15 @@ class TrackConfig:
     """Drift model and fusion options.
 
     Attributes:
-        yaw_rate_std_rad: random-walk rate of yaw (rad / sqrt(s)).
+        yaw_rate_std_rad: random-walk rate of each UAV's odometry heading (rad / sqrt(s)).
         t_rate_std_m: random-walk rate of each translation component (m / sqrt(s)).
         information_scale: weight of a window's information (``stride / window`` for overlapping windows).
         gate_chi2: Mahalanobis gate of an innovation (4 DoF).
         reset_after: consecutive gated windows that restart the track.
     """
 
-    yaw_rate_std_rad: float = 0.004
-    t_rate_std_m: float = 0.01
+    yaw_rate_std_rad: float = 0.01
+    t_rate_std_m: float = 0.02
     information_scale: float = 1.0
     gate_chi2: float = CHI2_4_999
     reset_after: int = 3
@@ -82,19 +86,32 @@ class FusedTrack:
         self.stamp_ns: int | None = None
         self.updates = self.gated = self.resets = 0
         self._gated_run = 0
+        self.p1_m, self.p2_m = np.zeros(3), np.zeros(3)
 
     def _q(self, dt_s: float) -> np.ndarray:
         c = self.config
-        return np.diag([c.yaw_rate_std_rad**2] + [c.t_rate_std_m**2] * 3) * max(dt_s, 0.0)
+        R = rot_z(self.x[0])
+        a2 = R @ self.p2_m
+        j2 = np.array([1.0, a2[1], -a2[0], 0.0])  # -ez x (R p2)
+        b1 = self.x[1:] - self.p1_m
+        j1 = np.array([-1.0, b1[1], -b1[0], 0.0])  # -ez x (t - p1)
+        Q = c.yaw_rate_std_rad**2 * (np.outer(j1, j1) + np.outer(j2, j2)) + np.diag([0.0] + [c.t_rate_std_m**2] * 3)
+        return Q * max(dt_s, 0.0)
 
     def predicted(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and covariance carried to ``stamp_ns`` by the random walk (no data)."""
+        """Mean and covariance carried to ``stamp_ns`` by the drift model (no data)."""
         if self.x is None:
             raise ValueError("the track has no estimate yet")
         return self.x.copy(), self.P + self._q((stamp_ns - self.stamp_ns) / 1e9)
 
+    def set_positions(self, p1_m: np.ndarray, p2_m: np.ndarray) -> None:
+        """Both UAVs' current odometry positions (m), the points their heading drifts turn about."""
+        self.p1_m, self.p2_m = np.asarray(p1_m, float).copy(), np.asarray(p2_m, float).copy()
+
     def update(self, stamp_ns: int, yaw_rad: float, t_m: np.ndarray, cov4: np.ndarray) -> bool:
         """Fuse one window estimate (covariance over yaw, tx, ty, tz); returns False when gated out.
+
+        Call :meth:`set_positions` first with the UAVs' positions (else their odometry origins are used).
 
         Raises:
             ValueError: a non-finite estimate or a covariance that is not positive definite.

@@ -54,6 +54,7 @@ from .conversions import (
     vec3,
     vector3_to_array,
 )
+from .realrobot import REALROBOT_PARAMS, RealRobotIO
 
 __all__ = ["EstimatorNode", "WindowReport", "ESTIMATOR_PARAMS", "noise_from_params", "main"]
 
@@ -108,7 +109,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("diagnostics_period_s", 1.0, "period of the /diagnostics heartbeat (s)", in_range(0.01, 3600.0)),
     ParamSpec("warn_throttle_s", 5.0, "min time between two warnings of the same rejection reason (s)",
               in_range(0.0, 3600.0), read_only=False),
-)
+) + REALROBOT_PARAMS  # motion_source, dof, the 4-DoF model and the fused track (relloc_ros/ros/realrobot.py)
 
 
 def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: float, eta: float) -> NoiseModel:
@@ -192,9 +193,14 @@ class EstimatorNode(Node):
         self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
 
         qos = qos_profile(str(p["qos_reliability"]), str(p["qos_history"]), int(p["qos_depth"]))
+        # real-robot inputs: with motion_source odom the odometry assembler replaces the twist assembler
+        self.real = RealRobotIO(self, p, cfg.window_size, cfg.stride, qos, self._collect_windows)
+        if self.real.odom:
+            self.assembler = self.real.assembler
         self.create_subscription(Range, "range", self._on_range, qos)
-        self.create_subscription(TwistStamped, "uav1/twist", self._on_twist1, qos)
-        self.create_subscription(TwistStamped, "uav2/twist", self._on_twist2, qos)
+        if not self.real.odom:
+            self.create_subscription(TwistStamped, "uav1/twist", self._on_twist1, qos)
+            self.create_subscription(TwistStamped, "uav2/twist", self._on_twist2, qos)
         if self._need_bearing:
             self.create_subscription(Vector3Stamped, "bearing", self._on_bearing, qos)
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "relative_pose", 10)
@@ -279,7 +285,7 @@ class EstimatorNode(Node):
     def _solve(self, job: _Pending) -> None:
         w = job.window
         try:
-            res = pipeline.solve_window(
+            res = self.real.solve(w, self._noise()) or pipeline.solve_window(
                 self._method, w, self._noise(),
                 constraints=str(self.get_parameter("constraints").value),
                 refine=bool(self.get_parameter("refine").value),
@@ -297,12 +303,13 @@ class EstimatorNode(Node):
         published = False
         cov_ok = bool(np.all(np.isfinite(res.cov_ros)))
         if res.confident and cov_ok:
-            msg = pose_with_covariance_msg(res.pose, res.cov_ros, self._global_frame, w.last_stamp_ns)
+            msg = pose_with_covariance_msg(res.pose, res.cov_ros, self.real.output_frame(), w.last_stamp_ns)
             try:
                 self._pose_pub.publish(msg)
                 published = True
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")
+            self.real.after_window(res, w)
         latency = time.perf_counter() - job.arrival_s
         with self._lock:
             self.last_result = res
@@ -367,6 +374,7 @@ class EstimatorNode(Node):
             "laplace_ratio": f"{st['laplace_ratio']:.3g}",
             "laplace_ratio_outer": f"{st['laplace_ratio_outer']:.3g}",
             "covariance_inflation": f"{st['covariance_inflation']:.3g}",
+            **self.real.diagnostics(),
         }
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s

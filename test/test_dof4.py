@@ -1,0 +1,167 @@
+"""The gravity-aligned 4-DoF estimator: exactness, Jacobians, CRLB efficiency, bias, lever arms, observability."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relloc_ros import pipeline
+from relloc_ros.dof4 import (
+    ROLL_PITCH_VAR_RAD2,
+    Dof4Config,
+    Likelihood4,
+    Solution4,
+    antenna_positions,
+    closed_form_4dof,
+    cov4_to_ros,
+    fisher_4dof,
+    solve_window_4dof,
+)
+from relloc_ros.groundsim import GroundConfig, feed, ground_run
+from relloc_ros.noise import NoiseModel
+from relloc_ros.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
+from relloc_ros.scenario import Pose, Window, make_scenario, simulate
+
+YAW = 0.7
+EXACT = GroundConfig(duration_s=40.0, scale_error=(0.0, 0.0), heading_drift_rad_per_s=(0.0, 0.0), range_std_m=0.0)
+
+
+def _yaw(res) -> float:
+    return float(np.arctan2(res.pose.R[1, 0], res.pose.R[0, 0]))
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _s3_yaw(n: int = 25):
+    return make_scenario("s3", phi_rad=np.array([0.0, 0.0, YAW]), n_samples=50)
+
+
+def _ground_windows(cfg: GroundConfig, n: int = 200) -> tuple:
+    run = ground_run(cfg)
+    return run, feed(run, OdomAssembler(OdomAssemblerConfig(window_size=n)))
+
+
+def test_noise_free_exact_3d_tz_free():
+    sc = _s3_yaw()
+    w = simulate(sc, None).head(25)
+    res = solve_window_4dof(w, NoiseModel(0.01), Dof4Config())
+    assert res.status == "ok", res.message
+    assert abs(_wrap(_yaw(res) - YAW)) <= 1e-6
+    assert np.linalg.norm(res.pose.t_m - sc.pose.t_m) <= 1e-5
+    # the closed form alone (the relaxation) is exact too, and tight
+    x, gap = closed_form_4dof(w.p1_m, w.p2_m, w.d_m, np.full(25, 0.01), Dof4Config())
+    assert abs(_wrap(x[0] - YAW)) <= 1e-6 and np.linalg.norm(x[1:4] - sc.pose.t_m) <= 1e-5
+    assert gap < 1e-8 and res.certificate.certified
+
+
+def test_noise_free_exact_level_ground_with_bias():
+    run, ws = _ground_windows(GroundConfig(**{**EXACT.__dict__, "bias_m": 0.25}))
+    cfg = Dof4Config(bias=True, tz_prior_m=0.0)
+    for w in ws:
+        res = solve_window_4dof(w, NoiseModel(0.01), cfg)
+        i = int(np.searchsorted(run.stamps_ns, w.stamps_ns[0]))
+        assert res.status == "ok", res.message
+        assert abs(_wrap(_yaw(res) - run.truth_yaw_rad[i])) <= 1e-6
+        assert np.linalg.norm(res.pose.t_m - run.truth_t_m[i]) <= 1e-5
+        assert "bias +0.250 m" in res.message
+
+
+def test_lever_arms_needed_and_used():
+    levers = {"lever1_m": (0.12, -0.05, 0.1), "lever2_m": (-0.1, 0.08, 0.1)}
+    run, ws = _ground_windows(GroundConfig(**{**EXACT.__dict__, **levers}))
+    w = ws[0]
+    i = int(np.searchsorted(run.stamps_ns, w.stamps_ns[0]))
+    good = solve_window_4dof(w, NoiseModel(0.01), Dof4Config(tz_prior_m=0.0, **levers))
+    bad = solve_window_4dof(w, NoiseModel(0.01), Dof4Config(tz_prior_m=0.0))
+    err = lambda r: abs(_wrap(_yaw(r) - run.truth_yaw_rad[i])) + np.linalg.norm(r.pose.t_m - run.truth_t_m[i])  # noqa: E731
+    assert err(good) <= 1e-5
+    assert err(bad) > 1e3 * err(good) and err(bad) > 1e-3
+    # the antenna sits at p + R l with the odometry attitude
+    q1, _ = antenna_positions(w, Dof4Config(**levers))
+    np.testing.assert_allclose(q1[5], w.p1_m[5] + w.R1[5] @ np.array(levers["lever1_m"]))
+    with pytest.raises(ValueError, match="attitudes"):
+        solve_window_4dof(Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), NoiseModel(0.01), Dof4Config(**levers))
+
+
+@pytest.mark.parametrize("bias,model", [(False, None), (True, OdomErrorModel(0.1, 0.01, 0.02))])
+def test_jacobian_and_gradient_match_finite_differences(bias, model):
+    run, ws = _ground_windows(GroundConfig(duration_s=25.0, seed=3), n=100)
+    w = ws[0]
+    cfg = Dof4Config(bias=bias, bias_prior_std_m=0.3, tz_prior_m=0.0, odom_model=model)
+    lik = Likelihood4(w.p1_m, w.p2_m, w.d_m, np.full(w.n, 0.02), cfg, w.stamps_s)
+    rng = np.random.default_rng(1)
+    x = np.r_[1.1, 2.0, -1.0, 0.1, [0.05] if bias else [], lik.nuisance_start() + 0.01 * rng.standard_normal(
+        4 if model else 0)]
+    e, J, _ = lik.residuals(x)
+    f, g, _ = lik.evaluate(x)
+    h = 1e-6
+    for k in range(x.size):
+        dx = np.zeros_like(x)
+        dx[k] = h
+        num = -(lik.residuals(x + dx)[0] - lik.residuals(x - dx)[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, k], num, rtol=1e-5, atol=1e-7)
+        num_g = (lik.evaluate(x + dx)[0] - lik.evaluate(x - dx)[0]) / (2 * h)
+        assert abs(g[k] - num_g) <= 1e-5 * (1 + abs(num_g))
+
+
+def test_monte_carlo_rmse_at_the_crlb():
+    """Seeded Monte Carlo, sigma 0.1 m, N = 25 on s3 with a yaw-only truth: RMSE / sqrt(CRLB) <= 1.10."""
+    sc = _s3_yaw()
+    noise = NoiseModel(0.01)
+    w0 = simulate(sc, None).head(25)
+    cfg = Dof4Config(profile_check=False)
+    F = fisher_4dof(YAW, sc.pose.t_m, w0.p1_m, w0.p2_m, np.full(25, 0.01), cfg)
+    crlb = np.linalg.inv(F)
+    rng = np.random.default_rng(12)
+    ey, et, ok = [], [], 0
+    for _ in range(200):
+        w = simulate(sc, noise, rng, with_bearings=False).head(25)
+        res = solve_window_4dof(w, noise, cfg)
+        ok += res.status == "ok"
+        ey.append(_wrap(_yaw(res) - YAW))
+        et.append(res.pose.t_m - sc.pose.t_m)
+    ry = np.sqrt(np.mean(np.square(ey))) / np.sqrt(crlb[0, 0])
+    rt = np.sqrt(np.mean(np.sum(np.square(et), axis=1))) / np.sqrt(np.trace(crlb[1:4, 1:4]))
+    assert ok >= 190
+    assert ry <= 1.10 and rt <= 1.10, (ry, rt)
+    assert ry >= 0.85 and rt >= 0.85, (ry, rt)  # an estimator far below the bound would mean a wrong bound
+
+
+def test_level_run_tz_unobservable_without_prior_and_6dof_withholds():
+    _, exact = _ground_windows(EXACT)
+    res = solve_window_4dof(exact[0], NoiseModel(0.0025), Dof4Config())
+    assert res.status == "unobservable" and "tz" in res.message
+    run, ws = _ground_windows(GroundConfig(duration_s=20.0, seed=1, range_std_m=0.05))
+    w = ws[0]
+    # with noise tz = +-|dz| (the mirror in the common plane) explain the ranges alike: withheld either way
+    assert solve_window_4dof(w, NoiseModel(0.0025), Dof4Config()).status in ("unobservable", "ambiguous")
+    assert solve_window_4dof(w, NoiseModel(0.0025), Dof4Config(tz_prior_m=0.0)).status == "ok"
+    six = pipeline.solve_window("sdr_toa", w, NoiseModel(0.0025))
+    assert six.status in ("unobservable", "ambiguous")
+
+
+def test_collinear_tracks_are_ambiguous():
+    """Both UAVs on straight lines at one height: the pose mirrored in UAV 1's line explains the ranges."""
+    ts = np.arange(60) * 0.1
+    p1 = np.column_stack([0.15 * ts, np.zeros_like(ts), np.zeros_like(ts)])
+    p2 = np.column_stack([0.12 * ts, np.zeros_like(ts), np.zeros_like(ts)])
+    truth = Pose(rot_z(0.9), np.array([1.0, 3.0, 0.0]))
+    d = np.linalg.norm(truth.apply(p2) - p1, axis=1)
+    res = solve_window_4dof(Window(p1, p2, d + 0.01 * np.random.default_rng(0).standard_normal(60), None, ts),
+                            NoiseModel(1e-4), Dof4Config(tz_prior_m=0.0))
+    assert res.status != "ok"
+
+
+def test_published_covariance_layout():
+    C = np.diag([0.01, 0.04, 0.09, 0.16])
+    C[0, 1] = C[1, 0] = 0.001
+    R = cov4_to_ros(C)
+    assert R[5, 5] == 0.01 and R[0, 0] == 0.04 and R[2, 2] == 0.16 and R[0, 5] == 0.001
+    assert R[3, 3] == R[4, 4] == ROLL_PITCH_VAR_RAD2
+    sc = _s3_yaw()
+    res = solve_window_4dof(simulate(sc, NoiseModel(0.01), np.random.default_rng(0)).head(25), NoiseModel(0.01))
+    sol = Solution4.of(res)
+    assert np.all(np.linalg.eigvalsh(res.cov_ros) > 0) and sol.cov.shape == (4, 4)
+    np.testing.assert_allclose(res.pose.R, rot_z(sol.yaw_rad), atol=1e-12)
