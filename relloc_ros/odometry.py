@@ -321,7 +321,7 @@ class OdomAssembler:
         if any(c is None for c in covs):
             return None
         a = len(covs) // 2
-        return np.array([_psd(c - covs[a]) for c in covs])
+        return np.array([_psd(c - covs[a]) if i >= a else _psd(covs[a] - c) for i, c in enumerate(covs)])
 
     @property
     def pending(self) -> int:

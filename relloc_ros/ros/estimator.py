@@ -270,9 +270,10 @@ class EstimatorNode(Node):
 
     def _work(self) -> None:
         # compile (or load from the cache) the kernels every method uses while the first window fills:
-        fastipm.warm_up()  # the SDP iterations
-        fastlm.warm_up()  # the ML refinement (ranges; ranges and bearings), the TOA polish and grid
-        laplace.warm_up()  # the Laplace check
+        if self.real.dof != 4:  # the 4-DoF solver is numpy only
+            fastipm.warm_up()  # the SDP iterations
+            fastlm.warm_up()  # the ML refinement (ranges; ranges and bearings), the TOA polish and grid
+            laplace.warm_up()  # the Laplace check
         while True:
             with self._wake:
                 while not self._queue and not self._stop:
