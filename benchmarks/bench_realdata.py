@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale-mean", type=float, default=0.0, help="odometry scale error prior mean")
     ap.add_argument("--no-bias", action="store_true")
     ap.add_argument("--bias-prior-m", type=float, default=0.2)
-    ap.add_argument("--yaw-rate", type=float, default=0.01, help="fused track: heading drift rad/sqrt(s)")
+    ap.add_argument("--yaw-rate", type=float, default=0.015, help="fused track: heading drift rad/sqrt(s)")
     ap.add_argument("--t-rate", type=float, default=0.02, help="fused track: position drift m/sqrt(s)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")

@@ -52,7 +52,7 @@ class TrackConfig:
         reset_after: consecutive gated windows that restart the track.
     """
 
-    yaw_rate_std_rad: float = 0.01
+    yaw_rate_std_rad: float = 0.015
     t_rate_std_m: float = 0.02
     information_scale: float = 1.0
     gate_chi2: float = CHI2_4_999

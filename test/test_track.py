@@ -70,7 +70,9 @@ def test_fused_track_nees_on_the_synthetic_ground_run():
     for seed in range(3):
         run = ground_run(GroundConfig(duration_s=150.0, seed=seed))
         ws = feed(run, OdomAssembler(OdomAssemblerConfig(window_size=200, window_stride=100)))
-        tr = FusedTrack(TrackConfig(0.01, 0.02, information_scale=0.5))
+        # drift rate: the run's relative heading drift 0.0065 rad/s over a 10 s stride is 0.065 rad
+        # = sqrt(2 * 10 s) * 0.015 rad/sqrt(s) (both UAVs' heading random walks)
+        tr = FusedTrack(TrackConfig(0.015, 0.02, information_scale=0.5))
         cfg = Dof4Config(tz_prior_m=0.0, odom_model=OdomErrorModel(0.1, 0.007, 0.02))
         for w in ws:
             res = solve_window_4dof(w, NoiseModel(0.01), cfg)

@@ -60,7 +60,7 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
               "odometry messages carry no covariance)", is_bool),
     ParamSpec("odom_sync_tolerance_s", 0.06, "max distance from a range's stamp to the nearer odometry pose (s)",
               in_range(0.0, 10.0)),
-    ParamSpec("track_yaw_rate_std_rad", 0.01, "fused track: heading drift of each odometry (rad/sqrt(s))",
+    ParamSpec("track_yaw_rate_std_rad", 0.015, "fused track: heading drift of each odometry (rad/sqrt(s))",
               in_range(0.0)),
     ParamSpec("track_t_rate_std_m", 0.02, "fused track: position drift (m/sqrt(s))", in_range(0.0)),
     ParamSpec("track_reset_after", 3, "fused track: consecutive gated windows that restart it", int_at_least(1)),
