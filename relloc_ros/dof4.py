@@ -66,6 +66,9 @@ METHOD_4DOF = "toa_4dof"
 #: Variance (rad^2) published for roll and pitch of the relative pose: (0.01 rad)^2, ~0.6 deg std.
 ROLL_PITCH_VAR_RAD2 = 1e-4
 YAW_STARTS = 24
+#: Stage 1 (every start, pose only): LM iterations and decrement tolerance (nats); its minima are refined again.
+STAGE1_ITER = 20
+STAGE1_TOL = 1e-4
 #: Distinct pose-only minima refined again with the odometry parameters.
 STAGE2 = 4
 #: LM stops when the Newton decrement falls below this (nats).
@@ -320,9 +323,9 @@ def _circle_min(H: np.ndarray, g: np.ndarray) -> np.ndarray:
         if ny > 0 and np.isfinite(ny):
             cands.append(V @ (y / ny))
     ang = np.linspace(-np.pi, np.pi, 72, endpoint=False)  # the hard case (g orthogonal to an eigenvector)
-    cands += list(np.column_stack([np.cos(ang), np.sin(ang)]))
-    costs = [x @ H @ x - 2 * g @ x for x in cands]
-    return cands[int(np.argmin(costs))]
+    X = np.vstack([np.array(cands), np.column_stack([np.cos(ang), np.sin(ang)])])
+    costs = np.einsum("ki,ij,kj->k", X, H, X) - 2 * X @ g
+    return X[int(np.argmin(costs))]
 
 
 def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config
@@ -378,8 +381,12 @@ def _profile_starts(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.nd
     return np.column_stack(cols)
 
 
-def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`lm_4dof` from K starts at once (pose parameters only, no odometry model): ``X`` (K, p), NLL (K,)."""
+def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
+                  tol: float = DECREMENT_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lm_4dof` from K starts at once (pose parameters only, no odometry model): ``X`` (K, p), NLL (K,).
+
+    A start stops when its Newton decrement falls below ``tol`` (nats).
+    """
     if lik.nuis:
         raise ValueError("lm_batch_4dof runs the pose-only likelihood")
     X = np.array(X0, float)
@@ -396,7 +403,7 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30) -> tuple
         except np.linalg.LinAlgError:
             break
         dec = -np.einsum("ki,ki->k", g, step)
-        active &= dec > DECREMENT_TOL
+        active &= dec > tol
         if not active.any():
             break
         Xn = X + np.where(active[:, None], step, 0.0)
@@ -554,15 +561,12 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     v = range_variances(w, noise, q1, q2, x_cf, cfg)
     # stage 1: every start refined at once on the pose-only likelihood (odometry at its prior mean)
     lik0 = Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None))
-    X1, f1 = lm_batch_4dof(lik0, starts)
-    F1 = _evaluate_batch(lik0, X1[:1])[2][0]
-    firsts = _distinct_minima(X1, f1, F1)
-    # stage 2: the best distinct minima with the odometry parameters
+    X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
+    best1 = int(np.argmin(f1))
+    firsts = _distinct_minima(X1, f1, _evaluate_batch(lik0, X1[best1:best1 + 1])[2][0])
+    # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s)
-    if lik.nuis:
-        found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
-    else:
-        found = [(X1[i], float(f1[i]), lik.evaluate(X1[i])[2], True) for i in firsts]
+    found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
     x, f, F, _ = found[0]
     v2 = range_variances(w, noise, q1, q2, x, cfg)
     if not np.allclose(v2, v):  # second pass: message covariances re-projected at the answer
