@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import fastdof4
 from .ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
 from .crlb import Crlb
 from .noise import NoiseModel
@@ -176,6 +177,22 @@ class Likelihood4:
             self.prior_mean = np.array([k0, 0.0, k0, 0.0])
             self.prior_info = 1.0 / np.array([max(m.scale_error, 1e-9), max(m.heading_drift_rad_per_s, 1e-9)] * 2) ** 2
 
+    def kernel_args(self) -> tuple:
+        """The arrays of :func:`relloc_ros.fastdof4.lm4` (after ``x0``), built once."""
+        if getattr(self, "_kargs", None) is None:
+            c = np.ascontiguousarray
+            z = np.zeros_like(self.q1)
+            D1, E1, D2, E2 = (self.D1, self.E1, self.D2, self.E2) if self.nuis else (z, z, z, z)
+            pri = self.pose_priors()
+            if self.nuis:
+                j = self.cfg.n_pose
+                pri += [(j + i, self.prior_mean[i], self.prior_info[i]) for i in range(4)]
+            self._kargs = (c(self.q1, dtype=float), c(self.q2, dtype=float), c(D1), c(E1), c(D2), c(E2),
+                           c(self.d, dtype=float), c(1.0 / self.v), bool(self.cfg.bias), bool(self.nuis),
+                           np.array([i for i, _, _ in pri], dtype=np.int64), np.array([m for _, m, _ in pri], float),
+                           np.array([w for _, _, w in pri], float))
+        return self._kargs
+
     def pose_priors(self) -> list[tuple[int, float, float]]:
         """The Gaussian priors on pose parameters: (index, mean, information)."""
         priors = []
@@ -253,6 +270,10 @@ def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
 
     ``fixed_yaw`` keeps yaw at ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
     """
+    if fastdof4.AVAILABLE:
+        x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
+                                     DECREMENT_TOL)
+        return x, float(f), F, bool(conv)
     x = np.array(x0, float)
     f, g, F = lik.evaluate(x)
     free = np.arange(lik.p)[1:] if fixed_yaw else np.arange(lik.p)
@@ -389,6 +410,10 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
     """
     if lik.nuis:
         raise ValueError("lm_batch_4dof runs the pose-only likelihood")
+    if fastdof4.AVAILABLE:  # start by start in the compiled loop (the same iteration as lm_4dof)
+        args = lik.kernel_args()
+        out = [fastdof4.lm4(np.array(x0, float), *args, False, int(max_iter), tol) for x0 in X0]
+        return np.array([o[0] for o in out]), np.array([o[1] for o in out])
     X = np.array(X0, float)
     K, p = X.shape
     f, g, F = _evaluate_batch(lik, X)

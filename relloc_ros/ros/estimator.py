@@ -34,7 +34,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import fastipm, fastlm, laplace, pipeline
+from .. import fastdof4, fastipm, fastlm, laplace, pipeline
 from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
 from ..noise import NoiseModel
 from .conversions import (
@@ -270,7 +270,9 @@ class EstimatorNode(Node):
 
     def _work(self) -> None:
         # compile (or load from the cache) the kernels every method uses while the first window fills:
-        if self.real.dof != 4:  # the 4-DoF solver is numpy only
+        if self.real.dof == 4:
+            fastdof4.warm_up()  # the 4-DoF refinement (the 6-DoF kernels are not used)
+        else:
             fastipm.warm_up()  # the SDP iterations
             fastlm.warm_up()  # the ML refinement (ranges; ranges and bearings), the TOA polish and grid
             laplace.warm_up()  # the Laplace check
