@@ -411,9 +411,7 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
     if lik.nuis:
         raise ValueError("lm_batch_4dof runs the pose-only likelihood")
     if fastdof4.AVAILABLE:  # start by start in the compiled loop (the same iteration as lm_4dof)
-        args = lik.kernel_args()
-        out = [fastdof4.lm4(np.array(x0, float), *args, False, int(max_iter), tol) for x0 in X0]
-        return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+        return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
     X = np.array(X0, float)
     K, p = X.shape
     f, g, F = _evaluate_batch(lik, X)

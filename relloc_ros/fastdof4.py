@@ -15,7 +15,7 @@ import numpy as np
 
 from .fastlm import AVAILABLE, njit
 
-__all__ = ["AVAILABLE", "lm4", "warm_up"]
+__all__ = ["AVAILABLE", "lm4", "lm4_batch", "warm_up"]
 
 
 @njit(cache=True)
@@ -121,6 +121,20 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
     return x, f, F, conv
 
 
+@njit(cache=True)
+def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, max_iter,
+              tol):  # pragma: no cover - compiled
+    """:func:`lm4` from every row of ``X0`` (K, p): answers (K, p) and NLLs (K,)."""
+    X = np.empty_like(X0)
+    f = np.empty(X0.shape[0])
+    for k in range(X0.shape[0]):
+        x, fk, _, _ = lm4(X0[k].copy(), q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, False,
+                          max_iter, tol)
+        X[k] = x
+        f[k] = fk
+    return X, f
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernel on a tiny problem; a no-op without numba."""
     if not AVAILABLE:
@@ -130,3 +144,5 @@ def warm_up() -> None:
     for bias, nuis, p in ((False, False, 4), (True, True, 9)):
         lm4(np.r_[0.1, 2.0, 1.0, 0.0, np.zeros(p - 4)], q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), bias, nuis,
             np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), False, 2, 1e-9)
+    lm4_batch(np.array([[0.1, 2.0, 1.0, 0.0]]), q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), False, False,
+              np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), 2, 1e-9)
