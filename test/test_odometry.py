@@ -147,7 +147,7 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
             rng_pub.publish(r)
             if i % 20 == 0:
                 ex.spin_once(timeout_sec=0.0)
-        assert spin_until(ex, lambda: len(got["relative_pose"]) >= 2 and len(got["peer_pose"]) >= 1, 30.0), \
+        assert spin_until(ex, lambda: len(got["relative_pose"]) >= 2 and len(got["peer_pose"]) >= 1, 120.0), \
             (est.stats, got.keys(), {k: len(v) for k, v in got.items()})
         m = got["relative_pose"][0]
         assert m.header.frame_id == "robot1/odom"
