@@ -49,6 +49,7 @@ from .crlb import Crlb
 from .noise import NoiseModel
 from .odometry import OdomErrorModel, rot_z
 from .pipeline import UNINFORMATIVE_VAR, WindowResult
+from .refine import BEARING_STD_LIMIT_RAD
 from .scenario import Pose, Window, WindowError, validate_window
 from .sdr import Estimate
 
@@ -94,6 +95,11 @@ class Dof4Config:
             window, Gaussian priors) are estimated with the pose and marginalised out of its covariance;
             None = odometry taken as exact (or as the message covariances of an :class:`OdomWindow`).
         profile_check: run the yaw profile check.
+        bearings: use the window's bearings ``u`` (AoA) too.
+        bearing_frame_mode: ``"peer"`` (the paper's: the unit vector UAV 1 -> UAV 2 in UAV 2's odometry
+            axes) or ``"observer"`` (UAV 1 measures it in its own body axes; rotated with its odometry attitude).
+        aoa_fov_rad: full field of view of the AoA antenna about the measuring body's x axis (rad); bearings
+            outside it are dropped (``2 pi`` = no limit; in ``peer`` mode the boresight is UAV 2's odometry x).
     """
 
     bias: bool = False
@@ -104,8 +110,15 @@ class Dof4Config:
     lever2_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     odom_model: OdomErrorModel | None = None
     profile_check: bool = True
+    bearings: bool = False
+    bearing_frame_mode: str = "peer"
+    aoa_fov_rad: float = 2 * np.pi
 
     def __post_init__(self) -> None:
+        if self.bearing_frame_mode not in ("peer", "observer"):
+            raise ValueError(f"bearing_frame_mode must be 'peer' or 'observer', got {self.bearing_frame_mode!r}")
+        if not (np.isfinite(self.aoa_fov_rad) and 0 < self.aoa_fov_rad <= 2 * np.pi):
+            raise ValueError(f"aoa_fov_rad must be in (0, 2 pi], got {self.aoa_fov_rad!r}")
         if self.tz_prior_m is not None and not np.isfinite(self.tz_prior_m):
             raise ValueError(f"tz_prior_m must be finite or None, got {self.tz_prior_m!r}")
         if not (np.isfinite(self.tz_prior_std_m) and self.tz_prior_std_m > 0):
@@ -137,6 +150,54 @@ def antenna_positions(w: Window, cfg: Dof4Config) -> tuple[np.ndarray, np.ndarra
     return q1, q2
 
 
+@dataclass(frozen=True)
+class BearingData:
+    """The window's bearings prepared for the likelihood.
+
+    Attributes:
+        basis: (N, 3, 2) orthonormal tangent basis at each measured direction (observer: ``R1 u`` in UAV 1's
+            odometry axes; peer: ``u`` in UAV 2's odometry axes).
+        weight: (N,) ``1 / sigma_q^2``, 0 for dropped bearings (outside the field of view, too noisy).
+        dropped_fov: bearings dropped by the field of view.
+    """
+
+    basis: np.ndarray
+    weight: np.ndarray
+    dropped_fov: int
+
+
+def bearing_data(w: Window, noise: NoiseModel, cfg: Dof4Config) -> BearingData | None:
+    """:class:`BearingData` of a window (None when bearings are not used).
+
+    Raises:
+        WindowError: bearings requested but the window has none, observer mode without UAV 1's attitudes, or
+            ``eta = 0``.
+    """
+    if not cfg.bearings:
+        return None
+    if w.u is None:
+        raise WindowError("bearings=True but the window has no bearings")
+    if noise.eta <= 0:
+        raise WindowError("the bearing likelihood needs eta > 0")
+    u = np.asarray(w.u, float)
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    if cfg.bearing_frame_mode == "observer":
+        R1 = getattr(w, "R1", None)
+        if R1 is None:
+            raise WindowError("bearing_frame_mode 'observer' needs UAV 1's attitudes (an OdomWindow)")
+        m = np.einsum("nij,nj->ni", R1, u)
+    else:
+        m = u
+    in_fov = np.arccos(np.clip(u[:, 0], -1.0, 1.0)) <= 0.5 * cfg.aoa_fov_rad + 1e-12
+    var = noise.bearing_var_rad2(np.asarray(w.d_m, float))
+    ok = in_fov & (np.sqrt(var) <= BEARING_STD_LIMIT_RAD)
+    a = np.where(np.abs(m[:, 0:1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    b1 = np.cross(m, a)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    b2 = np.cross(m, b1)
+    return BearingData(np.stack([b1, b2], axis=2), np.where(ok, 1.0 / var, 0.0), int(np.sum(~in_fov)))
+
+
 def _ez_cross(v: np.ndarray) -> np.ndarray:
     return np.column_stack([-v[:, 1], v[:, 0], np.zeros(v.shape[0])])
 
@@ -158,10 +219,11 @@ class Likelihood4:
     """
 
     def __init__(self, q1: np.ndarray, q2: np.ndarray, d_m: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config,
-                 stamps_s: np.ndarray | None = None):
+                 stamps_s: np.ndarray | None = None, bearings: BearingData | None = None):
         self.q1, self.q2, self.d = q1, q2, np.asarray(d_m, float)
         self.v = np.asarray(var_m2, float)
         self.cfg = cfg
+        self.bear = bearings
         self.nuis = cfg.odom_model is not None
         self.p = cfg.n_pose + (4 if self.nuis else 0)
         if self.nuis:
@@ -237,6 +299,38 @@ class Likelihood4:
             J[:, j + 3] = np.einsum("ni,ni->n", gh, self.E2 @ R.T)
         return self.d - r - b, J, gh
 
+    def bearing_residuals(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tangent-plane bearing residuals (N, 2) (0 at the model) and their Jacobians (N, 2, p).
+
+        ``e = B^T g/|g|`` with ``B`` an orthonormal basis of the plane normal to the measured direction in
+        UAV 1's odometry axes (observer: ``R1 u``; peer: ``Rz(yaw) u``, so ``B`` turns with yaw).
+        """
+        c, s = np.cos(x[0]), np.sin(x[0])
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        q1, q2 = self.positions(x)
+        Rq2 = q2 @ R.T
+        g = Rq2 + x[1:4] - q1
+        r = np.linalg.norm(g, axis=1)
+        gh = g / r[:, None]
+        n = g.shape[0]
+        dg = np.zeros((n, 3, self.p))
+        dg[:, :, 0] = _ez_cross(Rq2)
+        dg[:, :, 1:4] = np.eye(3)
+        if self.nuis:
+            j = self.cfg.n_pose
+            dg[:, :, j], dg[:, :, j + 1] = -self.D1, -self.E1
+            dg[:, :, j + 2], dg[:, :, j + 3] = self.D2 @ R.T, self.E2 @ R.T
+        P = (np.eye(3)[None] - gh[:, :, None] * gh[:, None, :]) / r[:, None, None]
+        dgh = P @ dg
+        B = self.bear.basis  # (N, 3, 2)
+        if self.cfg.bearing_frame_mode == "observer":
+            return np.einsum("nia,ni->na", B, gh), np.einsum("nia,nip->nap", B, dgh)
+        lg = gh @ R  # R^T gh
+        e = np.einsum("nia,ni->na", B, lg)
+        J = np.einsum("nia,ji,njp->nap", B, R, dgh)
+        J[:, :, 0] -= np.einsum("nia,ni->na", B, _ez_cross(gh) @ R)
+        return e, J
+
     def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """NLL (constants dropped), gradient (p,) and Fisher information (p, p) at ``x`` (priors included)."""
         e, J, _ = self.residuals(x)
@@ -244,6 +338,12 @@ class Likelihood4:
         f = 0.5 * float(np.sum(e * e * wv))
         grad = -(J * (e * wv)[:, None]).sum(0)
         F = (J * wv[:, None]).T @ J
+        if self.bear is not None:
+            eb, Jb = self.bearing_residuals(x)
+            wb = self.bear.weight
+            f += 0.5 * float(np.einsum("n,na,na->", wb, eb, eb))
+            grad += np.einsum("n,na,nap->p", wb, eb, Jb)
+            F += np.einsum("n,nap,naq->pq", wb, Jb, Jb)
         priors = self.pose_priors()
         if self.nuis:
             j = self.cfg.n_pose
@@ -270,7 +370,7 @@ def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
 
     ``fixed_yaw`` keeps yaw at ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
     """
-    if fastdof4.AVAILABLE:
+    if fastdof4.AVAILABLE and lik.bear is None:
         x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
                                      DECREMENT_TOL)
         return x, float(f), F, bool(conv)
@@ -408,8 +508,8 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
 
     A start stops when its Newton decrement falls below ``tol`` (nats).
     """
-    if lik.nuis:
-        raise ValueError("lm_batch_4dof runs the pose-only likelihood")
+    if lik.nuis or lik.bear is not None:
+        raise ValueError("lm_batch_4dof runs the pose-only range likelihood")
     if fastdof4.AVAILABLE:  # start by start in the compiled loop (the same iteration as lm_4dof)
         return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
     X = np.array(X0, float)
@@ -569,7 +669,8 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     """
     cfg = cfg or Dof4Config()
     t0 = time.perf_counter()
-    validate_window(w, 6 + cfg.bias)
+    validate_window(w, 6 + cfg.bias, need_bearings=cfg.bearings)
+    bear = bearing_data(w, noise, cfg)
     if getattr(w, "cov1_m2", None) is not None and getattr(w, "cov2_m2", None) is not None:
         cfg = replace(cfg, odom_model=None)  # the odometry's own covariances take the model's place
     q1, q2 = antenna_positions(w, cfg)
@@ -588,12 +689,12 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     best1 = int(np.argmin(f1))
     firsts = _distinct_minima(X1, f1, _evaluate_batch(lik0, X1[best1:best1 + 1])[2][0])
     # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
-    lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s)
+    lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
     found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
     x, f, F, _ = found[0]
     v2 = range_variances(w, noise, q1, q2, x, cfg)
     if not np.allclose(v2, v):  # second pass: message covariances re-projected at the answer
-        lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s)
+        lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s, bear)
         x, f, F, _ = lm_4dof(lik, x)
         found = [(x, f, F, True)] + [(r[0], lik.evaluate(r[0])[0], r[2], r[3]) for r in found[1:]]
     cert = Certificate("relaxation_gap", gap < 1e-6, float("nan"), float("nan"), gap)
@@ -632,9 +733,12 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
                 status = "ambiguous"
                 message = (f"profile check failed: yaw +-{PROFILE_K:g} sigma raises the NLL {ratio * 4.5:.2f} nats"
                            f" where the CRLB's Gaussian predicts 4.5 (ratio {ratio:.2f})")
+    notes = []
     if cfg.bias:
-        bias_txt = f"bias {x[4]:+.3f} m (std {np.sqrt(cov[4, 4]):.3f} m)"
-        message = f"{message}; {bias_txt}" if message else bias_txt
+        notes.append(f"bias {x[4]:+.3f} m (std {np.sqrt(cov[4, 4]):.3f} m)")
+    if bear is not None and bear.dropped_fov:
+        notes.append(f"{bear.dropped_fov} bearings outside the AoA field of view dropped")
+    message = "; ".join([message, *notes] if message else notes)
     cov_ros = cov4_to_ros(cov[:4, :4])
     cov_left = _ros_to_left(cov_ros)
     bound = Crlb(np.linalg.inv(cov_left), cov_left, cov_left, 6 if status == "ok" else obs.rank, obs.cond)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from relloc_ros.dof4 import (
     Likelihood4,
     Solution4,
     antenna_positions,
+    bearing_data,
     closed_form_4dof,
     cov4_to_ros,
     fisher_4dof,
@@ -188,3 +191,59 @@ def test_published_covariance_layout():
     sol = Solution4.of(res)
     assert np.all(np.linalg.eigvalsh(res.cov_ros) > 0) and sol.cov.shape == (4, 4)
     np.testing.assert_allclose(res.pose.R, rot_z(sol.yaw_rad), atol=1e-12)
+
+
+def _observer_window(run, w):
+    """Bearings UAV 1 -> UAV 2 in UAV 1's body axes (what an AoA array on UAV 1 measures), noise-free."""
+    i0 = int(np.searchsorted(run.stamps_ns, w.stamps_ns[0]))
+    sl = slice(i0, i0 + w.n)
+    rel = run.world_p_m[1][sl] - run.world_p_m[0][sl]
+    u = np.einsum("nji,nj->ni", np.array([rot_z(a) for a in run.world_yaw_rad[0][sl]]), rel)
+    return replace(w, u=u / np.linalg.norm(u, axis=1, keepdims=True))
+
+
+def test_bearings_peer_and_observer_exact_and_field_of_view():
+    sc = _s3_yaw()
+    noise = NoiseModel(0.01, eta=0.3)
+    res = solve_window_4dof(simulate(sc, None).head(25), noise, Dof4Config(bearings=True))
+    assert res.status == "ok" and abs(_wrap(_yaw(res) - YAW)) <= 1e-6
+    assert np.linalg.norm(res.pose.t_m - sc.pose.t_m) <= 1e-5
+    run, ws = _ground_windows(EXACT)
+    w = _observer_window(run, ws[0])
+    i = int(np.searchsorted(run.stamps_ns, w.stamps_ns[0]))
+    for fov in (2 * np.pi, np.pi):
+        cfg = Dof4Config(tz_prior_m=0.0, bearings=True, bearing_frame_mode="observer", aoa_fov_rad=fov)
+        r = solve_window_4dof(w, noise, cfg)
+        assert r.status == "ok", r.message
+        assert abs(_wrap(_yaw(r) - run.truth_yaw_rad[i])) <= 1e-6
+        assert np.linalg.norm(r.pose.t_m - run.truth_t_m[i]) <= 1e-5
+    behind = int(np.sum(w.u[:, 0] < 0))
+    assert behind > 0 and f"{behind} bearings outside the AoA field of view dropped" in r.message
+    with pytest.raises(ValueError, match="observer"):
+        solve_window_4dof(Window(w.p1_m, w.p2_m, w.d_m, w.u, w.stamps_s), noise,
+                          Dof4Config(tz_prior_m=0.0, bearings=True, bearing_frame_mode="observer"))
+
+
+def test_bearings_shrink_the_error_and_their_jacobian_matches():
+    sc = _s3_yaw()
+    noise = NoiseModel(0.01, eta=0.3)
+    rng = np.random.default_rng(5)
+    err = {False: [], True: []}
+    for _ in range(40):
+        w = simulate(sc, noise, rng).head(25)
+        for b in (False, True):
+            r = solve_window_4dof(w, noise, Dof4Config(bearings=b, profile_check=False))
+            err[b].append(np.linalg.norm(r.pose.t_m - sc.pose.t_m))
+    assert np.sqrt(np.mean(np.square(err[True]))) < 0.6 * np.sqrt(np.mean(np.square(err[False])))
+    run, ws = _ground_windows(GroundConfig(duration_s=25.0, seed=3), n=100)
+    w = _observer_window(run, ws[0])
+    for mode in ("peer", "observer"):
+        cfg = Dof4Config(tz_prior_m=0.0, bearings=True, bearing_frame_mode=mode, odom_model=OdomErrorModel())
+        lik = Likelihood4(w.p1_m, w.p2_m, w.d_m, np.full(w.n, 0.02), cfg, w.stamps_s, bearing_data(w, noise, cfg))
+        x = np.r_[0.4, 1.0, -2.0, 0.0, 0.01, 0.001, -0.02, 0.002]
+        _, J = lik.bearing_residuals(x)
+        for k in range(x.size):
+            dx = np.zeros_like(x)
+            dx[k] = 1e-6
+            num = (lik.bearing_residuals(x + dx)[0] - lik.bearing_residuals(x - dx)[0]) / 2e-6
+            np.testing.assert_allclose(J[:, :, k], num, atol=1e-6)
