@@ -5,7 +5,11 @@ UAV 1's is ``p1 = Rz(yaw) p2 + t``. Unknowns ``x = (yaw, tx, ty, tz[, b])``: a r
 ``d_n = |Rz(yaw) q2_n + t - q1_n| + b + e_n`` with the antenna positions ``q_i = p_i + R_i l_i`` (lever arm
 ``l_i`` in UAV i's body axes, ``R_i`` its attitude from odometry; ``l_i = 0`` without attitude) and
 ``e_n ~ N(0, v_n)``: ``v_n`` the radio's variance at the measured range plus the odometry position
-covariances of both UAVs projected on the range direction (:mod:`relloc_ros.odometry`).
+covariances of both UAVs projected on the range direction (:mod:`relloc_ros.odometry`). With an odometry
+model each UAV's scale and heading-drift errors in the window are estimated too (Gaussian priors) and
+marginalised. Bearings (optional, ``Dof4Config.bearings``) enter as tangent-plane residuals of the measured
+direction, measured by UAV 2 in its odometry axes (``peer``, the paper's) or by UAV 1 in its body axes
+(``observer``, rotated with its odometry attitude), inside an AoA field of view.
 
 Steps of :func:`solve_window_4dof`:
 
