@@ -93,3 +93,63 @@ def test_fused_track_nees_on_the_synthetic_ground_run():
     assert 1.5 <= np.median(nees) <= 6.0, np.round(nees, 1)
     assert np.mean(nees > 11.34) <= 0.15, np.round(nees, 1)
     assert np.degrees(np.median(yaw_err)) < 10.0
+
+
+def _write_ground_bag(path, run) -> None:
+    """The synthetic run as a rosbag2 (odometry, UWB range, mocap truth of each body), like the real run."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from relloc_ros.groundsim import yaw_quat
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
+    Point, Quat, PoseM = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Pose"]
+    PwC, TwC = T["geometry_msgs/msg/PoseWithCovariance"], T["geometry_msgs/msg/TwistWithCovariance"]
+    Twist, Vec = T["geometry_msgs/msg/Twist"], T["geometry_msgs/msg/Vector3"]
+    Odom, PoseSt, Rng = T["nav_msgs/msg/Odometry"], T["geometry_msgs/msg/PoseStamped"], T["sensor_msgs/msg/Range"]
+
+    def pose(p, yaw):
+        q = yaw_quat(yaw)
+        return PoseM(Point(*map(float, p)), Quat(float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {t: w.add_connection(t, m, typestore=ts) for t, m in (
+            ("/r1/odom", Odom.__msgtype__), ("/r2/odom", Odom.__msgtype__), ("/uwb", Rng.__msgtype__),
+            ("/mocap/r1", PoseSt.__msgtype__), ("/mocap/r2", PoseSt.__msgtype__))}
+        zero = Twist(Vec(0.0, 0.0, 0.0), Vec(0.0, 0.0, 0.0))
+        for i, s in enumerate(run.stamps_ns):
+            s = int(s)
+            hdr = lambda f: Header(Time(s // 10**9, s % 10**9), f)  # noqa: E731
+            for k in (0, 1):
+                o = Odom(hdr(f"r{k + 1}/odom"), f"r{k + 1}/base_link",
+                         PwC(pose(run.odom_p_m[k][i], run.odom_yaw_rad[k][i]), np.zeros(36)), TwC(zero, np.zeros(36)))
+                w.write(conns[f"/r{k + 1}/odom"], s, ts.serialize_cdr(o, Odom.__msgtype__))
+                m = PoseSt(hdr("world"), pose(run.world_p_m[k][i], run.world_yaw_rad[k][i]))
+                w.write(conns[f"/mocap/r{k + 1}"], s, ts.serialize_cdr(m, PoseSt.__msgtype__))
+            r = Rng(hdr("r1/uwb"), 2, 0.1, 0.1, 100.0, float(run.d_m[i]), 0.0)
+            w.write(conns["/uwb"], s, ts.serialize_cdr(r, Rng.__msgtype__))
+
+
+def test_evaluate_odom_on_a_synthetic_bag(tmp_path, capsys):
+    """The offline evaluation reads odometry, ranges and mocap truth from a bag, recovers the drifting truth
+    the simulator knows, and writes a CSV and a PNG."""
+    from relloc_ros import evaluate_odom
+
+    run = ground_run(GroundConfig(duration_s=60.0, seed=1))
+    bag = tmp_path / "ground"
+    _write_ground_bag(bag, run)
+    data = evaluate_odom.read_odom_bag(bag, "/r1/odom", "/r2/odom", "/uwb", "/mocap/r1", "/mocap/r2")
+    for k in (50, 300, 550):
+        yaw, t = evaluate_odom.truth_at(data, int(run.stamps_ns[k]))
+        assert abs(_wrap(yaw - run.truth_yaw_rad[k])) < 1e-6 and np.linalg.norm(t - run.truth_t_m[k]) < 1e-5
+    args = [str(bag), "--odom1", "/r1/odom", "--odom2", "/r2/odom", "--range", "/uwb", "--truth1", "/mocap/r1",
+            "--truth2", "/mocap/r2", "--range-std-m", "0.1", "--csv", str(tmp_path / "w.csv"),
+            "--plot", str(tmp_path / "w.png"), "-q"]
+    assert evaluate_odom.main(args) == 0
+    out = capsys.readouterr().out
+    assert "5 windows" in out and "published" in out
+    assert (tmp_path / "w.png").stat().st_size > 10_000
+    assert len((tmp_path / "w.csv").read_text().splitlines()) == 6
+    assert evaluate_odom.main([str(bag), "--odom1", "/nope"]) == 1
