@@ -147,8 +147,20 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
             rng_pub.publish(r)
             if i % 20 == 0:
                 ex.spin_once(timeout_sec=0.0)
-        assert spin_until(ex, lambda: len(got["relative_pose"]) >= 2 and len(got["peer_pose"]) >= 1, 120.0), \
-            (est.stats, got.keys(), {k: len(v) for k, v in got.items()})
+        assert spin_until(ex, lambda: est.stats["windows_solved"] >= 4, 120.0), \
+            (est.stats, {k: len(v) for k, v in got.items()})
+        assert len(got["relative_pose_fused"]) >= 1
+        # peer_pose follows UAV 2's odometry once the track exists: a few more odometry messages, at its origin
+        n_peer = len(got["peer_pose"])
+        last = int(run.stamps_ns[-1])
+        for j in range(1, 6):
+            m = Odometry()
+            m.header.stamp = ns_to_stamp(last + j * 100_000_000)
+            m.header.frame_id = "robot2/odom"
+            m.pose.pose.orientation.w = 1.0
+            pubs[2].publish(m)
+        assert spin_until(ex, lambda: len(got["peer_pose"]) >= n_peer + 5, 30.0), {k: len(v) for k, v in got.items()}
+        assert len(got["relative_pose"]) >= 1
         m = got["relative_pose"][0]
         assert m.header.frame_id == "robot1/odom"
         q = m.pose.pose.orientation
@@ -157,9 +169,11 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
         assert abs(_wrap(yaw - run.truth_yaw_rad[i])) < 0.1
         C = covariance_from_msg(m.pose.covariance)
         assert C[3, 3] > 0 and C[5, 5] > 0
-        assert len(got["relative_pose_fused"]) >= 1
         peer = got["peer_pose"][-1]
         assert peer.header.frame_id == "robot1/odom"
+        # UAV 2 at its odometry origin: its pose in UAV 1's frame is the fused transform itself
+        fused = got["relative_pose_fused"][-1].pose.pose.position
+        assert abs(peer.pose.pose.position.x - fused.x) < 1e-9 and abs(peer.pose.pose.position.y - fused.y) < 1e-9
         vals = {kv.key: kv.value for kv in est.diagnostic_status().values}
         assert vals["motion_source"] == "odom" and vals["dof"] == "4"
     finally:
