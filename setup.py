@@ -67,6 +67,7 @@ setup(
             "record = relloc_ros.ros.bag:record_main",
             "replay = relloc_ros.ros.bag:replay_main",
             "evaluate = relloc_ros.evaluate:main",
+            "evaluate_odom = relloc_ros.evaluate_odom:main",
             "experiments = relloc_ros.experiments:main",
             "demo_cli = relloc_ros.demo_cli:main",
         ],
