@@ -52,6 +52,8 @@ ODOM_REASONS = (
     "duplicate_stamp",
     "out_of_order_stamp",
     "range_without_odom",
+    "bearing_not_unit",
+    "missing_bearing",
 )
 QUAT_UNIT_TOL = 1e-3
 
@@ -191,6 +193,8 @@ class OdomAssemblerConfig:
         sync_tolerance_ns: max distance (ns) from a range's stamp to the nearer odometry pose.
         max_waiting: decide the oldest waiting range once more than this many wait.
         history: odometry poses kept per track.
+        need_bearing: a sample needs a bearing (the nearest within ``sync_tolerance_ns``).
+        bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
     """
 
     window_size: int = 200
@@ -198,6 +202,8 @@ class OdomAssemblerConfig:
     sync_tolerance_ns: int = 60_000_000
     max_waiting: int = 400
     history: int = 5000
+    need_bearing: bool = False
+    bearing_unit_tol: float = 1e-3
 
     def __post_init__(self) -> None:
         if int(self.window_size) != self.window_size or self.window_size < 6:
@@ -248,7 +254,9 @@ class OdomAssembler:
         self.rejections: dict[str, int] = {}
         self.accepted = 0
         self.tracks = (OdomTrack(), OdomTrack())
-        self._last: dict[str, int | None] = {"range": None, "odom1": None, "odom2": None}
+        self._last: dict[str, int | None] = {"range": None, "odom1": None, "odom2": None, "bearing": None}
+        self._bearing_stamps: list[int] = []
+        self._bearings: list[np.ndarray] = []
         self._pending: deque[tuple[int, float]] = deque()
         self._samples: deque[tuple] = deque()
         self._skip = 0
@@ -271,6 +279,32 @@ class OdomAssembler:
         self.tracks[uav - 1].append(stamp_ns, p, q / nq, _covariance_from_msg(cov36))
         self._resolve()
         return None
+
+    def add_bearing(self, stamp_ns: int, u: Sequence[float], frame_id: str | None = None) -> str | None:
+        """Add a unit bearing (the frame is given by ``bearing_frame_mode``); returns the rejection reason or None."""
+        del frame_id  # accepted for the estimator node's bearing callback; the mode says which axes
+        stamp_ns = int(stamp_ns)
+        a = np.asarray(u, float).reshape(-1)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            return self._reject("bearing", "nonfinite", stamp_ns, "bearing is not 3 finite numbers")
+        nu = float(np.linalg.norm(a))
+        if abs(nu - 1.0) > self.config.bearing_unit_tol:
+            return self._reject("bearing", "bearing_not_unit", stamp_ns, f"|u| = {nu:.6g}")
+        bad = self._order("bearing", stamp_ns)
+        if bad:
+            return bad
+        self._bearing_stamps.append(stamp_ns)
+        self._bearings.append(a / nu)
+        self._resolve()
+        return None
+
+    def _bearing_at(self, stamp_ns: int) -> np.ndarray | None:
+        st = self._bearing_stamps
+        i = bisect.bisect_left(st, stamp_ns)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(st)), key=lambda j: abs(st[j] - stamp_ns), default=None)
+        if best is None or abs(st[best] - stamp_ns) > self.config.sync_tolerance_ns:
+            return None
+        return self._bearings[best]
 
     def add_range(self, stamp_ns: int, d_m: float, min_range_m: float = 0.0, max_range_m: float = 0.0) -> str | None:
         """Add a range (m); returns the rejection reason or None."""
@@ -306,7 +340,8 @@ class OdomAssembler:
         p1, p2 = np.array([x[1] for x in s]), np.array([x[2] for x in s])
         cov1 = self._window_cov([x[5] for x in s])
         cov2 = self._window_cov([x[6] for x in s])
-        w = OdomWindow(p1_m=p1, p2_m=p2, d_m=np.array([x[7] for x in s]), u=None, stamps_s=stamps_s,
+        u = np.array([x[8] for x in s]) if self.config.need_bearing else None
+        w = OdomWindow(p1_m=p1, p2_m=p2, d_m=np.array([x[7] for x in s]), u=u, stamps_s=stamps_s,
                        stamps_ns=stamps_ns, R1=np.array([x[3] for x in s]), R2=np.array([x[4] for x in s]),
                        cov1_m2=cov1, cov2_m2=cov2)
         drop = min(self.config.stride, len(self._samples))
@@ -355,6 +390,8 @@ class OdomAssembler:
             stamp_ns, d = self._pending[0]
             timed_out = len(self._pending) > self.config.max_waiting
             ready = all(t.stamps and t.stamps[-1] >= stamp_ns for t in self.tracks)
+            if self.config.need_bearing:
+                ready = ready and bool(self._bearing_stamps) and self._bearing_stamps[-1] >= stamp_ns
             if not (ready or final or timed_out):
                 break
             self._pending.popleft()
@@ -363,10 +400,17 @@ class OdomAssembler:
                 which = " and ".join(n for n, x in (("UAV 1", a), ("UAV 2", b)) if x is None)
                 self._reject("range", "range_without_odom", stamp_ns, f"range at {stamp_ns} ns has no {which} odometry")
                 continue
+            u = self._bearing_at(stamp_ns) if self.config.need_bearing else None
+            if self.config.need_bearing and u is None:
+                self._reject("range", "missing_bearing", stamp_ns, f"range at {stamp_ns} ns has no bearing")
+                continue
             self.accepted += 1
             if self._skip > 0:
                 self._skip -= 1
                 continue
-            self._samples.append((stamp_ns, a[0], b[0], a[1], b[1], a[2], b[2], d))
+            self._samples.append((stamp_ns, a[0], b[0], a[1], b[1], a[2], b[2], d, u))
         for t in self.tracks:
             t.prune(self.config.history)
+        if len(self._bearing_stamps) > self.config.history:
+            k = len(self._bearing_stamps) - self.config.history
+            del self._bearing_stamps[:k], self._bearings[:k]

@@ -181,3 +181,30 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
             ex.remove_node(n)
             n.destroy_node()
         ex.shutdown()
+
+
+def test_assembler_bearings_and_an_observer_window():
+    """Bearings ride along with the ranges (nearest within tolerance, else the range is rejected) and the
+    4-DoF estimator uses them in observer mode."""
+    from relloc_ros.odometry import rot_z as rz
+
+    run = ground_run(GroundConfig(duration_s=20.0, seed=1, range_std_m=0.0, scale_error=(0.0, 0.0),
+                                  heading_drift_rad_per_s=(0.0, 0.0)))
+    asm = OdomAssembler(OdomAssemblerConfig(window_size=150, need_bearing=True))
+    for i, s in enumerate(run.stamps_ns):
+        for k in (1, 2):
+            asm.add_odom(k, int(s), run.odom_p_m[k - 1][i], yaw_quat(run.odom_yaw_rad[k - 1][i]))
+        rel = run.world_p_m[1][i] - run.world_p_m[0][i]
+        u = rz(run.world_yaw_rad[0][i]).T @ rel
+        if i != 7:  # one bearing lost
+            asm.add_bearing(int(s), u / np.linalg.norm(u))
+        asm.add_range(int(s), float(run.d_m[i]))
+    asm.flush()
+    assert asm.rejections == {"missing_bearing": 1}
+    assert asm.add_bearing(int(run.stamps_ns[-1]) + 1, [0.0, 0.0, 2.0]) == "bearing_not_unit"
+    w = asm.pop_window()
+    assert w.u.shape == (150, 3)
+    res = solve_window_4dof(w, NoiseModel(0.01, eta=0.3),
+                            Dof4Config(tz_prior_m=0.0, bearings=True, bearing_frame_mode="observer"))
+    i = int(np.searchsorted(run.stamps_ns, w.stamps_ns[0]))
+    assert res.status == "ok" and abs(_wrap(Solution4.of(res).yaw_rad - run.truth_yaw_rad[i])) < 1e-6

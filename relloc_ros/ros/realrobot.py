@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 
 from ..assembler import NS_PER_S
@@ -58,6 +58,12 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_floor_std_m", 0.02, "odometry model: independent per-sample position std (m)", in_range(0.0)),
     ParamSpec("odom_model", True, "4-DoF: estimate and marginalise the odometry scale / drift errors (when the "
               "odometry messages carry no covariance)", is_bool),
+    ParamSpec("dof4_bearings", False, "4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/"
+              "Vector3Stamped)", is_bool),
+    ParamSpec("bearing_frame_mode", "peer", "who measures the bearing: peer (UAV 2, unit vector UAV 1 -> UAV 2 in "
+              "UAV 2's odometry axes) or observer (UAV 1, in its body axes)", one_of(("peer", "observer"))),
+    ParamSpec("aoa_fov_deg", 360.0, "full AoA field of view about the measuring body's x axis (deg); bearings "
+              "outside are dropped", in_range(0.0, 360.0, lo_open=True)),
     ParamSpec("odom_sync_tolerance_s", 0.06, "max distance from a range's stamp to the nearer odometry pose (s)",
               in_range(0.0, 10.0)),
     ParamSpec("track_yaw_rate_std_rad", 0.015, "fused track: heading drift of each odometry (rad/sqrt(s))",
@@ -76,7 +82,9 @@ def dof4_config_from_params(p: Mapping[str, object]) -> Dof4Config:
     return Dof4Config(bias=bool(p["range_bias"]), bias_prior_std_m=bstd if bstd > 0 else None,
                       tz_prior_m=None if np.isnan(tz) else tz, tz_prior_std_m=float(p["tz_prior_std_m"]),
                       lever1_m=tuple(float(x) for x in p["lever1_m"]), lever2_m=tuple(float(x) for x in p["lever2_m"]),
-                      odom_model=model if bool(p["odom_model"]) and p["motion_source"] == "odom" else None)
+                      odom_model=model if bool(p["odom_model"]) and p["motion_source"] == "odom" else None,
+                      bearings=bool(p["dof4_bearings"]), bearing_frame_mode=str(p["bearing_frame_mode"]),
+                      aoa_fov_rad=float(np.radians(float(p["aoa_fov_deg"]))))
 
 
 def track_config_from_params(p: Mapping[str, object], window_size: int, stride: int) -> TrackConfig:
@@ -106,8 +114,8 @@ class RealRobotIO:
         self.odom = p["motion_source"] == "odom"
         self.dof = int(p["dof"])
         self.cfg4 = dof4_config_from_params(p)
-        if (np.any(self.cfg4.lever1_m) or np.any(self.cfg4.lever2_m)) and not self.odom:
-            raise ValueError("lever1_m / lever2_m need motion_source odom (the UAVs' attitudes)")
+        if (np.any(self.cfg4.lever1_m) or np.any(self.cfg4.lever2_m) or self.cfg4.bearings) and not self.odom:
+            raise ValueError("lever1_m / lever2_m / dof4_bearings need motion_source odom")
         self.frame_id = str(p["global_frame"])
         self.track = FusedTrack(track_config_from_params(p, window_size, stride)) if self.dof == 4 else None
         self._on_odom = on_odom
@@ -116,8 +124,13 @@ class RealRobotIO:
         if self.odom:
             cfg = OdomAssemblerConfig(window_size=window_size, window_stride=int(p["window_stride"]),
                                       sync_tolerance_ns=int(round(float(p["odom_sync_tolerance_s"]) * NS_PER_S)),
-                                      max_waiting=int(p["max_waiting_ranges"]))
+                                      max_waiting=int(p["max_waiting_ranges"]),
+                                      need_bearing=(self.cfg4.bearings and self.dof == 4)
+                                      or (self.dof == 6 and node._need_bearing),
+                                      bearing_unit_tol=float(p["bearing_unit_tolerance"]))
             self.assembler = OdomAssembler(cfg, on_reject=node._on_reject)
+            if cfg.need_bearing and not node._need_bearing:
+                node.create_subscription(Vector3Stamped, "bearing", node._on_bearing, qos)
             node.create_subscription(Odometry, "uav1/odom", self._on_odom1, qos)
             node.create_subscription(Odometry, "uav2/odom", self._on_odom2, qos)
             self.fused_pub = node.create_publisher(PoseWithCovarianceStamped, "relative_pose_fused", 10)
