@@ -603,9 +603,12 @@ def range_variances(w: Window, noise: NoiseModel, q1: np.ndarray, q2: np.ndarray
 
 def _distinct_minima(X: np.ndarray, f: np.ndarray, F: np.ndarray) -> list[int]:
     """Indices of the distinct minima among refined starts, best first (Mahalanobis with ``F``)."""
+    E = X[:, None, :] - X[None, :, :]
+    E[..., 0] = (E[..., 0] + np.pi) % (2 * np.pi) - np.pi
+    far = np.einsum("ijk,kl,ijl->ij", E, F, E) > 9.0 * F.shape[0]
     keep: list[int] = []
     for i in np.argsort(f, kind="stable"):
-        if all(_distinct(X[i], X[j], F) for j in keep):
+        if not keep or far[i, keep].all():
             keep.append(int(i))
     return keep
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fastlm import AVAILABLE, njit
+from .fastlm import AVAILABLE, cho_solve, cholesky, njit
 
 __all__ = ["AVAILABLE", "lm4", "lm4_batch", "warm_up"]
 
@@ -75,6 +75,15 @@ def _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo):  #
 
 
 @njit(cache=True)
+def _spd_solve(A, b):  # pragma: no cover - compiled
+    """``A x = b`` by Cholesky (the Fisher systems are positive definite), LAPACK when it is not."""
+    L, ok = cholesky(A)
+    if ok:
+        return cho_solve(L, b)
+    return np.linalg.solve(A, b)
+
+
+@njit(cache=True)
 def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed_yaw, max_iter,
         tol):  # pragma: no cover - compiled
     """Levenberg-Marquardt from ``x0``: ``x``, NLL, Fisher information, converged (see the module docstring)."""
@@ -96,7 +105,7 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
         for i in range(m):
             ridge[i, i] += 1e-12 * dmax
             damped[i, i] += lam * (Ff[i, i] + 1e-12 * max(dmax, 1.0))
-        sol = np.linalg.solve(ridge, gf)
+        sol = _spd_solve(ridge, gf)
         dec = 0.0
         for i in range(m):
             dec += gf[i] * sol[i]
@@ -105,7 +114,7 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
         if dec < tol:
             conv = True
             break
-        step = -np.linalg.solve(damped, gf)
+        step = -_spd_solve(damped, gf)
         xn = x.copy()
         for i in range(m):
             xn[first + i] += step[i]
