@@ -47,7 +47,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import fastdof4
+from . import fastdof4, kernels
 from .ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
 from .crlb import Crlb
 from .noise import NoiseModel
@@ -374,7 +374,7 @@ def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
 
     ``fixed_yaw`` keeps yaw at ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
     """
-    if fastdof4.AVAILABLE and lik.bear is None:
+    if kernels.use_compiled() and lik.bear is None:
         x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
                                      DECREMENT_TOL)
         return x, float(f), F, bool(conv)
@@ -514,7 +514,7 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
     """
     if lik.nuis or lik.bear is not None:
         raise ValueError("lm_batch_4dof runs the pose-only range likelihood")
-    if fastdof4.AVAILABLE:  # start by start in the compiled loop (the same iteration as lm_4dof)
+    if kernels.use_compiled():  # start by start in the compiled loop (the same iteration as lm_4dof)
         return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
     X = np.array(X0, float)
     K, p = X.shape

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fastlm import AVAILABLE, cho_solve, cholesky, njit
+from .fastlm import cho_solve, cholesky
+from .kernels.cache import NUMBA, kernel
 
-__all__ = ["AVAILABLE", "lm4", "lm4_batch", "warm_up"]
+__all__ = ["lm4", "lm4_batch", "warm_up"]
 
 
-@njit(cache=True)
+@kernel
 def _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo):  # pragma: no cover - compiled
     """NLL, gradient and Fisher information of the 4-DoF range model (priors included)."""
     p = x.shape[0]
@@ -74,7 +75,7 @@ def _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo):  #
     return f, g, F
 
 
-@njit(cache=True)
+@kernel
 def _spd_solve(A, b):  # pragma: no cover - compiled
     """``A x = b`` by Cholesky (the Fisher systems are positive definite), LAPACK when it is not."""
     L, ok = cholesky(A)
@@ -83,7 +84,7 @@ def _spd_solve(A, b):  # pragma: no cover - compiled
     return np.linalg.solve(A, b)
 
 
-@njit(cache=True)
+@kernel
 def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed_yaw, max_iter,
         tol):  # pragma: no cover - compiled
     """Levenberg-Marquardt from ``x0``: ``x``, NLL, Fisher information, converged (see the module docstring)."""
@@ -130,7 +131,7 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
     return x, f, F, conv
 
 
-@njit(cache=True)
+@kernel
 def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, max_iter,
               tol):  # pragma: no cover - compiled
     """:func:`lm4` from every row of ``X0`` (K, p): answers (K, p) and NLLs (K,)."""
@@ -146,7 +147,7 @@ def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo,
 
 def warm_up() -> None:
     """Compile (or load from the cache) the kernel on a tiny problem; a no-op without numba."""
-    if not AVAILABLE:
+    if not NUMBA:
         return
     q = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.5]])
     z = np.zeros_like(q)
