@@ -1,7 +1,7 @@
 """The 4-DoF estimator and the fused track on the shared real run (two ground robots, UWB, odometry, Vicon).
 
 ``python benchmarks/bench_realdata.py [--bag DIR] [--window-s 20] [--stride-s 10] [--plot out.png]`` reads
-``../shared/realdata/upf_rpe_exp1`` and evaluates it with :mod:`relloc_ros.evaluate_odom` (``/tb2/odom`` is
+``../shared/realdata/upf_rpe_exp1`` and evaluates it with :mod:`relloc_ros.experiments.evaluate_odom` (``/tb2/odom`` is
 UAV 1, ``/tb3/odom`` UAV 2, ``/uwb/range``, Vicon truth ``/vicon/tb2``, ``/vicon/tb3``; truth as in the
 run's README, at each window's middle sample). Prints the per-window table, the summary against the issue's
 targets, the 6-DoF pipeline's status on the same windows, and the 4-DoF solve time at N = 25 against the
@@ -17,10 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
-from relloc_ros import pipeline
-from relloc_ros.dof4 import Dof4Config, solve_window_4dof
-from relloc_ros.evaluate_odom import evaluate_run, parser, plot, read_odom_bag, settings, summary, windows_of
-from relloc_ros.track import TrackConfig
+from relloc_ros.estimation import pipeline
+from relloc_ros.estimation.dof4 import Dof4Config, solve_window_4dof
+from relloc_ros.estimation.track import TrackConfig
+from relloc_ros.experiments.evaluate_odom import (
+    evaluate_run,
+    parser,
+    plot,
+    read_odom_bag,
+    settings,
+    summary,
+    windows_of,
+)
 
 BAG = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "upf_rpe_exp1"
 if not BAG.exists():

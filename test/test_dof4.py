@@ -7,8 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from relloc_ros import fastdof4, pipeline
-from relloc_ros.dof4 import (
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.estimation import pipeline
+from relloc_ros.estimation.dof4 import (
     ROLL_PITCH_VAR_RAD2,
     Dof4Config,
     Likelihood4,
@@ -21,10 +23,10 @@ from relloc_ros.dof4 import (
     lm_4dof,
     solve_window_4dof,
 )
-from relloc_ros.groundsim import GroundConfig, feed, ground_run
-from relloc_ros.noise import NoiseModel
-from relloc_ros.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
-from relloc_ros.scenario import Pose, Window, make_scenario, simulate
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
+from relloc_ros.kernels import dof4 as fastdof4
+from relloc_ros.sim.ground import GroundConfig, feed, ground_run
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 YAW = 0.7
 EXACT = GroundConfig(duration_s=40.0, scale_error=(0.0, 0.0), heading_drift_rad_per_s=(0.0, 0.0), range_std_m=0.0)

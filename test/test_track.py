@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.dof4 import Dof4Config, Solution4, solve_window_4dof
-from relloc_ros.groundsim import GroundConfig, feed, ground_run
-from relloc_ros.noise import NoiseModel
-from relloc_ros.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
-from relloc_ros.track import FusedTrack, TrackConfig, peer_pose
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
+from relloc_ros.estimation.track import FusedTrack, TrackConfig, peer_pose
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
+from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
 S = 1_000_000_000
 
@@ -100,7 +100,7 @@ def _write_ground_bag(path, run) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from relloc_ros.groundsim import yaw_quat
+    from relloc_ros.sim.ground import yaw_quat
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     T = ts.types
@@ -135,7 +135,7 @@ def _write_ground_bag(path, run) -> None:
 def test_evaluate_odom_on_a_synthetic_bag(tmp_path, capsys):
     """The offline evaluation reads odometry, ranges and mocap truth from a bag, recovers the drifting truth
     the simulator knows, and writes a CSV and a PNG."""
-    from relloc_ros import evaluate_odom
+    from relloc_ros.experiments import evaluate_odom
 
     run = ground_run(GroundConfig(duration_s=60.0, seed=1))
     bag = tmp_path / "ground"

@@ -2,9 +2,9 @@
 
 With ``motion_source:=odom`` the node subscribes ``uav1/odom`` and ``uav2/odom`` (nav_msgs/Odometry,
 remappable) instead of the twists and takes each UAV's position and attitude from the pose (no
-integration) through :class:`relloc_ros.odometry.OdomAssembler`. With ``dof:=4`` windows are solved by
-:func:`relloc_ros.dof4.solve_window_4dof`. With odometry and 4 DoF the node also keeps a
-:class:`relloc_ros.track.FusedTrack` of the confident windows and publishes it on ``relative_pose_fused``,
+integration) through :class:`relloc_ros.io.odometry.OdomAssembler`. With ``dof:=4`` windows are solved by
+:func:`relloc_ros.estimation.dof4.solve_window_4dof`. With odometry and 4 DoF the node also keeps a
+:class:`relloc_ros.estimation.track.FusedTrack` of the confident windows and publishes it on ``relative_pose_fused``,
 and, on every ``uav2/odom`` message once the track exists, ``peer_pose``: UAV 2's current pose in UAV 1's
 odometry frame (PoseWithCovarianceStamped, the fused transform predicted to the message's stamp and
 composed with its pose). Output ``frame_id``: UAV 1's odometry ``header.frame_id`` (``global_frame``
@@ -19,13 +19,22 @@ import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 
-from ..assembler import NS_PER_S
-from ..dof4 import Dof4Config, Solution4, solve_window_4dof
-from ..noise import NoiseModel
-from ..odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, matrix_xyzw
-from ..pipeline import WindowResult
-from ..track import FusedTrack, TrackConfig, peer_pose
-from .conversions import ParamSpec, in_range, int_at_least, is_bool, one_of, pose_with_covariance_msg, stamp_to_ns, vec3
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import NS_PER_S
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
+from relloc_ros.estimation.pipeline import WindowResult
+from relloc_ros.estimation.track import FusedTrack, TrackConfig, peer_pose
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, matrix_xyzw
+from relloc_ros.ros.conversions import (
+    ParamSpec,
+    in_range,
+    int_at_least,
+    is_bool,
+    one_of,
+    pose_with_covariance_msg,
+    stamp_to_ns,
+    vec3,
+)
 
 __all__ = ["REALROBOT_PARAMS", "RealRobotIO", "dof4_config_from_params", "track_config_from_params"]
 

@@ -1,0 +1,776 @@
+"""Gravity-aligned (4-DoF) relative pose: yaw about the common z-axis, translation, optional range bias.
+
+Both UAVs' odometry frames are gravity-aligned (REP-103/105: z up), so the transform from UAV 2's to
+UAV 1's is ``p1 = Rz(yaw) p2 + t``. Unknowns ``x = (yaw, tx, ty, tz[, b])``: a range is
+``d_n = |Rz(yaw) q2_n + t - q1_n| + b + e_n`` with the antenna positions ``q_i = p_i + R_i l_i`` (lever arm
+``l_i`` in UAV i's body axes, ``R_i`` its attitude from odometry; ``l_i = 0`` without attitude) and
+``e_n ~ N(0, v_n)``: ``v_n`` the radio's variance at the measured range plus the odometry position
+covariances of both UAVs projected on the range direction (:mod:`relloc_ros.io.odometry`). With an odometry
+model each UAV's scale and heading-drift errors in the window are estimated too (Gaussian priors) and
+marginalised. Bearings (optional, ``Dof4Config.bearings``) enter as tangent-plane residuals of the measured
+direction, measured by UAV 2 in its odometry axes (``peer``, the paper's) or by UAV 1 in its body axes
+(``observer``, rotated with its odometry attitude), inside an AoA field of view.
+
+Steps of :func:`solve_window_4dof`:
+
+1. **closed form** (the relaxation): the squared ranges are linear in the lifted unknowns
+   ``(tau', alpha, beta, tz, tx, ty[, b])`` and ``(c, s) = (cos yaw, sin yaw)``, with
+   ``alpha, beta`` the horizontal components of ``Rz^T t`` and ``tau' = |t|^2 - b^2`` (their couplings
+   relaxed); eliminating the linear unknowns leaves a quadratic in ``(c, s)`` on the unit circle, a
+   trust-region problem whose global minimum is a root of a quartic (one quadratic constraint: the
+   S-lemma makes this relaxation exact, no SDP needed). Exact on noise-free data.
+2. **yaw profile**: for each of ``YAW_STARTS`` yaws the squared-range equations are linear in ``t``
+   (and ``b``): their weighted least squares give starts around the circle;
+3. **ML refinement** (Levenberg-Marquardt, Fisher scoring) on the exact NLL from the closed form and
+   from the profile's local minima; distinct minima within ``AMBIGUITY_NATS`` of the best make the
+   window ``ambiguous``;
+4. **observability**: Fisher information (yaw scaled by the length scale) of rank < p or condition
+   > ``COND_LIMIT``: ``unobservable``. Planar motion is observable in (yaw, tx, ty); ``tz`` is not when
+   both tracks are level at the same height (the range depends on tz only to second order): give it a
+   prior (``tz_prior_m``, ``tz_prior_std_m``, e.g. the known mounting heights); a constant bias is not
+   separable from the distance when the range barely varies (the condition test catches it);
+5. **profile check**: NLL profiled at yaw +- 3 sigma (t, b re-optimised); a rise below half the
+   Gaussian's 4.5 nats (the likelihood much flatter than the CRLB claims, e.g. short windows of
+   slow robots) makes the window ``ambiguous``.
+
+The covariance is the CRLB at the estimate (inverse Fisher information, with the tz prior when given)
+over ``(yaw, t)`` with ``b`` marginalised, published as the ROS 6x6 (x, y, z, rot X, rot Y, rot Z) with
+fixed roll / pitch variances :data:`ROLL_PITCH_VAR_RAD2` (the model holds them at zero; the value says how
+well gravity alignment holds). Variances are taken at the measured ranges (a weighted least squares);
+with ``mu = 0`` this is the exact Gaussian likelihood.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from relloc_ros import kernels
+from relloc_ros.core.crlb import Crlb
+from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Pose, Window, WindowError, validate_window
+from relloc_ros.estimation.ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
+from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
+from relloc_ros.estimation.sdr import Estimate
+from relloc_ros.io.odometry import OdomErrorModel, rot_z
+from relloc_ros.kernels import dof4 as fastdof4
+
+__all__ = [
+    "Dof4Config",
+    "Likelihood4",
+    "closed_form_4dof",
+    "fisher_4dof",
+    "solve_window_4dof",
+    "ROLL_PITCH_VAR_RAD2",
+    "METHOD_4DOF",
+    "cov4_to_ros",
+]
+
+METHOD_4DOF = "toa_4dof"
+#: Variance (rad^2) published for roll and pitch of the relative pose: (0.01 rad)^2, ~0.6 deg std.
+ROLL_PITCH_VAR_RAD2 = 1e-4
+YAW_STARTS = 24
+#: Stage 1 (every start, pose only): LM iterations and decrement tolerance (nats); its minima are refined again.
+STAGE1_ITER = 20
+STAGE1_TOL = 1e-4
+#: Distinct pose-only minima refined again with the odometry parameters.
+STAGE2 = 4
+#: LM stops when the Newton decrement falls below this (nats).
+DECREMENT_TOL = 1e-10
+MAX_ITER = 50
+PROFILE_K = 3.0
+PROFILE_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class Dof4Config:
+    """Options of the 4-DoF model.
+
+    Attributes:
+        bias: estimate a constant range bias ``b`` (m) with the pose.
+        bias_prior_std_m: prior std of the bias about 0 (m); None = no prior.
+        tz_prior_m: prior mean of tz (m), or None for tz free (a 3-D track is needed then).
+        tz_prior_std_m: prior std of tz (m), > 0.
+        lever1_m: UAV 1's antenna in its body axes (m).
+        lever2_m: UAV 2's antenna in its body axes (m).
+        odom_model: the odometry error model whose scale and heading-drift errors (one each per UAV and
+            window, Gaussian priors) are estimated with the pose and marginalised out of its covariance;
+            None = odometry taken as exact (or as the message covariances of an :class:`OdomWindow`).
+        profile_check: run the yaw profile check.
+        bearings: use the window's bearings ``u`` (AoA) too.
+        bearing_frame_mode: ``"peer"`` (the paper's: the unit vector UAV 1 -> UAV 2 in UAV 2's odometry
+            axes) or ``"observer"`` (UAV 1 measures it in its own body axes; rotated with its odometry attitude).
+        aoa_fov_rad: full field of view of the AoA antenna about the measuring body's x axis (rad); bearings
+            outside it are dropped (``2 pi`` = no limit; in ``peer`` mode the boresight is UAV 2's odometry x).
+    """
+
+    bias: bool = False
+    bias_prior_std_m: float | None = None
+    tz_prior_m: float | None = None
+    tz_prior_std_m: float = 0.05
+    lever1_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lever2_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    odom_model: OdomErrorModel | None = None
+    profile_check: bool = True
+    bearings: bool = False
+    bearing_frame_mode: str = "peer"
+    aoa_fov_rad: float = 2 * np.pi
+
+    def __post_init__(self) -> None:
+        if self.bearing_frame_mode not in ("peer", "observer"):
+            raise ValueError(f"bearing_frame_mode must be 'peer' or 'observer', got {self.bearing_frame_mode!r}")
+        if not (np.isfinite(self.aoa_fov_rad) and 0 < self.aoa_fov_rad <= 2 * np.pi):
+            raise ValueError(f"aoa_fov_rad must be in (0, 2 pi], got {self.aoa_fov_rad!r}")
+        if self.tz_prior_m is not None and not np.isfinite(self.tz_prior_m):
+            raise ValueError(f"tz_prior_m must be finite or None, got {self.tz_prior_m!r}")
+        if not (np.isfinite(self.tz_prior_std_m) and self.tz_prior_std_m > 0):
+            raise ValueError(f"tz_prior_std_m must be > 0, got {self.tz_prior_std_m!r}")
+        if self.bias_prior_std_m is not None and not (np.isfinite(self.bias_prior_std_m) and self.bias_prior_std_m > 0):
+            raise ValueError(f"bias_prior_std_m must be > 0 or None, got {self.bias_prior_std_m!r}")
+        for name in ("lever1_m", "lever2_m"):
+            a = np.asarray(getattr(self, name), float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
+
+    @property
+    def n_pose(self) -> int:
+        """4 (yaw, t) or 5 (with the bias)."""
+        return 5 if self.bias else 4
+
+
+# ------------------------------------------------------------------ the model
+def antenna_positions(w: Window, cfg: Dof4Config) -> tuple[np.ndarray, np.ndarray]:
+    """``q_i = p_i + R_i l_i`` (each UAV's odometry frame); lever arms need the attitudes of an OdomWindow."""
+    q1, q2 = np.asarray(w.p1_m, float), np.asarray(w.p2_m, float)
+    l1, l2 = np.asarray(cfg.lever1_m, float), np.asarray(cfg.lever2_m, float)
+    R1, R2 = getattr(w, "R1", None), getattr(w, "R2", None)
+    if np.any(l1) or np.any(l2):
+        if R1 is None or R2 is None:
+            raise WindowError("lever arms need the UAVs' attitudes (an OdomWindow with R1, R2)")
+        q1 = q1 + np.einsum("nij,j->ni", R1, l1)
+        q2 = q2 + np.einsum("nij,j->ni", R2, l2)
+    return q1, q2
+
+
+@dataclass(frozen=True)
+class BearingData:
+    """The window's bearings prepared for the likelihood.
+
+    Attributes:
+        basis: (N, 3, 2) orthonormal tangent basis at each measured direction (observer: ``R1 u`` in UAV 1's
+            odometry axes; peer: ``u`` in UAV 2's odometry axes).
+        weight: (N,) ``1 / sigma_q^2``, 0 for dropped bearings (outside the field of view, too noisy).
+        dropped_fov: bearings dropped by the field of view.
+    """
+
+    basis: np.ndarray
+    weight: np.ndarray
+    dropped_fov: int
+
+
+def bearing_data(w: Window, noise: NoiseModel, cfg: Dof4Config) -> BearingData | None:
+    """:class:`BearingData` of a window (None when bearings are not used).
+
+    Raises:
+        WindowError: bearings requested but the window has none, observer mode without UAV 1's attitudes, or
+            ``eta = 0``.
+    """
+    if not cfg.bearings:
+        return None
+    if w.u is None:
+        raise WindowError("bearings=True but the window has no bearings")
+    if noise.eta <= 0:
+        raise WindowError("the bearing likelihood needs eta > 0")
+    u = np.asarray(w.u, float)
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    if cfg.bearing_frame_mode == "observer":
+        R1 = getattr(w, "R1", None)
+        if R1 is None:
+            raise WindowError("bearing_frame_mode 'observer' needs UAV 1's attitudes (an OdomWindow)")
+        m = np.einsum("nij,nj->ni", R1, u)
+    else:
+        m = u
+    in_fov = np.arccos(np.clip(u[:, 0], -1.0, 1.0)) <= 0.5 * cfg.aoa_fov_rad + 1e-12
+    var = noise.bearing_var_rad2(np.asarray(w.d_m, float))
+    ok = in_fov & (np.sqrt(var) <= BEARING_STD_LIMIT_RAD)
+    a = np.where(np.abs(m[:, 0:1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    b1 = np.cross(m, a)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    b2 = np.cross(m, b1)
+    return BearingData(np.stack([b1, b2], axis=2), np.where(ok, 1.0 / var, 0.0), int(np.sum(~in_fov)))
+
+
+def _ez_cross(v: np.ndarray) -> np.ndarray:
+    return np.column_stack([-v[:, 1], v[:, 0], np.zeros(v.shape[0])])
+
+
+class Likelihood4:
+    """NLL, gradient and Fisher information of the 4-DoF range model (weights fixed per sample).
+
+    Parameters ``x = (yaw, tx, ty, tz[, b][, k1, w1, k2, w2])``: with an odometry model, UAV i's
+    positions relative to the window's anchor ``a_i`` (middle sample) are stretched by ``k_i`` and turned
+    by ``w_i (t_n - t_a)`` (small angles): ``q_i + k_i D + w_i tau_n ez x D``, ``D = q_i - a_i``, with priors
+    ``k_i ~ N(scale_mean, scale_error^2)``, ``w_i ~ N(0, heading_drift^2)``.
+
+    Args:
+        q1, q2: (N, 3) antenna positions (UAV 1's / UAV 2's odometry frame).
+        d_m: (N,) ranges.
+        var_m2: (N,) range variances.
+        cfg: the model options (bias, priors, odometry model).
+        stamps_s: (N,) sample times (needed with an odometry model).
+    """
+
+    def __init__(self, q1: np.ndarray, q2: np.ndarray, d_m: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config,
+                 stamps_s: np.ndarray | None = None, bearings: BearingData | None = None):
+        self.q1, self.q2, self.d = q1, q2, np.asarray(d_m, float)
+        self.v = np.asarray(var_m2, float)
+        self.cfg = cfg
+        self.bear = bearings
+        self.nuis = cfg.odom_model is not None
+        self.p = cfg.n_pose + (4 if self.nuis else 0)
+        if self.nuis:
+            if stamps_s is None:
+                raise WindowError("an odometry model needs the window's stamps")
+            n = q1.shape[0]
+            a = n // 2
+            tau = np.asarray(stamps_s, float) - float(stamps_s[a])
+            self.D1, self.D2 = q1 - q1[a], q2 - q2[a]
+            self.E1, self.E2 = _ez_cross(self.D1) * tau[:, None], _ez_cross(self.D2) * tau[:, None]
+            m = cfg.odom_model
+            k0 = m.scale_mean
+            self.prior_mean = np.array([k0, 0.0, k0, 0.0])
+            self.prior_info = 1.0 / np.array([max(m.scale_error, 1e-9), max(m.heading_drift_rad_per_s, 1e-9)] * 2) ** 2
+
+    def kernel_args(self) -> tuple:
+        """The arrays of :func:`relloc_ros.kernels.dof4.lm4` (after ``x0``), built once."""
+        if getattr(self, "_kargs", None) is None:
+            c = np.ascontiguousarray
+            z = np.zeros_like(self.q1)
+            D1, E1, D2, E2 = (self.D1, self.E1, self.D2, self.E2) if self.nuis else (z, z, z, z)
+            pri = self.pose_priors()
+            if self.nuis:
+                j = self.cfg.n_pose
+                pri += [(j + i, self.prior_mean[i], self.prior_info[i]) for i in range(4)]
+            self._kargs = (c(self.q1, dtype=float), c(self.q2, dtype=float), c(D1), c(E1), c(D2), c(E2),
+                           c(self.d, dtype=float), c(1.0 / self.v), bool(self.cfg.bias), bool(self.nuis),
+                           np.array([i for i, _, _ in pri], dtype=np.int64), np.array([m for _, m, _ in pri], float),
+                           np.array([w for _, _, w in pri], float))
+        return self._kargs
+
+    def pose_priors(self) -> list[tuple[int, float, float]]:
+        """The Gaussian priors on pose parameters: (index, mean, information)."""
+        priors = []
+        if self.cfg.tz_prior_m is not None:
+            priors.append((3, self.cfg.tz_prior_m, 1.0 / self.cfg.tz_prior_std_m**2))
+        if self.cfg.bias and self.cfg.bias_prior_std_m is not None:
+            priors.append((4, 0.0, 1.0 / self.cfg.bias_prior_std_m**2))
+        return priors
+
+    def nuisance_start(self) -> np.ndarray:
+        """The odometry parameters at their prior mean (empty without a model)."""
+        return self.prior_mean.copy() if self.nuis else np.zeros(0)
+
+    def positions(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Antenna positions with the odometry corrections of ``x`` applied."""
+        if not self.nuis:
+            return self.q1, self.q2
+        k1, w1, k2, w2 = x[self.cfg.n_pose:]
+        return self.q1 + k1 * self.D1 + w1 * self.E1, self.q2 + k2 * self.D2 + w2 * self.E2
+
+    def residuals(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Range residuals ``d - r(x)`` (N,), their Jacobian ``dr/dx`` (N, p) and the unit directions (N, 3)."""
+        c, s = np.cos(x[0]), np.sin(x[0])
+        q1, q2 = self.positions(x)
+        Rq2 = np.column_stack([c * q2[:, 0] - s * q2[:, 1], s * q2[:, 0] + c * q2[:, 1], q2[:, 2]])
+        g = Rq2 + x[1:4] - q1
+        r = np.sqrt(np.einsum("ni,ni->n", g, g))
+        gh = g / r[:, None]
+        J = np.empty((r.shape[0], self.p))
+        J[:, 0] = gh[:, 1] * Rq2[:, 0] - gh[:, 0] * Rq2[:, 1]
+        J[:, 1:4] = gh
+        b = 0.0
+        if self.cfg.bias:
+            J[:, 4] = 1.0
+            b = x[4]
+        if self.nuis:
+            R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            j = self.cfg.n_pose
+            J[:, j] = -np.einsum("ni,ni->n", gh, self.D1)
+            J[:, j + 1] = -np.einsum("ni,ni->n", gh, self.E1)
+            J[:, j + 2] = np.einsum("ni,ni->n", gh, self.D2 @ R.T)
+            J[:, j + 3] = np.einsum("ni,ni->n", gh, self.E2 @ R.T)
+        return self.d - r - b, J, gh
+
+    def bearing_residuals(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tangent-plane bearing residuals (N, 2) (0 at the model) and their Jacobians (N, 2, p).
+
+        ``e = B^T g/|g|`` with ``B`` an orthonormal basis of the plane normal to the measured direction in
+        UAV 1's odometry axes (observer: ``R1 u``; peer: ``Rz(yaw) u``, so ``B`` turns with yaw).
+        """
+        c, s = np.cos(x[0]), np.sin(x[0])
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        q1, q2 = self.positions(x)
+        Rq2 = q2 @ R.T
+        g = Rq2 + x[1:4] - q1
+        r = np.linalg.norm(g, axis=1)
+        gh = g / r[:, None]
+        n = g.shape[0]
+        dg = np.zeros((n, 3, self.p))
+        dg[:, :, 0] = _ez_cross(Rq2)
+        dg[:, :, 1:4] = np.eye(3)
+        if self.nuis:
+            j = self.cfg.n_pose
+            dg[:, :, j], dg[:, :, j + 1] = -self.D1, -self.E1
+            dg[:, :, j + 2], dg[:, :, j + 3] = self.D2 @ R.T, self.E2 @ R.T
+        P = (np.eye(3)[None] - gh[:, :, None] * gh[:, None, :]) / r[:, None, None]
+        dgh = P @ dg
+        B = self.bear.basis  # (N, 3, 2)
+        if self.cfg.bearing_frame_mode == "observer":
+            return np.einsum("nia,ni->na", B, gh), np.einsum("nia,nip->nap", B, dgh)
+        lg = gh @ R  # R^T gh
+        e = np.einsum("nia,ni->na", B, lg)
+        J = np.einsum("nia,ji,njp->nap", B, R, dgh)
+        J[:, :, 0] -= np.einsum("nia,ni->na", B, _ez_cross(gh) @ R)
+        return e, J
+
+    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """NLL (constants dropped), gradient (p,) and Fisher information (p, p) at ``x`` (priors included)."""
+        e, J, _ = self.residuals(x)
+        wv = 1.0 / self.v
+        f = 0.5 * float(np.sum(e * e * wv))
+        grad = -(J * (e * wv)[:, None]).sum(0)
+        F = (J * wv[:, None]).T @ J
+        if self.bear is not None:
+            eb, Jb = self.bearing_residuals(x)
+            wb = self.bear.weight
+            f += 0.5 * float(np.einsum("n,na,na->", wb, eb, eb))
+            grad += np.einsum("n,na,nap->p", wb, eb, Jb)
+            F += np.einsum("n,nap,naq->pq", wb, Jb, Jb)
+        priors = self.pose_priors()
+        if self.nuis:
+            j = self.cfg.n_pose
+            priors += [(j + i, self.prior_mean[i], self.prior_info[i]) for i in range(4)]
+        for i, mean, info in priors:
+            dz = x[i] - mean
+            f += 0.5 * dz * dz * info
+            grad[i] += dz * info
+            F[i, i] += info
+        return f, grad, F
+
+
+def fisher_4dof(yaw_rad: float, t_m: np.ndarray, q1: np.ndarray, q2: np.ndarray, var_m2: np.ndarray,
+                cfg: Dof4Config, bias_m: float = 0.0, stamps_s: np.ndarray | None = None) -> np.ndarray:
+    """Fisher information over ``(yaw, tx, ty, tz[, b][, odometry])`` at a pose (priors included)."""
+    lik = Likelihood4(q1, q2, np.zeros(q1.shape[0]), var_m2, cfg, stamps_s)
+    x = np.r_[yaw_rad, t_m, [bias_m] if cfg.bias else [], lik.nuisance_start()]
+    return lik.evaluate(x)[2]
+
+
+def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
+            fixed_yaw: bool = False) -> tuple[np.ndarray, float, np.ndarray, bool]:
+    """Levenberg-Marquardt (Fisher scoring, steps accepted only when the NLL drops) from ``x0``.
+
+    ``fixed_yaw`` keeps yaw at ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
+    """
+    if kernels.use_compiled() and lik.bear is None:
+        x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
+                                     DECREMENT_TOL)
+        return x, float(f), F, bool(conv)
+    x = np.array(x0, float)
+    f, g, F = lik.evaluate(x)
+    free = np.arange(lik.p)[1:] if fixed_yaw else np.arange(lik.p)
+    lam, conv = 1e-6, False
+    for _ in range(max_iter):
+        Ff, gf = F[np.ix_(free, free)], g[free]
+        dg = np.diag(Ff).copy()
+        try:
+            dec = float(gf @ np.linalg.solve(Ff + 1e-12 * dg.max() * np.eye(free.size), gf))
+            step = -np.linalg.solve(Ff + lam * np.diag(dg + 1e-12 * max(dg.max(), 1.0)), gf)
+        except np.linalg.LinAlgError:
+            break
+        if dec < DECREMENT_TOL:
+            conv = True
+            break
+        xn = x.copy()
+        xn[free] += step
+        fn, gn, Fn = lik.evaluate(xn)
+        if fn <= f:
+            x, f, g, F = xn, fn, gn, Fn
+            lam = max(lam * 0.1, 1e-9)
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    x[0] = (x[0] + np.pi) % (2 * np.pi) - np.pi
+    return x, f, F, conv
+
+
+# ------------------------------------------------------------- closed form
+def _linear_columns(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, cfg: Dof4Config
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Design of the lifted squared-range equations ``A z + B (c, s) = h`` and the names of ``z``."""
+    one = np.ones_like(d)
+    cols, names = [one, 2 * q2[:, 0], 2 * q2[:, 1]], ["tau", "alpha", "beta"]
+    h = d * d - np.einsum("ni,ni->n", q1, q1) - np.einsum("ni,ni->n", q2, q2) + 2 * q1[:, 2] * q2[:, 2]
+    dz = 2 * (q2[:, 2] - q1[:, 2])
+    if cfg.tz_prior_m is None:
+        cols.append(dz)
+        names.append("tz")
+    else:
+        h = h - dz * cfg.tz_prior_m
+    cols += [-2 * q1[:, 0], -2 * q1[:, 1]]
+    names += ["tx", "ty"]
+    if cfg.bias:
+        cols.append(2 * d)
+        names.append("b")
+    m = q1[:, 0] * q2[:, 0] + q1[:, 1] * q2[:, 1]
+    k = q1[:, 1] * q2[:, 0] - q1[:, 0] * q2[:, 1]
+    return np.column_stack(cols), np.column_stack([-2 * m, -2 * k]), h, names
+
+
+def _circle_min(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Global minimiser of ``x^T H x - 2 g^T x`` on ``|x| = 1`` (2-D): the secular equation's quartic."""
+    ev, V = np.linalg.eigh(0.5 * (H + H.T))
+    h1, h2 = ev
+    a1, a2 = V.T @ g
+    # a1^2 (h2 - l)^2 + a2^2 (h1 - l)^2 - (h1 - l)^2 (h2 - l)^2 = 0
+    p1 = np.array([1.0, -2 * h1, h1 * h1])
+    p2 = np.array([1.0, -2 * h2, h2 * h2])
+    poly = np.polysub(np.polyadd(float(a1 * a1) * p2, float(a2 * a2) * p1), np.polymul(p1, p2))
+    cands = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
+    for lam in np.roots(poly):
+        if abs(lam.imag) > 1e-9 * (1 + abs(lam.real)):
+            continue
+        y = np.array([a1 / (h1 - lam.real) if h1 != lam.real else 0.0, a2 / (h2 - lam.real) if h2 != lam.real else 0.0])
+        ny = np.linalg.norm(y)
+        if ny > 0 and np.isfinite(ny):
+            cands.append(V @ (y / ny))
+    ang = np.linspace(-np.pi, np.pi, 72, endpoint=False)  # the hard case (g orthogonal to an eigenvector)
+    X = np.vstack([np.array(cands), np.column_stack([np.cos(ang), np.sin(ang)])])
+    costs = np.einsum("ki,ij,kj->k", X, H, X) - 2 * X @ g
+    return X[int(np.argmin(costs))]
+
+
+def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config
+                     ) -> tuple[np.ndarray, float]:
+    """The relaxation's answer ``x = (yaw, t[, b])`` and its tightness ``| |(alpha, beta)| - |(tx, ty)| | / L``.
+
+    Weighted by the squared ranges' variances ``4 d^2 v``; rank-deficient designs (e.g. tz free on a level
+    run) are solved with the pseudo-inverse (the refinement and the observability test take over).
+    """
+    A, B, h, names = _linear_columns(q1, q2, d, cfg)
+    sw = 1.0 / np.sqrt(4 * d * d * var_m2)
+    A, B, h = A * sw[:, None], B * sw[:, None], h * sw
+    scale = np.linalg.norm(A, axis=0)
+    scale[scale == 0] = 1.0
+    An = A / scale
+    U, sv, _ = np.linalg.svd(An, full_matrices=False)
+    U = U[:, sv > 1e-10 * sv[0]]
+    M = B - U @ (U.T @ B)
+    f = h - U @ (U.T @ h)
+    cs = _circle_min(M.T @ M, M.T @ f)
+    z = np.linalg.lstsq(An, h - B @ cs, rcond=1e-10)[0] / scale
+    zz = dict(zip(names, z, strict=True))
+    tz = zz.get("tz", cfg.tz_prior_m if cfg.tz_prior_m is not None else 0.0)
+    x = np.r_[np.arctan2(cs[1], cs[0]), zz["tx"], zz["ty"], tz, [zz["b"]] if cfg.bias else []]
+    L = max(length_scale_m(q1, q2, d), 1e-9)
+    gap = abs(np.hypot(zz["alpha"], zz["beta"]) - np.hypot(zz["tx"], zz["ty"])) / L
+    return x, float(gap)
+
+
+def _profile_starts(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config,
+                    k: int = YAW_STARTS) -> np.ndarray:
+    """Starts (k, n_pose) at ``k`` yaws round the circle, t (and b) from the squared-range least squares."""
+    yaws = np.linspace(-np.pi, np.pi, k, endpoint=False)
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    q2z = np.broadcast_to(q2[:, 2], (k, q2.shape[0]))
+    Rq2 = np.stack([c * q2[:, 0] - s * q2[:, 1], s * q2[:, 0] + c * q2[:, 1], q2z], -1)
+    D = Rq2 - q1  # (k, N, 3)
+    h = d * d - np.einsum("kni,kni->kn", D, D)
+    cols = [2 * D[..., 0], 2 * D[..., 1]]
+    if cfg.tz_prior_m is None:
+        cols.append(2 * D[..., 2])
+    else:
+        h = h - 2 * D[..., 2] * cfg.tz_prior_m - cfg.tz_prior_m**2
+    cols.append(np.ones_like(h))
+    if cfg.bias:
+        cols.append(np.broadcast_to(2 * d, h.shape))
+    A = np.stack(cols, -1)
+    wts = 1.0 / (4 * d * d * var_m2)
+    N = np.einsum("kni,n,knj->kij", A, wts, A) + 1e-9 * np.eye(A.shape[-1])
+    z = np.linalg.solve(N, np.einsum("kni,n,kn->ki", A, wts, h)[..., None])[..., 0]
+    tz = z[:, 2] if cfg.tz_prior_m is None else np.full(k, cfg.tz_prior_m)
+    cols = [yaws, z[:, 0], z[:, 1], tz] + ([z[:, -1]] if cfg.bias else [])
+    return np.column_stack(cols)
+
+
+def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
+                  tol: float = DECREMENT_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lm_4dof` from K starts at once (pose parameters only, no odometry model): ``X`` (K, p), NLL (K,).
+
+    A start stops when its Newton decrement falls below ``tol`` (nats).
+    """
+    if lik.nuis or lik.bear is not None:
+        raise ValueError("lm_batch_4dof runs the pose-only range likelihood")
+    if kernels.use_compiled():  # start by start in the compiled loop (the same iteration as lm_4dof)
+        return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
+    X = np.array(X0, float)
+    K, p = X.shape
+    f, g, F = _evaluate_batch(lik, X)
+    lam = np.full(K, 1e-6)
+    active = np.ones(K, bool)
+    eye = np.eye(p)
+    for _ in range(max_iter):
+        dg = np.diagonal(F, axis1=1, axis2=2)
+        A = F + (lam[:, None] * (dg + 1e-12))[:, :, None] * eye
+        try:
+            step = -np.linalg.solve(A, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            break
+        dec = -np.einsum("ki,ki->k", g, step)
+        active &= dec > tol
+        if not active.any():
+            break
+        Xn = X + np.where(active[:, None], step, 0.0)
+        fn, gn, Fn = _evaluate_batch(lik, Xn)
+        ok = active & (fn <= f)
+        X = np.where(ok[:, None], Xn, X)
+        f, g = np.where(ok, fn, f), np.where(ok[:, None], gn, g)
+        F = np.where(ok[:, None, None], Fn, F)
+        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(active, lam * 10.0, lam))
+        active &= lam < 1e8
+    X[:, 0] = (X[:, 0] + np.pi) % (2 * np.pi) - np.pi
+    return X, f
+
+
+def _evaluate_batch(lik: Likelihood4, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NLL, gradients and Fisher informations of the pose-only likelihood at K points (priors included)."""
+    c, s = np.cos(X[:, 0])[:, None], np.sin(X[:, 0])[:, None]
+    q1, q2 = lik.q1, lik.q2
+    Rq2 = np.stack([c * q2[:, 0] - s * q2[:, 1], s * q2[:, 0] + c * q2[:, 1],
+                    np.broadcast_to(q2[:, 2], c.shape[:1] + q2.shape[:1])], -1)
+    g = Rq2 + X[:, None, 1:4] - q1
+    r = np.sqrt(np.einsum("kni,kni->kn", g, g))
+    gh = g / r[..., None]
+    p = X.shape[1]
+    J = np.empty(r.shape + (p,))
+    J[..., 0] = gh[..., 1] * Rq2[..., 0] - gh[..., 0] * Rq2[..., 1]
+    J[..., 1:4] = gh
+    e = lik.d - r
+    if lik.cfg.bias:
+        J[..., 4] = 1.0
+        e = e - X[:, 4:5]
+    wv = 1.0 / lik.v
+    f = 0.5 * np.einsum("kn,n->k", e * e, wv)
+    grad = -np.einsum("knp,kn->kp", J, e * wv)
+    F = np.einsum("knp,n,knq->kpq", J, wv, J)
+    for i, mean, info in lik.pose_priors():
+        dz = X[:, i] - mean
+        f = f + 0.5 * dz * dz * info
+        grad[:, i] += dz * info
+        F[:, i, i] += info
+    return f, grad, F
+
+
+# ------------------------------------------------------------------ the window
+def range_variances(w: Window, noise: NoiseModel, q1: np.ndarray, q2: np.ndarray, x: np.ndarray | None,
+                    cfg: Dof4Config) -> np.ndarray:
+    """Radio variance at the measured ranges, the odometry model's per-sample floor (both UAVs) and the
+    message covariances of an :class:`OdomWindow` (when filled) projected on the range direction.
+
+    Without a pose (``x`` None) the direction is unknown and each covariance counts with its mean variance.
+    """
+    v = noise.range_var_m2(np.asarray(w.d_m, float)).astype(float)
+    if cfg.odom_model is not None:
+        v = v + 2.0 * cfg.odom_model.floor_std_m**2
+    c1, c2 = getattr(w, "cov1_m2", None), getattr(w, "cov2_m2", None)
+    if x is None:
+        for C in (c1, c2):
+            if C is not None:
+                v = v + np.einsum("nii->n", C) / 3.0
+        return v
+    R = rot_z(x[0])
+    g = q2 @ R.T + x[1:4] - q1
+    gh = g / np.linalg.norm(g, axis=1, keepdims=True)
+    if c1 is not None:
+        v = v + np.einsum("ni,nij,nj->n", gh, c1, gh)
+    if c2 is not None:
+        v = v + np.einsum("ni,nij,nj->n", gh @ R, c2, gh @ R)
+    return v
+
+
+def _distinct_minima(X: np.ndarray, f: np.ndarray, F: np.ndarray) -> list[int]:
+    """Indices of the distinct minima among refined starts, best first (Mahalanobis with ``F``)."""
+    E = X[:, None, :] - X[None, :, :]
+    E[..., 0] = (E[..., 0] + np.pi) % (2 * np.pi) - np.pi
+    far = np.einsum("ijk,kl,ijl->ij", E, F, E) > 9.0 * F.shape[0]
+    keep: list[int] = []
+    for i in np.argsort(f, kind="stable"):
+        if not keep or far[i, keep].all():
+            keep.append(int(i))
+    return keep
+
+
+def _distinct(a: np.ndarray, b: np.ndarray, F: np.ndarray) -> bool:
+    e = a - b
+    e[0] = (e[0] + np.pi) % (2 * np.pi) - np.pi
+    return float(e @ F @ e) > 9.0 * F.shape[0]
+
+
+def _observability4(F: np.ndarray, L_m: float) -> Observability:
+    T = np.diag([L_m] + [1.0] * (F.shape[0] - 1))
+    ev = np.linalg.eigvalsh(T @ F @ T)
+    if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
+        return Observability(0, float("inf"), L_m)
+    rank = int(np.sum(ev > 1e-12 * ev[-1]))
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    # report the rank as out of 6 (4-DoF full rank counts as 6: roll / pitch are fixed by gravity)
+    return Observability(rank + 6 - F.shape[0] if rank == F.shape[0] else rank, cond, L_m)
+
+
+def cov4_to_ros(cov_yt: np.ndarray, roll_pitch_var_rad2: float = ROLL_PITCH_VAR_RAD2) -> np.ndarray:
+    """ROS 6x6 (x, y, z, rot X, rot Y, rot Z) from a covariance over ``(yaw, tx, ty, tz)``."""
+    idx = [5, 0, 1, 2]
+    out = np.zeros((6, 6))
+    out[np.ix_(idx, idx)] = cov_yt
+    out[3, 3] = out[4, 4] = roll_pitch_var_rad2
+    return 0.5 * (out + out.T)
+
+
+def _profile_ratio(lik: Likelihood4, x: np.ndarray, f: float, cov: np.ndarray) -> float:
+    """Smallest NLL rise at yaw +- 3 sigma (the rest re-optimised) over the Gaussian's 4.5 nats."""
+    sy = float(np.sqrt(cov[0, 0]))
+    pred = 0.5 * PROFILE_K**2
+    if not np.isfinite(sy) or sy > np.pi / PROFILE_K:
+        return 0.0
+    rises = []
+    for sgn in (-1.0, 1.0):
+        x0 = x.copy()
+        x0[0] += sgn * PROFILE_K * sy
+        # carry t along the conditional mean: t0 = t + cov_t,yaw / var_yaw * dyaw
+        x0[1:] = x[1:] + cov[1:, 0] / cov[0, 0] * (sgn * PROFILE_K * sy)
+        _, fp, _, _ = lm_4dof(lik, x0, max_iter=15, fixed_yaw=True)
+        rises.append(fp - f)
+    return float(min(rises) / pred)
+
+
+def _marginal_information(F: np.ndarray, n_pose: int) -> np.ndarray:
+    """Information of the pose parameters with the odometry parameters marginalised (Schur complement)."""
+    if F.shape[0] == n_pose:
+        return F
+    A, B, C = F[:n_pose, :n_pose], F[:n_pose, n_pose:], F[n_pose:, n_pose:]
+    return A - B @ np.linalg.solve(C, B.T)
+
+
+def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = None) -> WindowResult:
+    """Estimate the gravity-aligned pose of one window (see the module docstring).
+
+    Returns the same :class:`~relloc_ros.estimation.pipeline.WindowResult` as the 6-DoF pipeline: ``pose`` with
+    ``R = Rz(yaw)``, ``cov_ros`` the ROS 6x6 (roll / pitch at :data:`ROLL_PITCH_VAR_RAD2`), ``sdr`` the
+    closed-form answer; the bias (and its std) is in ``message`` when it is estimated.
+
+    Raises:
+        WindowError: an invalid window, or lever arms without attitudes.
+    """
+    cfg = cfg or Dof4Config()
+    t0 = time.perf_counter()
+    validate_window(w, 6 + cfg.bias, need_bearings=cfg.bearings)
+    bear = bearing_data(w, noise, cfg)
+    if getattr(w, "cov1_m2", None) is not None and getattr(w, "cov2_m2", None) is not None:
+        cfg = replace(cfg, odom_model=None)  # the odometry's own covariances take the model's place
+    q1, q2 = antenna_positions(w, cfg)
+    d = np.asarray(w.d_m, float)
+    L_m = length_scale_m(q1, q2, d)
+    v = range_variances(w, noise, q1, q2, None, cfg)
+    lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s)
+    nu0 = lik.nuisance_start()
+    c1, c2 = lik.positions(np.r_[np.zeros(cfg.n_pose), nu0])
+    x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg)
+    starts = np.vstack([x_cf, _profile_starts(c1, c2, d, v, cfg)])
+    v = range_variances(w, noise, q1, q2, x_cf, cfg)
+    # stage 1: every start refined at once on the pose-only likelihood (odometry at its prior mean)
+    lik0 = Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None))
+    X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
+    best1 = int(np.argmin(f1))
+    firsts = _distinct_minima(X1, f1, _evaluate_batch(lik0, X1[best1:best1 + 1])[2][0])
+    # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
+    lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
+    found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
+    x, f, F, _ = found[0]
+    v2 = range_variances(w, noise, q1, q2, x, cfg)
+    if not np.allclose(v2, v):  # second pass: message covariances re-projected at the answer
+        lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s, bear)
+        x, f, F, _ = lm_4dof(lik, x)
+        found = [(x, f, F, True)] + [(r[0], lik.evaluate(r[0])[0], r[2], r[3]) for r in found[1:]]
+    cert = Certificate("relaxation_gap", gap < 1e-6, float("nan"), float("nan"), gap)
+    pose = Pose(rot_z(x[0]), x[1:4].copy())
+    sdr = Estimate(METHOD_4DOF, rot_z(x_cf[0]), x_cf[1:4].copy(), np.array([0.0, 0.0, x_cf[0]]), "closed_form",
+                   gap, 0.0, 0.0, 0)
+    npose = cfg.n_pose
+    Fm = _marginal_information(F, npose)
+    obs = _observability4(Fm, L_m)
+    others = [r for r in found[1:] if _distinct(r[0][:npose], x[:npose], Fm)]
+    gap_nats = min((r[1] - f for r in others), default=float("inf"))
+    status, message, candidates, ratio = "ok", "", (), float("nan")
+    if obs.rank < 6 or obs.cond >= COND_LIMIT:
+        status = "unobservable"
+        message = (f"4-DoF Fisher information (yaw length-scaled) rank {min(obs.rank, npose)}/{npose}, condition"
+                   f" {obs.cond:.2e}" + ("; tz needs a prior on level motion (tz_prior_m)"
+                                         if cfg.tz_prior_m is None else ""))
+        cov = np.linalg.inv(Fm + np.eye(npose) / UNINFORMATIVE_VAR)
+    else:
+        cov = np.linalg.inv(Fm)
+        if gap_nats < AMBIGUITY_NATS:
+            status = "ambiguous"
+            keep = [r for r in others if r[1] - f < AMBIGUITY_NATS]
+            message = f"{1 + len(keep)} likelihood minima within {AMBIGUITY_NATS} nats (second-best gap {gap_nats:.3g})"
+            candidates = (pose, *(Pose(rot_z(r[0][0]), r[0][1:4].copy()) for r in keep))
+            wts = np.exp(-(np.array([r[1] for r in keep]) - f))
+            mix = cov.copy()
+            for wt, r in zip(wts / (1 + wts.sum()), keep, strict=True):
+                e = r[0][:npose] - x[:npose]
+                e[0] = (e[0] + np.pi) % (2 * np.pi) - np.pi
+                mix += wt * np.outer(e, e)
+            cov = mix
+        elif cfg.profile_check:
+            ratio = _profile_ratio(lik, x, f, np.linalg.inv(F))
+            if ratio < PROFILE_RATIO:
+                status = "ambiguous"
+                message = (f"profile check failed: yaw +-{PROFILE_K:g} sigma raises the NLL {ratio * 4.5:.2f} nats"
+                           f" where the CRLB's Gaussian predicts 4.5 (ratio {ratio:.2f})")
+    notes = []
+    if cfg.bias:
+        notes.append(f"bias {x[4]:+.3f} m (std {np.sqrt(cov[4, 4]):.3f} m)")
+    if bear is not None and bear.dropped_fov:
+        notes.append(f"{bear.dropped_fov} bearings outside the AoA field of view dropped")
+    message = "; ".join([message, *notes] if message else notes)
+    cov_ros = cov4_to_ros(cov[:4, :4])
+    cov_left = _ros_to_left(cov_ros)
+    bound = Crlb(np.linalg.inv(cov_left), cov_left, cov_left, 6 if status == "ok" else obs.rank, obs.cond)
+    return WindowResult(METHOD_4DOF, pose, cov_ros, bound, sdr, status, message, candidates,
+                        time.perf_counter() - t0, cert, "closed_form", True, float(f), gap_nats, obs, ratio,
+                        float("nan"), 1.0 if status == "ok" else float("nan"))
+
+
+def _ros_to_left(cov_ros: np.ndarray) -> np.ndarray:
+    perm = [3, 4, 5, 0, 1, 2]
+    return cov_ros[np.ix_(perm, perm)]
+
+
+@dataclass(frozen=True)
+class Solution4:
+    """The 4-DoF parameters of a result: yaw (rad), t (m), covariance over (yaw, tx, ty, tz)."""
+
+    yaw_rad: float
+    t_m: np.ndarray
+    cov: np.ndarray = field(repr=False)
+
+    @classmethod
+    def of(cls, res: WindowResult) -> Solution4:
+        """From a :func:`solve_window_4dof` result (its ROS covariance's yaw / t blocks)."""
+        idx = [5, 0, 1, 2]
+        return cls(float(np.arctan2(res.pose.R[1, 0], res.pose.R[0, 0])), res.pose.t_m.copy(),
+                   res.cov_ros[np.ix_(idx, idx)].copy())

@@ -1,0 +1,344 @@
+"""One window in, one published-ready answer out: estimate, covariance, certificate, health.
+
+This is what the ROS estimator node and the offline bag evaluation call. It
+never imports rclpy.
+
+Steps of :func:`solve_window` (``refine=True``, the default):
+
+1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw`` the
+   paper's SDP; for ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
+   (:func:`relloc_ros.estimation.joint.fast_sdr`), the SDP only when the certificate fails;
+   for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.estimation.joint.joint_cwls`);
+2. maximum-likelihood refinement (:mod:`relloc_ros.solvers.lm`) from that answer;
+   unless a method with bearings got a certified convex answer, also from extra
+   starts (rotation-grid starts; joint: also the linear AOA start) and from the
+   mirror images of the first two starts in the tracks' planes, all refined in one batch;
+3. status: ``unobservable`` (length-scaled Fisher information rank < 6 or
+   condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
+   ``AMBIGUITY_NATS`` of the best, or valley evidence: a distinct point that close in NLL but
+   far outside the best minimum's covariance, see :func:`relloc_ros.estimation.ambiguity.search_candidates`),
+   else the Laplace check (:func:`relloc_ros.estimation.laplace.laplace_check`): the NLL is profile-probed
+   at the 12 ``LAPLACE_K = 3`` sigma points of the CRLB along its eigenvectors, where the
+   quadratic model predicts 4.5 nats, and for range-only likelihoods (TOA-only methods, or the
+   bearings all gated out), if they pass, at the 12 ``LAPLACE_K_OUTER = 4`` sigma points (8 nats
+   predicted; catches valleys whose profile is Gaussian at 3 sigma and collapses beyond, e.g.
+   TOA-only N = 50 windows of a long s3 run); a probe that rises less than
+   ``LAPLACE_RATIO = 0.5`` of its prediction (the likelihood much flatter than the Gaussian
+   claims) makes the window ``ambiguous``
+   too (the CRLB would be a dishonest covariance; message ``Laplace check failed ...``,
+   candidates: the best minimum and the flat probe points), else ``ok``. It is ``ambiguous``
+   and not a status of its own: the answer is as little determined as with two minima (poses
+   3 sigma away explain the data about as well), and every consumer (the estimator node, the
+   bag evaluation) already withholds ``ambiguous`` poses with a WARN.
+
+``refine=False`` returns the SDR answer as before (``sdr.estimate``, the paper's
+algorithm with the lead's polish) with the TOA statuses from the Fisher information only.
+
+Covariance convention (ROS ``PoseWithCovariance``): row-major 6 x 6 over
+``(x, y, z, rot X, rot Y, rot Z)``; the rotation perturbation is applied on the
+left, ``R = exp([dtheta]x) R_hat``, so ``dtheta`` is about the axes of the
+global frame (``frame_id``). ``ok``: the CRLB at the estimate, or, when the 3-sigma Laplace ratio is
+below ``PROFILE_COV_GATE = 0.8`` (the profile clearly flatter than the Gaussian), the profile-likelihood
+covariance (:func:`relloc_ros.estimation.laplace.profile_covariance`: never smaller than the CRLB, larger along the
+curved flat valley; ``covariance_inflation`` is its largest variance factor). ``ambiguous``: the
+covariance of the mixture of the candidates (weights ``exp(-NLL)``) about the
+best one (after a failed Laplace check: of the best minimum and the flat probe
+points). ``unobservable``: ``(F + I / UNINFORMATIVE_VAR)^-1``, i.e. the bound
+with a vague prior, huge along the unobservable directions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from relloc_ros.core.crlb import Crlb, left_jacobian
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.types import Pose, Window, validate_window
+from relloc_ros.estimation.ambiguity import (
+    AMBIGUITY_NATS,
+    Candidates,
+    Certificate,
+    Observability,
+    grid_starts_toa,
+    length_scale_m,
+    observability,
+    search_candidates,
+)
+from relloc_ros.estimation.joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
+from relloc_ros.estimation.laplace import (
+    LAPLACE_K,
+    LAPLACE_K_OUTER,
+    PROFILE_COV_GATE,
+    LaplaceCheck,
+    laplace_check,
+    profile_covariance,
+)
+from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
+
+__all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
+
+PIPELINE_METHODS = (*METHODS, JOINT_METHOD)
+#: Methods that need bearings in every window (the node must subscribe to ``bearing`` for these).
+BEARING_METHODS = ("sdr_toa_aoa", JOINT_METHOD)
+#: Prior variance (m^2 and rad^2) added to the information when the pose is unobservable.
+UNINFORMATIVE_VAR = 1e6
+#: Rotation-grid starts refined for TOA-only methods and for the joint method.
+GRID_STARTS_TOA = 12
+GRID_STARTS_JOINT = 12
+#: Largest bearing std (rad) for which a certified answer with bearings skips the candidate search.
+QUICK_BEARING_STD_RAD = 0.1
+_PERM = [3, 4, 5, 0, 1, 2]  # (dtheta, t) -> ROS (t, dtheta)
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    """The answer for one window.
+
+    Attributes:
+        method: estimator name.
+        pose: the estimate (UAV 2 local -> global); for ``ambiguous`` the best candidate.
+        cov_ros: 6 x 6 covariance in ROS order (x, y, z, rot X, rot Y, rot Z), left perturbation.
+        bound: the CRLB at the estimate.
+        sdr: the raw convex (SDR / CWLS) estimate, before refinement.
+        status: "ok", "unobservable", "ambiguous" or "failed".
+        message: human-readable reason for a status other than "ok".
+        candidates: the distinct likelihood minima (and valley points) within the ambiguity threshold, best
+            first (when ambiguous).
+        solve_time_s: wall time of the whole call.
+        certificate: tightness / optimality of the convex answer (dual certificate or SDP eigenvalue ratio).
+        path: "certified" (no SDP needed) or "sdp".
+        refined: the ML refinement ran.
+        nll: negative log-likelihood of ``pose`` (nan without refinement).
+        ambiguity_gap_nats: NLL of the second-best distinct minimum minus the best (inf if none).
+        observability: rank / condition of the length-scaled Fisher information.
+        laplace_ratio: smallest profile NLL rise at the 3-sigma probes over the Gaussian's 4.5 nats
+            (:func:`relloc_ros.estimation.laplace.laplace_check`; nan when the check did not run).
+        laplace_ratio_outer: the same at the 4-sigma probes over 8 nats (nan when that ring did not run:
+            the check did not run or its 3-sigma ring failed).
+        covariance_inflation: largest variance factor of the published covariance over the CRLB (``ok``
+            only: 1 when ``cov_ros`` is the CRLB, > 1 when it is the profile-likelihood covariance of a window
+            whose 3-sigma ratio is below :data:`relloc_ros.estimation.laplace.PROFILE_COV_GATE`; nan otherwise).
+    """
+
+    method: str
+    pose: Pose
+    cov_ros: np.ndarray
+    bound: Crlb
+    sdr: Estimate
+    status: str = "ok"
+    message: str = ""
+    candidates: tuple[Pose, ...] = field(default_factory=tuple)
+    solve_time_s: float = 0.0
+    certificate: Certificate = field(default_factory=lambda: Certificate("none", False))
+    path: str = "sdp"
+    refined: bool = False
+    nll: float = float("nan")
+    ambiguity_gap_nats: float = float("inf")
+    observability: Observability | None = None
+    laplace_ratio: float = float("nan")
+    laplace_ratio_outer: float = float("nan")
+    covariance_inflation: float = float("nan")
+
+    @property
+    def confident(self) -> bool:
+        """True when the pose may be published as a confident estimate."""
+        return self.status == "ok"
+
+
+def _ros_order(cov_left: np.ndarray) -> np.ndarray:
+    """A left-perturbation covariance over ``(dtheta, t)`` reordered to ROS ``(t, dtheta)``, symmetrised."""
+    c = cov_left[np.ix_(_PERM, _PERM)]
+    return 0.5 * (c + c.T)
+
+
+def ros_covariance(bound: Crlb) -> np.ndarray:
+    """Reorder the left-perturbation CRLB ``(dtheta, t)`` to ROS ``(t, dtheta)``."""
+    return _ros_order(bound.cov_left)
+
+
+def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) -> Crlb:
+    """The :class:`Crlb` from the left-perturbation Fisher information at ``pose``.
+
+    Whether the bound is finite is decided by ``observable`` (the length-scaled rank and
+    condition of :func:`relloc_ros.estimation.ambiguity.observability`), not by the raw matrix: in
+    metres and radians a far-away lever arm gives condition numbers above 1e10 for
+    well-observed poses (s3, N = 50, windows late in the run), and a raw rank test made
+    their status ``ok`` with an infinite covariance. ``rank`` / ``cond`` report the raw
+    (phi-parametrised) matrix.
+    """
+    T = np.eye(6)
+    T[:3, :3] = left_jacobian(pose.phi_rad)
+    F = 0.5 * (T.T @ fisher_left @ T + (T.T @ fisher_left @ T).T)
+    ev = np.linalg.eigvalsh(F)
+    rank = int(np.sum(ev > 1e-10 * ev[-1])) if ev[-1] > 0 else 0
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    if not observable:
+        inf = np.full((6, 6), np.inf)
+        return Crlb(F, inf, inf, rank, cond)
+    return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), 6, cond)
+
+
+def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
+    return _ros_order(np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR))
+
+
+def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
+    """Covariance (ROS order) of the mixture of the first ``keep`` minima, about the best one."""
+    best = cands.best
+    nll = np.array([m.nll for m in cands.minima[:keep]])
+    wts = np.exp(-(nll - nll.min()))
+    wts /= wts.sum()
+    cov = np.zeros((6, 6))
+    for wgt, m in zip(wts, cands.minima[:keep], strict=True):
+        e = np.concatenate([m.t_m - best.t_m, so3_log(m.R @ best.R.T)])
+        cov += wgt * (_vague_covariance(m.fisher_left) + np.outer(e, e))
+    return 0.5 * (cov + cov.T)
+
+
+def _quick(with_bearings: bool, path: str, w: Window, noise: NoiseModel) -> bool:
+    """A single ML start suffices: certified convex answer and informative bearings.
+
+    Informative: the bearing std at every measured range is at most
+    :data:`QUICK_BEARING_STD_RAD`; weaker bearings do not break the TOA mirror or
+    the TOA local minima, so the full candidate search runs.
+    """
+    if not with_bearings or path != "certified":
+        return False
+    return bool(np.max(noise.bearing_std_rad(w.d_m)) <= QUICK_BEARING_STD_RAD)
+
+
+def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
+                   lik: Likelihood) -> tuple[Estimate, Certificate, str, list[Pose]]:
+    """The method's convex answer, its certificate, the path taken and the extra ML starts.
+
+    Extra starts: none when :func:`_quick` (certified convex answer, informative
+    bearings that break the TOA mirror); otherwise rotation-grid starts (and for
+    the joint method the linear AOA start).
+    """
+    if method == JOINT_METHOD and not np.any(lik.bw):
+        # every bearing is gated out (too noisy): the likelihood is TOA-only's, so are the starts,
+        # and the joint method gives exactly the TOA-only answer
+        return _convex_answer("sdr_toa", Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise, constraints, lik)
+    if method == JOINT_METHOD:
+        j = joint_cwls(w, noise)
+        if _quick(True, j.path, w, noise):
+            return j.estimate, j.certificate, j.path, []
+        R0, t0 = linear_aoa_start(w)
+        return j.estimate, j.certificate, j.path, [Pose(R0, t0), *grid_starts_toa(lik, top=GRID_STARTS_JOINT)]
+    extra: list[Pose] = []
+    fast = None
+    if method == "sdr_toa_aoa" and constraints == "tight":
+        fast = fast_sdr(method, w, noise, validated=True)  # solve_window validated w
+    elif method != "sdr_toa_aoa":
+        # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
+        # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP
+        # in few: measured 31.9 -> 28.0 ms median per s3 window without it.
+        extra = grid_starts_toa(lik, top=GRID_STARTS_TOA)
+    if fast is not None and fast.estimate is not None:
+        if method == "sdr_toa_aoa" and not _quick(True, "certified", w, noise):
+            extra = grid_starts_toa(lik, top=GRID_STARTS_JOINT)
+        return fast.estimate, fast.certificate, "certified", extra
+    e = estimate(method, w, noise, constraints)
+    cert = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan"))
+    if method == "sdr_toa_aoa" and not extra:
+        extra = grid_starts_toa(lik, top=GRID_STARTS_JOINT)
+    return e, cert, "sdp", extra
+
+
+def solve_window(
+    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True
+) -> WindowResult:
+    """Estimate the pose of one window and attach a covariance, a certificate and a status.
+
+    Args:
+        method: one of :data:`PIPELINE_METHODS`.
+        w: the window.
+        noise: the noise model (ranges and bearings).
+        constraints: SDP constraint set of the ``sdr_*`` methods ("tight" or "paper";
+            the fast certified path is used with "tight" only).
+        refine: run the ML refinement and the ambiguity search (the raw answer stays in ``sdr``).
+
+    Raises:
+        ValueError: unknown method or an invalid window (see ``validate_window``).
+    """
+    if method not in PIPELINE_METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {PIPELINE_METHODS}")
+    t0 = time.perf_counter()
+    with_bearings = method in BEARING_METHODS
+    validate_window(w, 6, need_bearings=with_bearings)
+    L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
+    lik = Likelihood(w, noise, with_bearings)
+    if not refine:
+        if method == JOINT_METHOD:
+            j = joint_cwls(w, noise)
+            e, cert, path = j.estimate, j.certificate, j.path
+        else:
+            e = estimate(method, w, noise, constraints)
+            cert, path = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan")), "sdp"
+        pose = Pose(e.R, e.t_m)
+        _, _, F = lik.evaluate(pose.R, pose.t_m)
+        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False)
+    e, cert, path, extra = _convex_answer(method, w, noise, constraints, lik)
+    quick = _quick(with_bearings, path, w, noise)
+    cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
+    best = cands.best
+    obs = observability(best.fisher_left, L_m)
+    laplace = None
+    if obs.observable and not cands.ambiguous:
+        # the outer (4-sigma) ring for range-only likelihoods only (bearings absent or all gated out): with
+        # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
+        toa_only = not lik.with_bearings or not np.any(lik.bw)
+        laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
+    prof = None
+    if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
+        # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
+        prof = profile_covariance(lik, best, laplace)
+    return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
+                   obs=obs, laplace=laplace, prof=prof)
+
+
+def _laplace_message(check: LaplaceCheck) -> str:
+    k = check.k_failed
+    ratio = check.ratio if k == LAPLACE_K else check.ratio_outer
+    pred = 0.5 * k**2
+    return (f"Laplace check failed: a {k:g}-sigma profile probe rises {ratio * pred:.2f} nats where the"
+            f" CRLB's Gaussian predicts {pred:g} (ratio {ratio:.2f}); {len(check.flat)} flat probe points")
+
+
+def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
+            cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
+            obs: Observability | None = None, laplace: LaplaceCheck | None = None,
+            prof: tuple[np.ndarray, float] | None = None) -> WindowResult:
+    obs = obs or observability(fisher_left, L_m)
+    bound = _bound_from_fisher(pose, fisher_left, obs.observable)
+    gap = cands.gap_nats if cands is not None else float("inf")
+    status, message, candidates, inflation = "ok", "", (), float("nan")
+    if not obs.observable:
+        status = "unobservable"
+        message = f"Fisher information (length-scaled) rank {obs.rank}/6, condition {obs.cond:.2e}"
+        cov = _vague_covariance(fisher_left)
+    elif cands is not None and cands.ambiguous:
+        keep = sum(1 for m in cands.minima if m.nll - cands.best.nll < AMBIGUITY_NATS)
+        status = "ambiguous"
+        message = (f"{keep} likelihood minima or valley points within {AMBIGUITY_NATS} nats"
+                   f" (second-best gap {gap:.3g} nats)")
+        candidates = tuple(m.pose for m in cands.minima[:keep])
+        cov = _mixture_covariance(cands, keep)
+    elif cands is not None and laplace is not None and not laplace.valid:
+        status, message = "ambiguous", _laplace_message(laplace)
+        points = Candidates((cands.best, *laplace.flat))
+        candidates = tuple(m.pose for m in points.minima)
+        cov = _mixture_covariance(points, len(points.minima))
+    elif prof is not None:
+        cov, inflation = _ros_order(prof[0]), prof[1]
+    else:
+        cov, inflation = ros_covariance(bound), 1.0
+    ratio = laplace.ratio if laplace is not None else float("nan")
+    ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
+    return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
+                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation)

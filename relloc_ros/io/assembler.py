@@ -1,0 +1,458 @@
+"""Turn asynchronous range, bearing and twist samples into measurement windows (no ROS).
+
+The estimator node and the offline bag evaluation feed the same assembler, so a
+live run and a replayed bag give the same windows. Stamps are integer
+nanoseconds (``header.stamp`` as ``sec * 10**9 + nanosec``); vectors are plain
+sequences of floats or numpy arrays.
+
+Usage::
+
+    asm = SampleAssembler(AssemblerConfig(window_size=25, need_bearing=True,
+                                          p1_initial_m=(15, 40, 45), p2_initial_m=(0, 0, 0)))
+    asm.add_twist1(stamp_ns, v1_global_mps)     # UAV 1 velocity, global frame
+    asm.add_twist2(stamp_ns, v2_local_mps)      # UAV 2 velocity, its local frame
+    asm.add_range(stamp_ns, d_m, min_range_m=0.1, max_range_m=200.0)
+    asm.add_bearing(stamp_ns, u)                # unit vector UAV 1 -> UAV 2 in UAV 2's axes
+    while (w := asm.pop_window()) is not None:  # a StampedWindow (a scenario.Window)
+        ...
+    asm.rejections                              # {"duplicate_stamp": 2, ...}
+
+Rules:
+
+- Dead reckoning (per UAV, from its twists alone): the first accepted twist of
+  a UAV is at its initial position; each later twist at stamp ``s`` is at
+  ``p_prev + v_prev (s - s_prev)``: ``p_{n+1} = p_n + v_n dt`` with ``v_n`` the
+  twist of sample n. A lost range does not break the track.
+- A sample is a range at stamp ``s`` with a twist of each UAV (and, when
+  ``need_bearing``, a bearing) whose stamps lie within ``sync_tolerance_ns`` of
+  ``s`` (the nearest is taken). Its positions are the dead-reckoned positions
+  at the matched twists, carried to ``s`` with their velocity (exact when the
+  stamps are equal, as from the simulator).
+- A range waits until every stream it needs has a match or has moved past its
+  stamp (streams are in order, so the nearest stamp is then known); then it is
+  accepted or rejected (``range_without_twist``, ``missing_bearing``). This only
+  looks at stamps' order, never at their pace, so a bag replayed at any speed
+  gives the same samples. A stream that stops (a dead driver) cannot hold
+  samples forever: once more than ``max_waiting`` ranges wait, the oldest is
+  decided with what is there; ``match_timeout_ns`` > 0 also decides a range once
+  a range that much newer (in stamp time) arrived (off by default: under fast
+  replay stamp time runs ahead of delivery). Samples come out in stamp order.
+  :meth:`flush` decides every waiting range at the end of a recording.
+- Windows: ``window_size`` consecutive accepted samples; the next window starts
+  ``window_stride`` samples later (= window_size: disjoint batches; 1: sliding).
+
+Rejection reasons (keys of :attr:`SampleAssembler.rejections`, see ``REASONS``):
+``nonfinite`` (NaN or inf anywhere in a message), ``range_nonpositive``,
+``range_outside_limits`` (outside the message's [min_range, max_range]; limits
+apply only when ``max_range > min_range >= 0`` and both are finite),
+``bearing_not_unit`` (| |u| - 1 | > ``bearing_unit_tol``; accepted bearings
+are renormalised), ``bearing_wrong_frame`` (``expected_bearing_frame`` set and
+the frame differs), ``duplicate_stamp`` and ``out_of_order_stamp`` (per stream),
+``range_without_twist``, ``missing_bearing``. Every rejection is also reported
+to the optional ``on_reject(Rejection)`` callback (the node logs it, throttled).
+Nothing that was good is dropped because something else was bad."""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from relloc_ros.core.types import NS_PER_S, Window
+
+__all__ = [
+    "config_from_params",
+    "AssemblerConfig",
+    "AssemblerError",
+    "Rejection",
+    "SampleAssembler",
+    "StampedWindow",
+    "REASONS",
+    "STREAMS",
+]
+
+
+STREAMS = ("range", "bearing", "twist1", "twist2")
+
+REASONS = (
+    "nonfinite",
+    "range_nonpositive",
+    "range_outside_limits",
+    "bearing_not_unit",
+    "bearing_wrong_frame",
+    "duplicate_stamp",
+    "out_of_order_stamp",
+    "range_without_twist",
+    "missing_bearing",
+)
+
+class AssemblerError(ValueError):
+    """An invalid assembler configuration (the message names the value)."""
+
+@dataclass(frozen=True)
+class AssemblerConfig:
+    """How samples are matched, checked and cut into windows.
+
+    Attributes:
+        window_size: samples per window (>= 6, the estimators' minimum).
+        window_stride: samples between window starts; 0 means ``window_size``.
+        need_bearing: a sample needs a bearing (the AOA methods).
+        p1_initial_m: UAV 1's position (global frame, m) at its first twist.
+        p2_initial_m: UAV 2's position (its local frame, m) at its first twist.
+        sync_tolerance_ns: max stamp difference between a range and its twists / bearing.
+        match_timeout_ns: if > 0, decide a waiting range once a range this much newer (stamp time) arrived.
+        max_waiting: decide the oldest waiting range once more than this many wait.
+        bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
+        expected_bearing_frame: required ``frame_id`` of bearings ("" = any).
+        history: samples of each stream kept for matching (bounds memory).
+    """
+
+    window_size: int = 25
+    window_stride: int = 0
+    need_bearing: bool = False
+    p1_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
+    p2_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
+    sync_tolerance_ns: int = 20_000_000
+    match_timeout_ns: int = 0
+    max_waiting: int = 200
+    bearing_unit_tol: float = 1e-3
+    expected_bearing_frame: str = ""
+    history: int = 2000
+
+    def __post_init__(self) -> None:
+        if int(self.window_size) != self.window_size or self.window_size < 6:
+            raise AssemblerError(f"window_size must be an integer >= 6, got {self.window_size!r}")
+        if int(self.window_stride) != self.window_stride or self.window_stride < 0:
+            raise AssemblerError(f"window_stride must be an integer >= 0 (0 = window_size), got {self.window_stride!r}")
+        for name in ("p1_initial_m", "p2_initial_m"):
+            p = np.asarray(getattr(self, name), dtype=float)
+            if p.shape != (3,) or not np.all(np.isfinite(p)):
+                raise AssemblerError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
+        if not self.sync_tolerance_ns >= 0:
+            raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {self.sync_tolerance_ns!r}")
+        if not self.match_timeout_ns >= 0:
+            raise AssemblerError(f"match_timeout_ns must be >= 0 (0 = off), got {self.match_timeout_ns!r}")
+        if int(self.max_waiting) != self.max_waiting or self.max_waiting < 1:
+            raise AssemblerError(f"max_waiting must be an integer >= 1, got {self.max_waiting!r}")
+        if not (np.isfinite(self.bearing_unit_tol) and 0 < self.bearing_unit_tol < 1):
+            raise AssemblerError(f"bearing_unit_tol must be in (0, 1), got {self.bearing_unit_tol!r}")
+        if self.history < 2:
+            raise AssemblerError(f"history must be >= 2, got {self.history!r}")
+
+    @property
+    def stride(self) -> int:
+        """The effective stride (``window_size`` when ``window_stride`` is 0)."""
+        return int(self.window_stride) or int(self.window_size)
+
+@dataclass(frozen=True)
+class Rejection:
+    """One rejected input: which stream, why, its stamp and a human-readable detail."""
+
+    stream: str
+    reason: str
+    stamp_ns: int
+    detail: str
+
+@dataclass(frozen=True)
+class StampedWindow(Window):
+    """A :class:`~relloc_ros.core.types.Window` that also keeps the exact integer stamps (ns)."""
+
+    stamps_ns: np.ndarray | None = None
+
+    @property
+    def last_stamp_ns(self) -> int:
+        """Stamp of the window's last sample (ns): the stamp of the published pose."""
+        return int(self.stamps_ns[-1])
+
+@dataclass
+class _Track:
+    """Dead-reckoned twist stream: stamps, positions at the stamps, velocities."""
+
+    p0_m: np.ndarray
+    stamps: list[int] = field(default_factory=list)
+    p_m: list[np.ndarray] = field(default_factory=list)
+    v_mps: list[np.ndarray] = field(default_factory=list)
+
+    def append(self, stamp_ns: int, v_mps: np.ndarray) -> None:
+        if self.stamps:
+            dt_s = (stamp_ns - self.stamps[-1]) / NS_PER_S
+            p = self.p_m[-1] + self.v_mps[-1] * dt_s
+        else:
+            p = self.p0_m.copy()
+        self.stamps.append(stamp_ns)
+        self.p_m.append(p)
+        self.v_mps.append(v_mps)
+
+    def position_m(self, i: int, stamp_ns: int) -> np.ndarray:
+        return self.p_m[i] + self.v_mps[i] * ((stamp_ns - self.stamps[i]) / NS_PER_S)
+
+    def prune(self, keep: int) -> None:
+        if len(self.stamps) > keep:
+            k = len(self.stamps) - keep
+            del self.stamps[:k], self.p_m[:k], self.v_mps[:k]
+
+@dataclass
+class _Sample:
+    stamp_ns: int
+    p1_m: np.ndarray
+    p2_m: np.ndarray
+    d_m: float
+    u: np.ndarray | None
+
+def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
+    """Index of the stamp nearest ``stamp_ns`` within ``tol_ns``, or None."""
+    i = bisect.bisect_left(stamps, stamp_ns)
+    best = None
+    for j in (i - 1, i):
+        if 0 <= j < len(stamps) and abs(stamps[j] - stamp_ns) <= tol_ns:
+            if best is None or abs(stamps[j] - stamp_ns) < abs(stamps[best] - stamp_ns):
+                best = j
+    return best
+
+def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
+    """``x`` as a float (3,) array, or None when it is not 3 finite numbers."""
+    try:
+        a = np.asarray(x, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        return None
+    return a
+
+class SampleAssembler:
+    """Match, check, dead-reckon and window the four input streams (see the module docstring).
+
+    Attributes:
+        config: the :class:`AssemblerConfig`.
+        rejections: count of rejected inputs by reason (only reasons that occurred).
+        accepted: number of accepted samples so far.
+        received: number of add_* calls per stream.
+    """
+
+    def __init__(self, config: AssemblerConfig | None = None, on_reject: Callable[[Rejection], None] | None = None):
+        self.config = config or AssemblerConfig()
+        self.on_reject = on_reject
+        self.rejections: dict[str, int] = {}
+        self.accepted = 0
+        self.received: dict[str, int] = dict.fromkeys(STREAMS, 0)
+        self._tw1 = _Track(np.asarray(self.config.p1_initial_m, float))
+        self._tw2 = _Track(np.asarray(self.config.p2_initial_m, float))
+        self._bearing_stamps: list[int] = []
+        self._bearings: list[np.ndarray] = []
+        self._last_stamp: dict[str, int | None] = dict.fromkeys(STREAMS, None)
+        self._pending: deque[tuple[int, float]] = deque()
+        self._samples: deque[_Sample] = deque()
+        self._skip = 0
+
+    # ------------------------------------------------------------------ inputs
+    def add_range(
+        self, stamp_ns: int, d_m: float, min_range_m: float = 0.0, max_range_m: float = 0.0
+    ) -> str | None:
+        """Add a range (m) measured at ``stamp_ns``; returns the rejection reason or None.
+
+        ``min_range_m`` / ``max_range_m`` are the message's limits (ignored unless
+        ``max_range_m > min_range_m >= 0``, both finite).
+        """
+        self.received["range"] += 1
+        stamp_ns = int(stamp_ns)
+        try:
+            d = float(d_m)
+        except (TypeError, ValueError):
+            d = float("nan")
+        if not np.isfinite(d):
+            return self._reject("range", "nonfinite", stamp_ns, f"range {d_m!r} is not finite")
+        if d <= 0:
+            return self._reject("range", "range_nonpositive", stamp_ns, f"range {d:.6g} m <= 0")
+        lo, hi = float(min_range_m), float(max_range_m)
+        if np.isfinite(lo) and np.isfinite(hi) and hi > lo >= 0 and not lo <= d <= hi:
+            return self._reject(
+                "range", "range_outside_limits", stamp_ns, f"range {d:.6g} m outside [{lo:.6g}, {hi:.6g}] m"
+            )
+        bad = self._check_order("range", stamp_ns)
+        if bad:
+            return bad
+        self._pending.append((stamp_ns, d))
+        self._resolve()
+        return None
+
+    def add_bearing(self, stamp_ns: int, u: Sequence[float] | np.ndarray, frame_id: str | None = None) -> str | None:
+        """Add a bearing (unit vector UAV 1 -> UAV 2 in UAV 2's axes); returns the rejection reason or None."""
+        self.received["bearing"] += 1
+        stamp_ns = int(stamp_ns)
+        a = _vec3(u)
+        if a is None:
+            return self._reject("bearing", "nonfinite", stamp_ns, f"bearing {u!r} is not 3 finite numbers")
+        norm = float(np.linalg.norm(a))
+        if abs(norm - 1.0) > self.config.bearing_unit_tol:
+            return self._reject(
+                "bearing", "bearing_not_unit", stamp_ns,
+                f"bearing norm {norm:.6g}, tolerance {self.config.bearing_unit_tol:.3g}",
+            )
+        want = self.config.expected_bearing_frame
+        if want and frame_id is not None and frame_id != want:
+            return self._reject("bearing", "bearing_wrong_frame", stamp_ns, f"frame_id {frame_id!r}, expected {want!r}")
+        bad = self._check_order("bearing", stamp_ns)
+        if bad:
+            return bad
+        self._bearing_stamps.append(stamp_ns)
+        self._bearings.append(a / norm)
+        self._resolve()
+        return None
+
+    def add_twist1(self, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
+        """Add UAV 1's velocity (global frame, m/s); returns the rejection reason or None."""
+        return self._add_twist("twist1", self._tw1, stamp_ns, v_mps)
+
+    def add_twist2(self, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
+        """Add UAV 2's velocity (its local frame, m/s); returns the rejection reason or None."""
+        return self._add_twist("twist2", self._tw2, stamp_ns, v_mps)
+
+    # ----------------------------------------------------------------- outputs
+    def pop_window(self) -> StampedWindow | None:
+        """The next complete window, or None; advances by the stride."""
+        n = self.config.window_size
+        if len(self._samples) < n:
+            return None
+        s = list(self._samples)[:n]
+        stamps_ns = np.array([x.stamp_ns for x in s], dtype=np.int64)
+        u = np.array([x.u for x in s]) if self.config.need_bearing else None
+        w = StampedWindow(
+            p1_m=np.array([x.p1_m for x in s]),
+            p2_m=np.array([x.p2_m for x in s]),
+            d_m=np.array([x.d_m for x in s]),
+            u=u,
+            stamps_s=stamps_ns.astype(float) / NS_PER_S,
+            stamps_ns=stamps_ns,
+        )
+        drop = min(self.config.stride, len(self._samples))
+        for _ in range(drop):
+            self._samples.popleft()
+        self._skip = self.config.stride - drop
+        return w
+
+    def flush(self) -> None:
+        """Decide every waiting range now (end of a recording): match what is there, reject the rest."""
+        self._resolve(final=True)
+
+    @property
+    def pending(self) -> int:
+        """Ranges still waiting for their twists / bearing."""
+        return len(self._pending)
+
+    @property
+    def buffered(self) -> int:
+        """Accepted samples not yet handed out in a window."""
+        return len(self._samples)
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejections.values())
+
+    # ---------------------------------------------------------------- internal
+    def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:
+        self.rejections[reason] = self.rejections.get(reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(Rejection(stream, reason, stamp_ns, detail))
+        return reason
+
+    def _check_order(self, stream: str, stamp_ns: int) -> str | None:
+        last = self._last_stamp[stream]
+        if last is not None and stamp_ns == last:
+            return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
+        if last is not None and stamp_ns < last:
+            return self._reject(
+                stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns before previous {last} ns"
+            )
+        self._last_stamp[stream] = stamp_ns
+        return None
+
+    def _add_twist(self, stream: str, track: _Track, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
+        self.received[stream] += 1
+        stamp_ns = int(stamp_ns)
+        v = _vec3(v_mps)
+        if v is None:
+            return self._reject(stream, "nonfinite", stamp_ns, f"{stream} velocity {v_mps!r} is not 3 finite numbers")
+        bad = self._check_order(stream, stamp_ns)
+        if bad:
+            return bad
+        track.append(stamp_ns, v)
+        self._resolve()
+        return None
+
+    def _decide(self, stamps: list[int], stamp_ns: int, final: bool, timed_out: bool) -> tuple[str, int | None]:
+        """('match', i), ('wait', None) or ('miss', None) for one stream.
+
+        Streams are in stamp order, so once a stamp >= ``stamp_ns`` has arrived the nearest one is known.
+        """
+        if (stamps and stamps[-1] >= stamp_ns) or final or timed_out:
+            i = _nearest(stamps, stamp_ns, self.config.sync_tolerance_ns)
+            return ("miss", None) if i is None else ("match", i)
+        return "wait", None
+
+    def _resolve(self, final: bool = False) -> None:
+        newest = self._last_stamp["range"]
+        while self._pending:
+            stamp_ns, d = self._pending[0]
+            timeout = self.config.match_timeout_ns
+            timed_out = len(self._pending) > self.config.max_waiting or (
+                timeout > 0 and newest is not None and newest - stamp_ns > timeout
+            )
+            k1, i1 = self._decide(self._tw1.stamps, stamp_ns, final, timed_out)
+            k2, i2 = self._decide(self._tw2.stamps, stamp_ns, final, timed_out)
+            kb, ib = "match", None
+            if self.config.need_bearing:
+                kb, ib = self._decide(self._bearing_stamps, stamp_ns, final, timed_out)
+            if "miss" in (k1, k2):
+                self._pending.popleft()
+                which = " and ".join(n for n, k in (("UAV 1", k1), ("UAV 2", k2)) if k == "miss")
+                self._reject("range", "range_without_twist", stamp_ns, f"range at {stamp_ns} ns has no {which} twist")
+                continue
+            if kb == "miss":
+                self._pending.popleft()
+                self._reject("range", "missing_bearing", stamp_ns, f"range at {stamp_ns} ns has no bearing")
+                continue
+            if "wait" in (k1, k2, kb):
+                break
+            self._pending.popleft()
+            u = self._bearings[ib] if ib is not None else None
+            p1, p2 = self._tw1.position_m(i1, stamp_ns), self._tw2.position_m(i2, stamp_ns)
+            self._accept(_Sample(stamp_ns, p1, p2, d, u))
+        self._prune()
+
+    def _accept(self, s: _Sample) -> None:
+        self.accepted += 1
+        if self._skip > 0:
+            self._skip -= 1
+            return
+        self._samples.append(s)
+
+    def _prune(self) -> None:
+        keep = self.config.history
+        self._tw1.prune(keep)
+        self._tw2.prune(keep)
+        if len(self._bearing_stamps) > keep:
+            k = len(self._bearing_stamps) - keep
+            del self._bearing_stamps[:k], self._bearings[:k]
+
+def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> AssemblerConfig:
+    """The assembler configuration from the estimator node's parameter names (seconds, metres).
+
+    Shared by the estimator node and the offline bag evaluation so they cannot drift.
+    """
+    return AssemblerConfig(
+        window_size=int(params["window_size"]),
+        window_stride=int(params["window_stride"]),
+        need_bearing=need_bearing,
+        p1_initial_m=tuple(float(x) for x in params["p1_initial_m"]),
+        p2_initial_m=tuple(float(x) for x in params["p2_initial_m"]),
+        sync_tolerance_ns=int(round(float(params["sync_tolerance_s"]) * NS_PER_S)),
+        match_timeout_ns=int(round(float(params["match_timeout_s"]) * NS_PER_S)),
+        max_waiting=int(params["max_waiting_ranges"]),
+        bearing_unit_tol=float(params["bearing_unit_tolerance"]),
+        expected_bearing_frame=str(params["bearing_frame"]),
+    )

@@ -1,0 +1,417 @@
+"""Odometry input: per-UAV pose tracks (nav_msgs/Odometry poses), matched to ranges, with an uncertainty model.
+
+Each UAV publishes its pose in its own odometry frame (REP-105 ``odom``: gravity-aligned, z up). The
+estimator needs, for every range, both UAVs' positions and attitudes at the range's stamp:
+:class:`OdomTrack` keeps one UAV's stamped poses and interpolates them (position linearly, attitude by
+quaternion slerp) between the two poses that bracket the stamp, provided the nearer one is within
+``sync_tolerance_ns`` (no extrapolation beyond the ends but for that tolerance).
+:class:`OdomAssembler` pairs ranges with both tracks and cuts windows of :class:`OdomWindow`.
+
+Odometry is not exact, and its error within a window is what limits the accuracy on slow ground robots.
+The estimated transform absorbs a constant offset, so what matters is each sample's position error
+*relative to the window's anchor* (its middle sample), and it is correlated from sample to sample (a
+scale error is one number per window). Two sources, in this order:
+
+* the messages' pose covariance when filled (``diag > 0``): ``|Sigma_n - Sigma_anchor|`` (the covariance the
+  odometry accumulated between the two stamps, clipped to PSD), kept in :class:`OdomWindow` and added
+  to each range's variance projected on its direction;
+* else :class:`OdomErrorModel`: per UAV and window a distance scale error ``k`` and a heading drift rate
+  ``w`` with Gaussian priors, estimated with the pose by :func:`relloc_ros.estimation.dof4.solve_window_4dof` and
+  marginalised out of its covariance, plus an independent per-sample floor.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from relloc_ros.core.types import NS_PER_S
+from relloc_ros.io.assembler import AssemblerError, Rejection, StampedWindow
+
+__all__ = [
+    "OdomErrorModel",
+    "OdomWindow",
+    "OdomTrack",
+    "OdomAssembler",
+    "OdomAssemblerConfig",
+    "ODOM_REASONS",
+    "slerp_xyzw",
+    "matrix_xyzw",
+    "yaw_of",
+    "rot_z",
+]
+
+ODOM_REASONS = (
+    "nonfinite",
+    "range_nonpositive",
+    "range_outside_limits",
+    "quaternion_not_unit",
+    "duplicate_stamp",
+    "out_of_order_stamp",
+    "range_without_odom",
+    "bearing_not_unit",
+    "missing_bearing",
+)
+QUAT_UNIT_TOL = 1e-3
+
+
+def rot_z(yaw_rad: float) -> np.ndarray:
+    """Rotation about z by ``yaw_rad``."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def yaw_of(R: np.ndarray) -> np.ndarray | float:
+    """Yaw (rad) of a rotation or a stack of rotations: ``atan2(R[1, 0], R[0, 0])``."""
+    R = np.asarray(R, float)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def matrix_xyzw(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``(x, y, z, w)`` (no validation: the assembler checked it)."""
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def slerp_xyzw(qa: np.ndarray, qb: np.ndarray, f: float) -> np.ndarray:
+    """Spherical interpolation between unit quaternions ``(x, y, z, w)`` at fraction ``f`` in [0, 1]."""
+    qa, qb = np.asarray(qa, float), np.asarray(qb, float)
+    dot = float(qa @ qb)
+    if dot < 0:
+        qb, dot = -qb, -dot
+    if dot > 0.9995:
+        q = qa + f * (qb - qa)
+        return q / np.linalg.norm(q)
+    th = np.arccos(min(dot, 1.0))
+    return (np.sin((1 - f) * th) * qa + np.sin(f * th) * qb) / np.sin(th)
+
+
+@dataclass(frozen=True)
+class OdomErrorModel:
+    """Odometry error within one window (see the module docstring): per UAV one scale and one heading-drift error.
+
+    Attributes:
+        scale_error: std of the relative error of the distance travelled (0.1 = 10 %).
+        heading_drift_rad_per_s: std of the heading drift rate (rad/s) turning the displacement.
+        floor_std_m: independent per-sample position std (m): jitter, quantisation, unmodelled slip.
+        scale_mean: prior mean of the scale error (a known calibration: -0.09 when the odometry over-reads
+            distances by 10 %, i.e. true = odometry / 1.1); 0 = unbiased odometry.
+    """
+
+    scale_error: float = 0.05
+    heading_drift_rad_per_s: float = 0.0035
+    floor_std_m: float = 0.02
+    scale_mean: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("scale_error", "heading_drift_rad_per_s", "floor_std_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"OdomErrorModel.{name} must be finite and >= 0, got {v!r}")
+        if not (np.isfinite(self.scale_mean) and -0.5 < self.scale_mean < 0.5):
+            raise ValueError(f"OdomErrorModel.scale_mean must be in (-0.5, 0.5), got {self.scale_mean!r}")
+
+
+@dataclass(frozen=True)
+class OdomWindow(StampedWindow):
+    """A window with odometry: positions ``p1_m`` / ``p2_m`` in each UAV's odometry frame, and more.
+
+    Attributes:
+        R1: (N, 3, 3) UAV 1's body attitude in its odometry frame.
+        R2: (N, 3, 3) UAV 2's body attitude in its odometry frame.
+        cov1_m2: (N, 3, 3) UAV 1's position covariance relative to the window's anchor (its frame), or None.
+        cov2_m2: (N, 3, 3) the same for UAV 2 (in UAV 2's odometry frame), or None.
+    """
+
+    R1: np.ndarray | None = None
+    R2: np.ndarray | None = None
+    cov1_m2: np.ndarray | None = None
+    cov2_m2: np.ndarray | None = None
+
+
+@dataclass
+class OdomTrack:
+    """One UAV's stamped odometry poses (ascending stamps), interpolated at range stamps."""
+
+    stamps: list[int] = field(default_factory=list)
+    p_m: list[np.ndarray] = field(default_factory=list)
+    q_xyzw: list[np.ndarray] = field(default_factory=list)
+    cov_m2: list[np.ndarray | None] = field(default_factory=list)
+
+    def append(self, stamp_ns: int, p_m: np.ndarray, q_xyzw: np.ndarray, cov_m2: np.ndarray | None) -> None:
+        """Append a validated pose (the caller checks order, finiteness and the quaternion)."""
+        self.stamps.append(int(stamp_ns))
+        self.p_m.append(np.asarray(p_m, float))
+        self.q_xyzw.append(np.asarray(q_xyzw, float))
+        self.cov_m2.append(cov_m2)
+
+    def at(self, stamp_ns: int, tol_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """Position, attitude matrix and position covariance at ``stamp_ns``, or None when not covered.
+
+        Interpolated between the bracketing poses when the nearer is within ``tol_ns``; at the ends the
+        nearest pose within ``tol_ns`` is taken as it is.
+        """
+        st = self.stamps
+        i = bisect.bisect_left(st, stamp_ns)
+        if i < len(st) and st[i] == stamp_ns:
+            return self.p_m[i], matrix_xyzw(self.q_xyzw[i]), self.cov_m2[i]
+        if 0 < i < len(st):
+            a, b = i - 1, i
+            if min(stamp_ns - st[a], st[b] - stamp_ns) > tol_ns:
+                return None
+            f = (stamp_ns - st[a]) / (st[b] - st[a])
+            p = (1 - f) * self.p_m[a] + f * self.p_m[b]
+            q = slerp_xyzw(self.q_xyzw[a], self.q_xyzw[b], f)
+            ca, cb = self.cov_m2[a], self.cov_m2[b]
+            cov = None if ca is None or cb is None else (1 - f) * ca + f * cb
+            return p, matrix_xyzw(q), cov
+        j = 0 if i == 0 else len(st) - 1
+        if st and abs(st[j] - stamp_ns) <= tol_ns:
+            return self.p_m[j], matrix_xyzw(self.q_xyzw[j]), self.cov_m2[j]
+        return None
+
+    def prune(self, keep: int) -> None:
+        if len(self.stamps) > keep:
+            k = len(self.stamps) - keep
+            del self.stamps[:k], self.p_m[:k], self.q_xyzw[:k], self.cov_m2[:k]
+
+
+@dataclass(frozen=True)
+class OdomAssemblerConfig:
+    """How ranges are matched with both odometry tracks and cut into windows.
+
+    Attributes:
+        window_size: samples per window (>= 6).
+        window_stride: samples between window starts; 0 = ``window_size``.
+        sync_tolerance_ns: max distance (ns) from a range's stamp to the nearer odometry pose.
+        max_waiting: decide the oldest waiting range once more than this many wait.
+        history: odometry poses kept per track.
+        need_bearing: a sample needs a bearing (the nearest within ``sync_tolerance_ns``).
+        bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
+    """
+
+    window_size: int = 200
+    window_stride: int = 0
+    sync_tolerance_ns: int = 60_000_000
+    max_waiting: int = 400
+    history: int = 5000
+    need_bearing: bool = False
+    bearing_unit_tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if int(self.window_size) != self.window_size or self.window_size < 6:
+            raise AssemblerError(f"window_size must be an integer >= 6, got {self.window_size!r}")
+        if int(self.window_stride) != self.window_stride or self.window_stride < 0:
+            raise AssemblerError(f"window_stride must be an integer >= 0, got {self.window_stride!r}")
+        if not self.sync_tolerance_ns >= 0:
+            raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {self.sync_tolerance_ns!r}")
+        if int(self.max_waiting) != self.max_waiting or self.max_waiting < 1:
+            raise AssemblerError(f"max_waiting must be an integer >= 1, got {self.max_waiting!r}")
+
+    @property
+    def stride(self) -> int:
+        """The effective stride."""
+        return int(self.window_stride) or int(self.window_size)
+
+
+def _covariance_from_msg(cov36: Sequence[float] | np.ndarray | None) -> np.ndarray | None:
+    """The 3x3 position block of a row-major 6x6 pose covariance, or None when unfilled (zero diagonal)."""
+    if cov36 is None:
+        return None
+    c = np.asarray(cov36, float).reshape(-1)
+    if c.shape != (36,) or not np.all(np.isfinite(c)):
+        return None
+    P = c.reshape(6, 6)[:3, :3]
+    if np.all(np.diag(P) <= 0):
+        return None
+    return 0.5 * (P + P.T)
+
+
+def _psd(m: np.ndarray) -> np.ndarray:
+    ev, V = np.linalg.eigh(0.5 * (m + m.T))
+    return (V * np.maximum(ev, 0.0)) @ V.T
+
+
+class OdomAssembler:
+    """Match ranges with both UAVs' odometry and window them (see the module docstring).
+
+    Attributes:
+        rejections: counts by reason (:data:`ODOM_REASONS`).
+        accepted: samples accepted.
+    """
+
+    def __init__(self, config: OdomAssemblerConfig | None = None,
+                 on_reject: Callable[[Rejection], None] | None = None) -> None:
+        self.config = config or OdomAssemblerConfig()
+        self.on_reject = on_reject
+        self.rejections: dict[str, int] = {}
+        self.accepted = 0
+        self.tracks = (OdomTrack(), OdomTrack())
+        self._last: dict[str, int | None] = {"range": None, "odom1": None, "odom2": None, "bearing": None}
+        self._bearing_stamps: list[int] = []
+        self._bearings: list[np.ndarray] = []
+        self._pending: deque[tuple[int, float]] = deque()
+        self._samples: deque[tuple] = deque()
+        self._skip = 0
+
+    # ---------------------------------------------------------------- inputs
+    def add_odom(self, uav: int, stamp_ns: int, p_m: Sequence[float], q_xyzw: Sequence[float],
+                 cov36: Sequence[float] | None = None) -> str | None:
+        """Add UAV ``uav`` (1 or 2)'s pose in its odometry frame; returns the rejection reason or None."""
+        stream = f"odom{uav}"
+        stamp_ns = int(stamp_ns)
+        p, q = np.asarray(p_m, float).reshape(-1), np.asarray(q_xyzw, float).reshape(-1)
+        if p.shape != (3,) or q.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+            return self._reject(stream, "nonfinite", stamp_ns, "odometry pose is not finite")
+        nq = float(np.linalg.norm(q))
+        if abs(nq - 1.0) > QUAT_UNIT_TOL:
+            return self._reject(stream, "quaternion_not_unit", stamp_ns, f"|q| = {nq:.6g}")
+        bad = self._order(stream, stamp_ns)
+        if bad:
+            return bad
+        self.tracks[uav - 1].append(stamp_ns, p, q / nq, _covariance_from_msg(cov36))
+        self._resolve()
+        return None
+
+    def add_bearing(self, stamp_ns: int, u: Sequence[float], frame_id: str | None = None) -> str | None:
+        """Add a unit bearing (the frame is given by ``bearing_frame_mode``); returns the rejection reason or None."""
+        del frame_id  # accepted for the estimator node's bearing callback; the mode says which axes
+        stamp_ns = int(stamp_ns)
+        a = np.asarray(u, float).reshape(-1)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            return self._reject("bearing", "nonfinite", stamp_ns, "bearing is not 3 finite numbers")
+        nu = float(np.linalg.norm(a))
+        if abs(nu - 1.0) > self.config.bearing_unit_tol:
+            return self._reject("bearing", "bearing_not_unit", stamp_ns, f"|u| = {nu:.6g}")
+        bad = self._order("bearing", stamp_ns)
+        if bad:
+            return bad
+        self._bearing_stamps.append(stamp_ns)
+        self._bearings.append(a / nu)
+        self._resolve()
+        return None
+
+    def _bearing_at(self, stamp_ns: int) -> np.ndarray | None:
+        st = self._bearing_stamps
+        i = bisect.bisect_left(st, stamp_ns)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(st)), key=lambda j: abs(st[j] - stamp_ns), default=None)
+        if best is None or abs(st[best] - stamp_ns) > self.config.sync_tolerance_ns:
+            return None
+        return self._bearings[best]
+
+    def add_range(self, stamp_ns: int, d_m: float, min_range_m: float = 0.0, max_range_m: float = 0.0) -> str | None:
+        """Add a range (m); returns the rejection reason or None."""
+        stamp_ns = int(stamp_ns)
+        d = float(d_m) if np.isfinite(d_m) else float("nan")
+        if not np.isfinite(d):
+            return self._reject("range", "nonfinite", stamp_ns, f"range {d_m!r} is not finite")
+        if d <= 0:
+            return self._reject("range", "range_nonpositive", stamp_ns, f"range {d:.6g} m <= 0")
+        lo, hi = float(min_range_m), float(max_range_m)
+        if np.isfinite(lo) and np.isfinite(hi) and hi > lo >= 0 and not lo <= d <= hi:
+            return self._reject("range", "range_outside_limits", stamp_ns, f"range {d:.6g} m outside [{lo}, {hi}]")
+        bad = self._order("range", stamp_ns)
+        if bad:
+            return bad
+        self._pending.append((stamp_ns, d))
+        self._resolve()
+        return None
+
+    def flush(self) -> None:
+        """Decide every waiting range now (end of a recording)."""
+        self._resolve(final=True)
+
+    # --------------------------------------------------------------- outputs
+    def pop_window(self) -> OdomWindow | None:
+        """The next complete window (with the odometry covariances relative to its middle sample), or None."""
+        n = self.config.window_size
+        if len(self._samples) < n:
+            return None
+        s = list(self._samples)[:n]
+        stamps_ns = np.array([x[0] for x in s], dtype=np.int64)
+        stamps_s = (stamps_ns - stamps_ns[0]).astype(float) / NS_PER_S + stamps_ns[0] / NS_PER_S
+        p1, p2 = np.array([x[1] for x in s]), np.array([x[2] for x in s])
+        cov1 = self._window_cov([x[5] for x in s])
+        cov2 = self._window_cov([x[6] for x in s])
+        u = np.array([x[8] for x in s]) if self.config.need_bearing else None
+        w = OdomWindow(p1_m=p1, p2_m=p2, d_m=np.array([x[7] for x in s]), u=u, stamps_s=stamps_s,
+                       stamps_ns=stamps_ns, R1=np.array([x[3] for x in s]), R2=np.array([x[4] for x in s]),
+                       cov1_m2=cov1, cov2_m2=cov2)
+        drop = min(self.config.stride, len(self._samples))
+        for _ in range(drop):
+            self._samples.popleft()
+        self._skip = self.config.stride - drop
+        return w
+
+    @staticmethod
+    def _window_cov(covs: list[np.ndarray | None]) -> np.ndarray | None:
+        """Message covariances relative to the middle sample, or None when any sample has none."""
+        if any(c is None for c in covs):
+            return None
+        a = len(covs) // 2
+        return np.array([_psd(c - covs[a]) if i >= a else _psd(covs[a] - c) for i, c in enumerate(covs)])
+
+    @property
+    def pending(self) -> int:
+        """Ranges waiting for odometry."""
+        return len(self._pending)
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejections.values())
+
+    # -------------------------------------------------------------- internal
+    def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:
+        self.rejections[reason] = self.rejections.get(reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(Rejection(stream, reason, stamp_ns, detail))
+        return reason
+
+    def _order(self, stream: str, stamp_ns: int) -> str | None:
+        last = self._last[stream]
+        if last is not None and stamp_ns == last:
+            return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
+        if last is not None and stamp_ns < last:
+            return self._reject(stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp before {last} ns")
+        self._last[stream] = stamp_ns
+        return None
+
+    def _resolve(self, final: bool = False) -> None:
+        tol = self.config.sync_tolerance_ns
+        while self._pending:
+            stamp_ns, d = self._pending[0]
+            timed_out = len(self._pending) > self.config.max_waiting
+            ready = all(t.stamps and t.stamps[-1] >= stamp_ns for t in self.tracks)
+            if self.config.need_bearing:
+                ready = ready and bool(self._bearing_stamps) and self._bearing_stamps[-1] >= stamp_ns
+            if not (ready or final or timed_out):
+                break
+            self._pending.popleft()
+            a, b = self.tracks[0].at(stamp_ns, tol), self.tracks[1].at(stamp_ns, tol)
+            if a is None or b is None:
+                which = " and ".join(n for n, x in (("UAV 1", a), ("UAV 2", b)) if x is None)
+                self._reject("range", "range_without_odom", stamp_ns, f"range at {stamp_ns} ns has no {which} odometry")
+                continue
+            u = self._bearing_at(stamp_ns) if self.config.need_bearing else None
+            if self.config.need_bearing and u is None:
+                self._reject("range", "missing_bearing", stamp_ns, f"range at {stamp_ns} ns has no bearing")
+                continue
+            self.accepted += 1
+            if self._skip > 0:
+                self._skip -= 1
+                continue
+            self._samples.append((stamp_ns, a[0], b[0], a[1], b[1], a[2], b[2], d, u))
+        for t in self.tracks:
+            t.prune(self.config.history)
+        if len(self._bearing_stamps) > self.config.history:
+            k = len(self._bearing_stamps) - self.config.history
+            del self._bearing_stamps[:k], self._bearings[:k]

@@ -1,0 +1,158 @@
+"""Compiled (numba) twin of the 4-DoF Levenberg-Marquardt (:func:`relloc_ros.estimation.dof4.lm_4dof`).
+
+:func:`lm4` runs the same iteration as the numpy :func:`relloc_ros.estimation.dof4.lm_4dof` (Fisher scoring, the
+damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step, /10 (floor 1e-9) on an
+accepted one, stop when the Newton decrement ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``,
+when the damping exceeds 1e8, or after ``max_iter``) on the model of :class:`relloc_ros.estimation.dof4.Likelihood4`
+(yaw, t, optional bias, optional odometry scale / drift parameters, Gaussian priors), in compiled loops
+over the samples. The numpy code stays the reference; without numba (or with ``RELLOC_ROS_NO_NUMBA=1``)
+:data:`AVAILABLE` is False and it runs instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.linalg import cho_solve, cholesky
+
+__all__ = ["lm4", "lm4_batch", "warm_up"]
+
+
+@kernel
+def _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo):  # pragma: no cover - compiled
+    """NLL, gradient and Fisher information of the 4-DoF range model (priors included)."""
+    p = x.shape[0]
+    c, s = np.cos(x[0]), np.sin(x[0])
+    nb = 5 if bias else 4
+    b = x[4] if bias else 0.0
+    k1 = w1 = k2 = w2 = 0.0
+    if nuis:
+        k1, w1, k2, w2 = x[nb], x[nb + 1], x[nb + 2], x[nb + 3]
+    f = 0.0
+    g = np.zeros(p)
+    F = np.zeros((p, p))
+    J = np.zeros(p)
+    for n in range(d.shape[0]):
+        a1x = q1[n, 0] + k1 * D1[n, 0] + w1 * E1[n, 0]
+        a1y = q1[n, 1] + k1 * D1[n, 1] + w1 * E1[n, 1]
+        a1z = q1[n, 2] + k1 * D1[n, 2] + w1 * E1[n, 2]
+        a2x = q2[n, 0] + k2 * D2[n, 0] + w2 * E2[n, 0]
+        a2y = q2[n, 1] + k2 * D2[n, 1] + w2 * E2[n, 1]
+        a2z = q2[n, 2] + k2 * D2[n, 2] + w2 * E2[n, 2]
+        r0, r1 = c * a2x - s * a2y, s * a2x + c * a2y
+        g0, g1, g2 = r0 + x[1] - a1x, r1 + x[2] - a1y, a2z + x[3] - a1z
+        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        h0, h1, h2 = g0 / r, g1 / r, g2 / r
+        J[0] = h1 * r0 - h0 * r1
+        J[1], J[2], J[3] = h0, h1, h2
+        if bias:
+            J[4] = 1.0
+        if nuis:
+            J[nb] = -(h0 * D1[n, 0] + h1 * D1[n, 1] + h2 * D1[n, 2])
+            J[nb + 1] = -(h0 * E1[n, 0] + h1 * E1[n, 1] + h2 * E1[n, 2])
+            J[nb + 2] = (h0 * (c * D2[n, 0] - s * D2[n, 1]) + h1 * (s * D2[n, 0] + c * D2[n, 1])
+                         + h2 * D2[n, 2])
+            J[nb + 3] = (h0 * (c * E2[n, 0] - s * E2[n, 1]) + h1 * (s * E2[n, 0] + c * E2[n, 1])
+                         + h2 * E2[n, 2])
+        e = d[n] - r - b
+        we = wv[n] * e
+        f += 0.5 * e * we
+        for i in range(p):
+            g[i] -= J[i] * we
+            wi = wv[n] * J[i]
+            for j in range(i + 1):
+                F[i, j] += wi * J[j]
+    for i in range(p):
+        for j in range(i):
+            F[j, i] = F[i, j]
+    for k in range(pidx.shape[0]):
+        i = pidx[k]
+        dz = x[i] - pmean[k]
+        f += 0.5 * dz * dz * pinfo[k]
+        g[i] += dz * pinfo[k]
+        F[i, i] += pinfo[k]
+    return f, g, F
+
+
+@kernel
+def _spd_solve(A, b):  # pragma: no cover - compiled
+    """``A x = b`` by Cholesky (the Fisher systems are positive definite), LAPACK when it is not."""
+    L, ok = cholesky(A)
+    if ok:
+        return cho_solve(L, b)
+    return np.linalg.solve(A, b)
+
+
+@kernel
+def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed_yaw, max_iter,
+        tol):  # pragma: no cover - compiled
+    """Levenberg-Marquardt from ``x0``: ``x``, NLL, Fisher information, converged (see the module docstring)."""
+    x = x0.copy()
+    p = x.shape[0]
+    f, g, F = _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo)
+    first = 1 if fixed_yaw else 0
+    m = p - first
+    lam = 1e-6
+    conv = False
+    for _ in range(max_iter):
+        Ff = np.ascontiguousarray(F[first:, first:])
+        gf = g[first:].copy()
+        dmax = 0.0
+        for i in range(m):
+            dmax = max(dmax, Ff[i, i])
+        ridge = Ff.copy()
+        damped = Ff.copy()
+        for i in range(m):
+            ridge[i, i] += 1e-12 * dmax
+            damped[i, i] += lam * (Ff[i, i] + 1e-12 * max(dmax, 1.0))
+        sol = _spd_solve(ridge, gf)
+        dec = 0.0
+        for i in range(m):
+            dec += gf[i] * sol[i]
+        if not np.isfinite(dec):
+            break
+        if dec < tol:
+            conv = True
+            break
+        step = -_spd_solve(damped, gf)
+        xn = x.copy()
+        for i in range(m):
+            xn[first + i] += step[i]
+        fn, gn, Fn = _eval4(xn, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo)
+        if fn <= f:
+            x, f, g, F = xn, fn, gn, Fn
+            lam = max(lam * 0.1, 1e-9)
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    x[0] = (x[0] + np.pi) % (2 * np.pi) - np.pi
+    return x, f, F, conv
+
+
+@kernel
+def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, max_iter,
+              tol):  # pragma: no cover - compiled
+    """:func:`lm4` from every row of ``X0`` (K, p): answers (K, p) and NLLs (K,)."""
+    X = np.empty_like(X0)
+    f = np.empty(X0.shape[0])
+    for k in range(X0.shape[0]):
+        x, fk, _, _ = lm4(X0[k].copy(), q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, False,
+                          max_iter, tol)
+        X[k] = x
+        f[k] = fk
+    return X, f
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel on a tiny problem; a no-op without numba."""
+    if not NUMBA:
+        return
+    q = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.5]])
+    z = np.zeros_like(q)
+    for bias, nuis, p in ((False, False, 4), (True, True, 9)):
+        lm4(np.r_[0.1, 2.0, 1.0, 0.0, np.zeros(p - 4)], q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), bias, nuis,
+            np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), False, 2, 1e-9)
+    lm4_batch(np.array([[0.1, 2.0, 1.0, 0.0]]), q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), False, False,
+              np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), 2, 1e-9)
