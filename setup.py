@@ -119,6 +119,7 @@ setup(
             "record = relloc_ros.ros.bag:record_main",
             "replay = relloc_ros.ros.bag:replay_main",
             "evaluate = relloc_ros.experiments.evaluate:main",
+            "evaluate_odom = relloc_ros.experiments.evaluate_odom:main",
             "experiments = relloc_ros.experiments.figures:main",
             "demo_cli = relloc_ros.experiments.demo_cli:main",
         ],

@@ -138,9 +138,9 @@ def use_compiled() -> bool:
 
 def _compile_all() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem."""
-    from relloc_ros.kernels import grid, ipm, laplace, lm, polish
+    from relloc_ros.kernels import dof4, grid, ipm, laplace, lm, polish
 
-    for module in (ipm, lm, polish, grid, laplace):
+    for module in (ipm, lm, polish, grid, laplace, dof4):
         module.warm_up()
 
 

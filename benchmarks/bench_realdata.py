@@ -1,0 +1,98 @@
+"""The 4-DoF estimator and the fused track on the shared real run (two ground robots, UWB, odometry, Vicon).
+
+``python benchmarks/bench_realdata.py [--bag DIR] [--window-s 20] [--stride-s 10] [--plot out.png]`` reads
+``../shared/realdata/upf_rpe_exp1`` and evaluates it with :mod:`relloc_ros.experiments.evaluate_odom` (``/tb2/odom`` is
+UAV 1, ``/tb3/odom`` UAV 2, ``/uwb/range``, Vicon truth ``/vicon/tb2``, ``/vicon/tb3``; truth as in the
+run's README, at each window's middle sample). Prints the per-window table, the summary against the issue's
+targets, the 6-DoF pipeline's status on the same windows, and the 4-DoF solve time at N = 25 against the
+6-DoF TOA pipeline on the same data (baseline in the same run). Nothing of the run is written into the
+repository (``--plot`` / ``--csv`` go where you say).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from relloc_ros.estimation import pipeline
+from relloc_ros.estimation.dof4 import Dof4Config, solve_window_4dof
+from relloc_ros.estimation.track import TrackConfig
+from relloc_ros.experiments.evaluate_odom import (
+    evaluate_run,
+    parser,
+    plot,
+    read_odom_bag,
+    settings,
+    summary,
+    windows_of,
+)
+
+BAG = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "upf_rpe_exp1"
+if not BAG.exists():
+    BAG = Path("/work/shared/realdata/upf_rpe_exp1")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(default_bag=BAG)
+    ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")
+    a = ap.parse_args(argv)
+    if not a.bag.exists():
+        print(f"bench_realdata: the run {a.bag} is not here; nothing to do")
+        return 0
+    run = read_odom_bag(a.bag, a.odom1, a.odom2, a.range_topic, a.truth1, a.truth2)
+    n, stride, noise, cfg, model = settings(a)
+    ws, asm = windows_of(run, n, stride)
+    rows, fused, track = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
+                                                                       information_scale=min(1.0, stride / n)))
+    if not a.quiet:
+        print(f"{'win':>3} {'t_s':>6} {'status':>12} {'yaw_err_deg':>11} {'h_err_m':>8} {'nees4':>7} "
+              f"{'sd_yaw_deg':>10} {'sd_h_m':>7}  message")
+        for k, r in enumerate(rows):
+            print(f"{k:3d} {r.t_s:6.1f} {r.status:>12} {np.degrees(r.err_yaw_rad):11.2f} {r.err_h_m:8.3f} "
+                  f"{r.nees4:7.2f} {np.degrees(r.std_yaw_rad):10.2f} {r.std_h_m:7.3f}  {r.message}")
+    s = summary(rows, fused)
+    print(f"\nrun {a.bag.name}: {len(ws)} windows of {a.window_s:g} s (stride {a.stride_s:g} s), rejections "
+          f"{asm.rejections or 'none'}; range std {a.range_std_m} m, odometry scale {model.scale_error}, heading "
+          f"drift {model.heading_drift_rad_per_s} rad/s, floor {model.floor_std_m} m, bias "
+          f"{'prior std ' + str(a.bias_prior_m) + ' m' if cfg.bias else 'off'}; track {a.yaw_rate} rad/sqrt(s), "
+          f"{a.t_rate} m/sqrt(s)")
+    print(f"all windows (published or not): yaw median {s['all_yaw_med_deg']:.2f} deg, horizontal median "
+          f"{s['all_h_med_m']:.3f} m")
+    print(f"4-DoF windows: published {s['published']}/{s['windows']} = {100 * s['published'] / s['windows']:.0f} % "
+          f"(target >= 70), yaw median {s['yaw_med_deg']:.2f} deg (<= 6), horizontal median {s['h_med_m']:.3f} m "
+          f"(<= 0.6), mean NEES(4) {s['nees_mean']:.2f} ([2, 8]), median NEES {s['nees_med']:.2f}")
+    print(f"fused track after 30 s ({s['fused_points']} points): yaw median {s['fused_yaw_med_deg']:.2f} deg (<= 3), "
+          f"horizontal median {s['fused_h_med_m']:.3f} m (<= 0.3), mean NEES(4) {s['fused_nees_mean']:.2f}; "
+          f"updates {track.updates}, gated {track.gated}, resets {track.resets}")
+    if a.plot is not None:
+        plot(rows, fused, a.plot)
+    if a.fast:
+        return 0
+    statuses: dict[str, int] = {}
+    msg6 = ""
+    for w in ws[: min(6, len(ws))]:
+        r6 = pipeline.solve_window("sdr_toa", w, noise)
+        statuses[r6.status] = statuses.get(r6.status, 0) + 1
+        msg6 = msg6 or (r6.message if r6.status != "ok" else "")
+    print(f"6-DoF sdr_toa on the first {sum(statuses.values())} windows: {statuses}; e.g. {msg6}")
+    short = [w.head(25) for w in ws]
+    solve_window_4dof(short[0], noise, Dof4Config(tz_prior_m=0.0))  # compile / load the kernel first
+    t4, t6 = [], []
+    for w in short:
+        t0 = time.perf_counter()
+        solve_window_4dof(w, noise, Dof4Config(tz_prior_m=0.0))
+        t4.append(time.perf_counter() - t0)
+    for w in short[:8]:
+        t0 = time.perf_counter()
+        pipeline.solve_window("sdr_toa", w, noise)
+        t6.append(time.perf_counter() - t0)
+    print(f"solve time N = 25: 4-DoF median {1e3 * np.median(t4):.2f} ms (target <= 1 ms), "
+          f"6-DoF sdr_toa median {1e3 * np.median(t6):.2f} ms (ratio {np.median(t6) / np.median(t4):.1f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
