@@ -11,6 +11,10 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "GeometryError",
+    "rot_z",
+    "yaw_of",
+    "matrix_xyzw",
+    "slerp_xyzw",
     "hat",
     "hat_batch",
     "vee",
@@ -189,3 +193,38 @@ def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
     b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
     K = hat_batch(w_rad)
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def rot_z(yaw_rad: float) -> np.ndarray:
+    """Rotation about z by ``yaw_rad``."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def yaw_of(R: np.ndarray) -> np.ndarray | float:
+    """Yaw (rad) of a rotation or a stack of rotations: ``atan2(R[1, 0], R[0, 0])``."""
+    R = np.asarray(R, float)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def matrix_xyzw(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``(x, y, z, w)`` (no validation: the assembler checked it)."""
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def slerp_xyzw(qa: np.ndarray, qb: np.ndarray, f: float) -> np.ndarray:
+    """Spherical interpolation between unit quaternions ``(x, y, z, w)`` at fraction ``f`` in [0, 1]."""
+    qa, qb = np.asarray(qa, float), np.asarray(qb, float)
+    dot = float(qa @ qb)
+    if dot < 0:
+        qb, dot = -qb, -dot
+    if dot > 0.9995:
+        q = qa + f * (qb - qa)
+        return q / np.linalg.norm(q)
+    th = np.arccos(min(dot, 1.0))
+    return (np.sin((1 - f) * th) * qa + np.sin(f * th) * qb) / np.sin(th)

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose
 from relloc_ros.estimation.dof4 import ROLL_PITCH_VAR_RAD2, cov4_to_ros
-from relloc_ros.io.odometry import rot_z
 
 __all__ = ["TrackConfig", "FusedTrack", "peer_pose", "CHI2_4_999"]
 

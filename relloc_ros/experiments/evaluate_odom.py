@@ -5,7 +5,8 @@
 typestore ROS2_JAZZY), feeds both odometries and the ranges in stamp order to
 :class:`relloc_ros.io.odometry.OdomAssembler`, solves every window with
 :func:`relloc_ros.estimation.dof4.solve_window_4dof`, fuses the confident ones with
-:class:`relloc_ros.estimation.track.FusedTrack` (as the estimator node does with ``motion_source:=odom dof:=4``), and compares both with the truth.
+:class:`relloc_ros.estimation.track.FusedTrack` (as the estimator node does with ``motion_source:=odom dof:=4``),
+and compares both with the truth.
 
 Truth from two mocap tracks (geometry_msgs/PoseStamped of each body in one world frame ``W``): the odometry
 frame of UAV X in ``W`` is ``W_T_odomX(t) = W_T_X(t) inv(odomX_T_X(t))``, and the pose to estimate is
@@ -26,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import matrix_from_quat
+from relloc_ros.core.so3 import matrix_from_quat, yaw_of
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
 from relloc_ros.estimation.track import FusedTrack, TrackConfig
-from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomWindow, yaw_of
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomWindow
 
 __all__ = ["OdomRun", "read_odom_bag", "truth_at", "windows_of", "evaluate_run", "EvalRow", "main"]
 

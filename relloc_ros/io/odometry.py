@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from relloc_ros.core.so3 import matrix_xyzw, slerp_xyzw
 from relloc_ros.core.types import NS_PER_S
 from relloc_ros.io.assembler import AssemblerError, Rejection, StampedWindow
 
@@ -39,10 +40,6 @@ __all__ = [
     "OdomAssembler",
     "OdomAssemblerConfig",
     "ODOM_REASONS",
-    "slerp_xyzw",
-    "matrix_xyzw",
-    "yaw_of",
-    "rot_z",
 ]
 
 ODOM_REASONS = (
@@ -57,41 +54,6 @@ ODOM_REASONS = (
     "missing_bearing",
 )
 QUAT_UNIT_TOL = 1e-3
-
-
-def rot_z(yaw_rad: float) -> np.ndarray:
-    """Rotation about z by ``yaw_rad``."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def yaw_of(R: np.ndarray) -> np.ndarray | float:
-    """Yaw (rad) of a rotation or a stack of rotations: ``atan2(R[1, 0], R[0, 0])``."""
-    R = np.asarray(R, float)
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
-
-
-def matrix_xyzw(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion ``(x, y, z, w)`` (no validation: the assembler checked it)."""
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def slerp_xyzw(qa: np.ndarray, qb: np.ndarray, f: float) -> np.ndarray:
-    """Spherical interpolation between unit quaternions ``(x, y, z, w)`` at fraction ``f`` in [0, 1]."""
-    qa, qb = np.asarray(qa, float), np.asarray(qb, float)
-    dot = float(qa @ qb)
-    if dot < 0:
-        qb, dot = -qb, -dot
-    if dot > 0.9995:
-        q = qa + f * (qb - qa)
-        return q / np.linalg.norm(q)
-    th = np.arccos(min(dot, 1.0))
-    return (np.sin((1 - f) * th) * qa + np.sin(f * th) * qb) / np.sin(th)
 
 
 @dataclass(frozen=True)
@@ -179,6 +141,7 @@ class OdomTrack:
         return None
 
     def prune(self, keep: int) -> None:
+        """Keep the newest ``keep`` poses."""
         if len(self.stamps) > keep:
             k = len(self.stamps) - keep
             del self.stamps[:k], self.p_m[:k], self.q_xyzw[:k], self.cov_m2[:k]

@@ -20,11 +20,12 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import matrix_xyzw
 from relloc_ros.core.types import NS_PER_S
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
 from relloc_ros.estimation.pipeline import WindowResult
 from relloc_ros.estimation.track import FusedTrack, TrackConfig, peer_pose
-from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, matrix_xyzw
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.ros.conversions import (
     ParamSpec,
     in_range,

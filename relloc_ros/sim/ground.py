@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc_ros.io.odometry import OdomAssembler, rot_z
+from relloc_ros.core.so3 import rot_z
 
 __all__ = ["GroundConfig", "GroundRun", "ground_run", "feed", "yaw_quat"]
 
@@ -118,8 +118,9 @@ def yaw_quat(yaw_rad: float) -> np.ndarray:
     return np.array([0.0, 0.0, np.sin(0.5 * yaw_rad), np.cos(0.5 * yaw_rad)])
 
 
-def feed(run: GroundRun, asm: OdomAssembler, on_window=None) -> list:
-    """Push the run into ``asm`` in stamp order (odometry first at each stamp); returns the windows."""
+def feed(run: GroundRun, asm, on_window=None) -> list:
+    """Push the run into ``asm`` (an :class:`~relloc_ros.io.odometry.OdomAssembler`) in stamp order (odometry first at
+    each stamp); returns the windows."""
     out = []
     for i, s in enumerate(run.stamps_ns):
         for k in (1, 2):

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rot_z, yaw_of
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
-from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomTrack, rot_z, yaw_of
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomTrack
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run, yaw_quat
 
 S = 1_000_000_000
@@ -186,7 +187,7 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
 def test_assembler_bearings_and_an_observer_window():
     """Bearings ride along with the ranges (nearest within tolerance, else the range is rejected) and the
     4-DoF estimator uses them in observer mode."""
-    from relloc_ros.io.odometry import rot_z as rz
+    from relloc_ros.core.so3 import rot_z as rz
 
     run = ground_run(GroundConfig(duration_s=20.0, seed=1, range_std_m=0.0, scale_error=(0.0, 0.0),
                                   heading_drift_rad_per_s=(0.0, 0.0)))

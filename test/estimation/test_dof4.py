@@ -7,7 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation import pipeline
 from relloc_ros.estimation.dof4 import (
@@ -23,8 +25,7 @@ from relloc_ros.estimation.dof4 import (
     lm_4dof,
     solve_window_4dof,
 )
-from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
-from relloc_ros.kernels import dof4 as fastdof4
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 from relloc_ros.sim.scenario import make_scenario, simulate
 
@@ -112,23 +113,25 @@ def test_jacobian_and_gradient_match_finite_differences(bias, model):
         assert abs(g[k] - num_g) <= 1e-5 * (1 + abs(num_g))
 
 
-@pytest.mark.skipif(not fastdof4.AVAILABLE, reason="numba not installed")
-def test_compiled_refinement_matches_numpy(monkeypatch):
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
+def test_compiled_refinement_matches_numpy():
     run, ws = _ground_windows(GroundConfig(duration_s=25.0, seed=4), n=100)
     w = ws[0]
     cfg = Dof4Config(bias=True, bias_prior_std_m=0.3, tz_prior_m=0.0, odom_model=OdomErrorModel(0.1, 0.01, 0.02))
     lik = Likelihood4(w.p1_m, w.p2_m, w.d_m, np.full(w.n, 0.02), cfg, w.stamps_s)
     x0 = np.r_[0.3, 1.0, 1.0, 0.0, 0.0, lik.nuisance_start()]
-    fast = [lm_4dof(lik, x0), lm_4dof(lik, x0, fixed_yaw=True)]
-    monkeypatch.setattr(fastdof4, "AVAILABLE", False)
-    slow = [lm_4dof(lik, x0), lm_4dof(lik, x0, fixed_yaw=True)]
+    with kernels.use_backend("numba"):
+        fast = [lm_4dof(lik, x0), lm_4dof(lik, x0, fixed_yaw=True)]
+    with kernels.use_backend("numpy"):
+        slow = [lm_4dof(lik, x0), lm_4dof(lik, x0, fixed_yaw=True)]
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_allclose(a[0], b[0], atol=1e-8)
         assert abs(a[1] - b[1]) <= 1e-9 * (1 + abs(b[1]))
         np.testing.assert_allclose(a[2], b[2], rtol=1e-7, atol=1e-9)
-    r_slow = solve_window_4dof(w, NoiseModel(0.01), cfg)
-    monkeypatch.setattr(fastdof4, "AVAILABLE", True)
-    r_fast = solve_window_4dof(w, NoiseModel(0.01), cfg)
+    with kernels.use_backend("numpy"):
+        r_slow = solve_window_4dof(w, NoiseModel(0.01), cfg)
+    with kernels.use_backend("numba"):
+        r_fast = solve_window_4dof(w, NoiseModel(0.01), cfg)
     assert r_fast.status == r_slow.status
     np.testing.assert_allclose(r_fast.pose.t_m, r_slow.pose.t_m, atol=1e-6)
     np.testing.assert_allclose(r_fast.cov_ros, r_slow.cov_ros, rtol=1e-5, atol=1e-12)

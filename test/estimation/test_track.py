@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rot_z
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
 from relloc_ros.estimation.track import FusedTrack, TrackConfig, peer_pose
-from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, rot_z
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
 S = 1_000_000_000
