@@ -4,10 +4,11 @@
 # "/**/relloc_estimator" matches the node in any namespace. Types matter: a float parameter needs a decimal point
 # (-20.0, not -20). A value the node refuses (docs/ros.md, "Estimator parameters") stops it at start with the reason.
 # Parameters marked "run time" can also be changed with `ros2 param set`; the others are read-only.
+# Written by scripts/make_params_file.py from the node's parameter specs.
 /**/relloc_estimator:
   ros__parameters:
-    # estimator, one of relloc_ros.estimation.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, sdr_toa_aoa, joint_toa_aoa
-    #   (these two need bearings: BEARING_METHODS)
+    # estimator, one of relloc_ros.estimation.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, sdr_toa_aoa,
+    #   joint_toa_aoa (these two need bearings: BEARING_METHODS)
     method: "sdr_toa"
     # samples per window N (>= 6)
     window_size: 25
@@ -29,8 +30,8 @@
     p2_initial_m: [0.0, 0.0, 0.0]
     # max stamp difference between a range and its twists / bearing (s)
     sync_tolerance_s: 0.02
-    # if > 0: give up on a range's twists / bearing once a range this much newer (stamp time) arrived; 0 = off
-    #   (safe for fast bag replay)
+    # if > 0: give up on a range's twists / bearing once a range this much newer (stamp time) arrived; 0 = off (safe
+    #   for fast bag replay)
     match_timeout_s: 0.0
     # ranges that may wait for their twists / bearing; beyond, the oldest is decided with what has arrived
     max_waiting_ranges: 200
@@ -57,3 +58,46 @@
     diagnostics_period_s: 1.0
     # min time between two warnings of the same rejection reason (s) [run time]
     warn_throttle_s: 5.0
+    # UAV motion input: twist (uav1/twist, uav2/twist, dead reckoned) or odom (uav1/odom, uav2/odom
+    #   nav_msgs/Odometry poses)
+    motion_source: "twist"
+    # 6 (full rotation) or 4 (gravity-aligned: yaw about the common z-axis and t)
+    dof: 6
+    # 4-DoF: estimate a constant range bias with the pose
+    range_bias: false
+    # 4-DoF: prior std of the range bias about 0 (m); 0 = no prior
+    bias_prior_std_m: 0.2
+    # 4-DoF: prior mean of the height offset tz between the odometry frames (m); nan = tz free (needs 3-D motion)
+    tz_prior_m: 0.0
+    # 4-DoF: prior std of tz (m)
+    tz_prior_std_m: 0.05
+    # UAV 1's antenna in its body axes (m); needs motion_source odom
+    lever1_m: [0.0, 0.0, 0.0]
+    # UAV 2's antenna in its body axes (m); needs motion_source odom
+    lever2_m: [0.0, 0.0, 0.0]
+    # odometry model: std of the distance scale error per window
+    odom_scale_error: 0.1
+    # odometry model: prior mean of the scale error (-0.09 = over-reads 10 %)
+    odom_scale_mean: 0.0
+    # odometry model: std of the heading drift rate (rad/s)
+    odom_heading_drift_rad_per_s: 0.007
+    # odometry model: independent per-sample position std (m)
+    odom_floor_std_m: 0.02
+    # 4-DoF: estimate and marginalise the odometry scale / drift errors (when the odometry messages carry no
+    #   covariance)
+    odom_model: true
+    # 4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/Vector3Stamped)
+    dof4_bearings: false
+    # who measures the bearing: peer (UAV 2, unit vector UAV 1 -> UAV 2 in UAV 2's odometry axes) or observer (UAV
+    #   1, in its body axes)
+    bearing_frame_mode: "peer"
+    # full AoA field of view about the measuring body's x axis (deg); bearings outside are dropped
+    aoa_fov_deg: 360.0
+    # max distance from a range's stamp to the nearer odometry pose (s)
+    odom_sync_tolerance_s: 0.06
+    # fused track: heading drift of each odometry (rad/sqrt(s))
+    track_yaw_rate_std_rad: 0.015
+    # fused track: position drift (m/sqrt(s))
+    track_t_rate_std_m: 0.02
+    # fused track: consecutive gated windows that restart it
+    track_reset_after: 3
