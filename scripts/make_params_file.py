@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 from relloc_ros.ros.estimator import ESTIMATOR_PARAMS  # noqa: E402
 
 OUT = ROOT / "config" / "estimator.yaml"
-HEADER = """\
+HEADER = r"""\  # noqa: E501 - the usage line is one shell command
 # Parameters of the estimator node (node name relloc_estimator) with their defaults.
 #   ros2 run relloc_ros estimator --ros-args --params-file config/estimator.yaml
 #   ros2 run relloc_ros estimator --ros-args -r __ns:=/pair1 --params-file $(ros2 pkg prefix relloc_ros)/share/relloc_ros/config/estimator.yaml
