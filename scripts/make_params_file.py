@@ -18,18 +18,18 @@ sys.path.insert(0, str(ROOT))
 from relloc_ros.ros.estimator import ESTIMATOR_PARAMS  # noqa: E402
 
 OUT = ROOT / "config" / "estimator.yaml"
-HEADER = r"""\  # noqa: E501 - the usage line is one shell command
-# Parameters of the estimator node (node name relloc_estimator) with their defaults.
-#   ros2 run relloc_ros estimator --ros-args --params-file config/estimator.yaml
-#   ros2 run relloc_ros estimator --ros-args -r __ns:=/pair1 \\
-#     --params-file $(ros2 pkg prefix relloc_ros)/share/relloc_ros/config/estimator.yaml
-# "/**/relloc_estimator" matches the node in any namespace. Types matter: a float parameter needs a decimal point
-# (-20.0, not -20). A value the node refuses (docs/ros.md, "Estimator parameters") stops it at start with the reason.
-# Parameters marked "run time" can also be changed with `ros2 param set`; the others are read-only.
-# Written by scripts/make_params_file.py from the node's parameter specs.
-/**/relloc_estimator:
-  ros__parameters:
-"""
+HEADER = "".join(line + "\n" for line in (
+    "# Parameters of the estimator node (node name relloc_estimator) with their defaults.",
+    "#   ros2 run relloc_ros estimator --ros-args --params-file config/estimator.yaml",
+    "#   ros2 run relloc_ros estimator --ros-args -r __ns:=/pair1 \\",
+    "#     --params-file $(ros2 pkg prefix relloc_ros)/share/relloc_ros/config/estimator.yaml",
+    '# "/**/relloc_estimator" matches the node in any namespace. Types matter: a float parameter needs a decimal',
+    "# point (-20.0, not -20). A value the node refuses (docs/ros.md) stops it at start with the reason.",
+    '# Parameters marked "run time" can also be changed with `ros2 param set`; the others are read-only.',
+    "# Written by scripts/make_params_file.py from the node's parameter specs.",
+    "/**/relloc_estimator:",
+    "  ros__parameters:",
+))
 
 
 def _value(v: object) -> str:
