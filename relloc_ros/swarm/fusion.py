@@ -147,7 +147,7 @@ def _pair_covariance(frames: dict[int, Pose], cov: np.ndarray, idx: dict[int, in
 
 
 def fuse(book: Mapping[tuple[int, int], PoseEstimate], anchor: int | None = None,
-         gate_chi2: float = CHI2_999_6DOF, max_iter: int = 20, tol: float = 1e-10) -> FusionResult:
+         gate_chi2: float = CHI2_999_6DOF, max_iter: int = 30, tol: float = 1e-8) -> FusionResult:
     """Fuse the directed estimates in ``book`` ((i, j) -> frame j in frame i); see the module docstring.
 
     Only UAVs connected to the anchor (default: the smallest id) are fused; estimates with a
