@@ -17,7 +17,7 @@ import numpy as np
 from ..geometry import exp_left, hat, project_to_so3, so3_log
 from ..scenario import Pose
 
-__all__ = ["PoseEstimate", "compose", "invert", "pose_error", "perturb"]
+__all__ = ["PoseEstimate", "compose", "invert", "pose_error", "perturb", "point_with_covariance"]
 
 
 @dataclass(frozen=True)
@@ -69,3 +69,11 @@ def invert(a: PoseEstimate) -> PoseEstimate:
     J[3:, 3:] = -R.T
     cov = J @ a.cov_ros @ J.T
     return PoseEstimate(Pose(R.T, -R.T @ t), 0.5 * (cov + cov.T), a.stamp_ns)
+
+
+def point_with_covariance(a: PoseEstimate, p_local_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A point of frame j mapped into frame i, ``R p + t``, with its 3 x 3 covariance (first order)."""
+    rp = a.pose.R @ np.asarray(p_local_m, float)
+    J = np.hstack([np.eye(3), -hat(rp)])
+    c = J @ a.cov_ros @ J.T
+    return rp + np.asarray(a.pose.t_m, float), 0.5 * (c + c.T)

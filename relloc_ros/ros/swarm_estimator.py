@@ -1,0 +1,532 @@
+"""The swarm estimator node: one or more ego UAVs, each estimating every neighbour it hears.
+
+Per ego UAV ``i`` and neighbour ``j`` (topic patterns of :class:`relloc_ros.swarm.SwarmTopics`):
+subscribes ``uav_{i}/twist`` and ``uav_{j}/twist`` (or ``uav_{k}/odom``), ``uwb/uav_{i}/uav_{j}/range``
+and, for the methods with bearings, ``uwb/uav_{i}/uav_{j}/bearing``; publishes
+``uav_{i}/neighbours/uav_{j}/relative_pose`` (geometry_msgs/PoseWithCovarianceStamped, UAV j's local
+frame -> UAV i's, ``frame_id`` = ``uav_{i}/odom``), ``relative_pose_markers``
+(visualization_msgs/MarkerArray) and ``/diagnostics`` (one status per pair, with the cycle
+consistency of the triangles the pair belongs to, and one per ego).
+
+Each directed pair is the single-pair problem of :mod:`relloc_ros.ros.estimator`: its own
+:class:`~relloc_ros.assembler.SampleAssembler` (UAV 1 = ego, UAV 2 = neighbour) and
+:func:`relloc_ros.pipeline.solve_window` on its windows, so the numbers are those of the single-pair
+estimator. A topic is subscribed once per node and fanned out to every pair that needs it (UAV k's twist
+feeds all pairs with k as ego or neighbour), so a composed node (``composed:=true``, every UAV an ego)
+pays the middleware once per message.
+
+Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
+oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
+thread, so a pair that produces windows fast cannot starve the others.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import Range
+from visualization_msgs.msg import MarkerArray
+
+from .. import fastipm, fastlm, laplace, pipeline
+from ..assembler import NS_PER_S, REASONS, AssemblerConfig, SampleAssembler, StampedWindow
+from ..geometry import matrix_from_quat
+from ..noise import NoiseModel
+from ..swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, triangle_tests
+from ..swarm.scenario import directed_edges
+from .conversions import (
+    ParamSpec,
+    covariance_from_msg,
+    declare_validated,
+    in_range,
+    int_at_least,
+    is_bool,
+    one_of,
+    param_values,
+    pose_from_msg,
+    pose_with_covariance_msg,
+    qos_profile,
+    stamp_to_ns,
+    vector3_to_array,
+)
+from .estimator import ESTIMATOR_PARAMS, _level, noise_from_params
+from .swarm_markers import pair_markers
+
+__all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
+
+_SHARED = ("method", "window_size", "window_stride", "noise_db", "kappa_m2", "mu", "d_ref_m", "eta",
+           "sync_tolerance_s", "match_timeout_s", "max_waiting_ranges", "bearing_unit_tolerance", "constraints",
+           "refine", "qos_reliability", "qos_history", "qos_depth", "diagnostics_period_s", "warn_throttle_s")
+
+
+def _int_list(v: object) -> str | None:
+    ok = all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v)
+    return None if ok else f"{list(v)!r} must be integers >= 0"
+
+
+def _topic_check(field_name: str):
+    def _check(v: object) -> str | None:
+        try:
+            SwarmTopics(**{field_name: v})
+        except ValueError as exc:
+            return str(exc)
+        return None
+
+    return _check
+
+
+_DEFAULT_TOPICS = SwarmTopics()
+TOPIC_PARAMS: tuple[ParamSpec, ...] = tuple(
+    ParamSpec(f"topic_{name}", getattr(_DEFAULT_TOPICS, name), f"name pattern of {what} ({{i}} ego, {{j}} neighbour)",
+              _topic_check(name))
+    for name, what in (("twist", "UAV i's TwistStamped (velocity in its local frame)"),
+                       ("odom", "UAV i's nav_msgs/Odometry"),
+                       ("range", "the range i-j (sensor_msgs/Range)"),
+                       ("bearing", "the bearing i -> j in j's axes (Vector3Stamped)"),
+                       ("pose", "the estimate of j in i's frame (PoseWithCovarianceStamped)"),
+                       ("truth_pose", "the simulator's truth of j in i's frame (PoseStamped)"),
+                       ("frame", "UAV i's local frame id"))
+)
+
+SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("num_uavs", 6, "UAVs in the swarm, ids 0 .. num_uavs - 1", int_at_least(2)),
+    ParamSpec("ego_id", 0, "the UAV this node runs on (ignored when composed)", int_at_least(0)),
+    ParamSpec("composed", False, "every UAV is an ego in this one node (tests, one-machine set-ups)", is_bool),
+    ParamSpec("neighbours", [-1], "neighbour ids of the ego; [-1] = every other UAV", lambda v: None if list(v) == [-1]
+              else _int_list(v)),
+    ParamSpec("graph", [-1], "neighbour graph as a flat list of undirected pairs [a, b, c, d, ...]; [-1] = all "
+              "pairs (used when composed)", lambda v: None if list(v) == [-1] or len(v) % 2 == 0 and not _int_list(v)
+              else f"{list(v)!r} must be an even number of ids >= 0, or [-1]"),
+    ParamSpec("velocity_source", "twist", "twist (TwistStamped on topic_twist) or odom (Odometry on topic_odom)",
+              one_of(("twist", "odom"))),
+    ParamSpec("initial_positions_m", [0.0], "each UAV's position in its own local frame at its first twist, "
+              "3 per UAV; [0.0] = all at their origin", lambda v: None if len(v) == 1 and float(v[0]) == 0.0
+              or (len(v) % 3 == 0 and np.all(np.isfinite(np.asarray(v, float)))) else "3 finite numbers per UAV"),
+    ParamSpec("queue_per_pair", 1, "complete windows a pair may hold for the solver; when full the oldest is "
+              "dropped and counted", int_at_least(1)),
+    ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
+              in_range(0.0, lo_open=True), read_only=False),
+    ParamSpec("subscribe_peer_poses", False, "also subscribe to the other UAVs' relative_pose outputs for the "
+              "cycle tests (per-ego nodes in a swarm)", is_bool),
+    ParamSpec("markers_period_s", 1.0, "period of relative_pose_markers (s); 0 = off", in_range(0.0, 3600.0)),
+    *[s for s in ESTIMATOR_PARAMS if s.name in _SHARED],
+    *TOPIC_PARAMS,
+)
+
+
+@dataclass
+class PairState:
+    """One directed pair (ego, neighbour): its assembler, pending windows, counters and last answer."""
+
+    ego: int
+    nbr: int
+    assembler: SampleAssembler
+    pending: deque = field(default_factory=deque)
+    stats: dict = field(default_factory=lambda: {
+        "windows_solved": 0, "windows_published": 0, "windows_not_confident": 0, "windows_dropped": 0,
+        "solver_errors": 0, "last_status": "waiting", "last_message": "no window yet", "samples_used": 0,
+        "solve_time_s": float("nan"), "latency_s": float("nan")})
+    estimate: PoseEstimate | None = None
+    last_positions_m: tuple[np.ndarray, np.ndarray] | None = None
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    reported: dict = field(default_factory=lambda: {"rejected": 0, "dropped": 0, "errors": 0})
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """(ego, neighbour)."""
+        return self.ego, self.nbr
+
+
+class SwarmEstimatorNode(Node):
+    """Swarm estimator (see the module docstring).
+
+    Attributes:
+        pairs: (ego, neighbour) -> :class:`PairState`.
+        book: (i, j) -> the last published estimate of every pair known here (own and, with
+            ``subscribe_peer_poses``, the peers').
+        cycle_tests: the last triangle tests (:func:`relloc_ros.swarm.triangle_tests`).
+        latencies_s: every published pose's latency, last sample's arrival -> published (s).
+        solve_log: (pair, solve_time_s, cpu_s) of every solved window (bounded).
+        ready: set once the solver thread has compiled (or loaded) its kernels.
+    """
+
+    def __init__(self, node_name: str = "relloc_swarm_estimator", **kwargs):
+        super().__init__(node_name, **kwargs)
+        declare_validated(self, SWARM_ESTIMATOR_PARAMS)
+        p = param_values(self, SWARM_ESTIMATOR_PARAMS)
+        self._p = p
+        self._method = str(p["method"])
+        self._need_bearing = self._method in pipeline.BEARING_METHODS
+        self.topics = SwarmTopics.from_params(p)
+        k = int(p["num_uavs"])
+        self._edges = self._own_edges(p, k)
+        init = np.asarray(p["initial_positions_m"], float)
+        if init.size == 1:
+            init = np.zeros(3 * k)
+        if init.size != 3 * k:
+            raise ValueError(f"parameter initial_positions_m: {init.size} numbers for {k} UAVs (need {3 * k})")
+        self._init_m = init.reshape(k, 3)
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._stop = False
+        self.ready = threading.Event()
+        self._ready: deque[tuple[int, int]] = deque()
+        self._last_warn_s: dict[str, float] = {}
+        self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
+        self.book: dict[tuple[int, int], PoseEstimate] = {}
+        self.cycle_tests: list = []
+        self.latencies_s: deque[float] = deque(maxlen=100_000)
+        self.solve_log: deque[tuple[tuple[int, int], float, float]] = deque(maxlen=100_000)
+        self._ego_reported: dict[int, int] = {}
+        self._subscribe(p)
+        self._pose_pubs = {e: self.create_publisher(PoseWithCovarianceStamped, self.topics.name("pose", *e), 10)
+                           for e in self._edges}
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._marker_pub = self.create_publisher(MarkerArray, "relative_pose_markers", 10)
+        self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
+        if float(p["markers_period_s"]) > 0:
+            self.create_timer(float(p["markers_period_s"]), self.publish_markers)
+        self._worker = threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)
+        self._worker.start()
+        egos = sorted({e[0] for e in self._edges})
+        self.get_logger().info(f"egos {egos}, {len(self._edges)} pairs, method {self._method}, "
+                               f"N = {p['window_size']}, stride {p['window_stride'] or p['window_size']}")
+
+    # ------------------------------------------------------------------ set-up
+    @staticmethod
+    def _own_edges(p: dict, k: int) -> tuple[tuple[int, int], ...]:
+        if p["composed"]:
+            g = list(p["graph"])
+            graph = None if g == [-1] else [g[n:n + 2] for n in range(0, len(g), 2)]
+            return directed_edges(k, graph)
+        ego = int(p["ego_id"])
+        if ego >= k:
+            raise ValueError(f"parameter ego_id: {ego} is not below num_uavs {k}")
+        nbrs = [j for j in range(k) if j != ego] if list(p["neighbours"]) == [-1] else [int(j) for j in p["neighbours"]]
+        bad = [j for j in nbrs if j == ego or j >= k]
+        if bad:
+            raise ValueError(f"parameter neighbours: {bad} must be ids below {k} other than the ego {ego}")
+        return tuple((ego, j) for j in sorted(set(nbrs)))
+
+    def _make_pair(self, e: tuple[int, int]) -> PairState:
+        p = self._p
+        cfg = AssemblerConfig(
+            window_size=int(p["window_size"]), window_stride=int(p["window_stride"]), need_bearing=self._need_bearing,
+            p1_initial_m=tuple(self._init_m[e[0]]), p2_initial_m=tuple(self._init_m[e[1]]),
+            sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
+            match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),
+            max_waiting=int(p["max_waiting_ranges"]), bearing_unit_tol=float(p["bearing_unit_tolerance"]))
+        return PairState(e[0], e[1], SampleAssembler(cfg, on_reject=lambda r, e=e: self._warn(
+            f"{e}:{r.reason}", f"uav_{e[0]} -> uav_{e[1]}: rejected {r.stream} at {r.stamp_ns} ns: {r.detail}")))
+
+    def _subscribe(self, p: dict) -> None:
+        qos = qos_profile(str(p["qos_reliability"]), str(p["qos_history"]), int(p["qos_depth"]))
+        as_ego: dict[int, list[PairState]] = {}
+        as_nbr: dict[int, list[PairState]] = {}
+        for st in self.pairs.values():
+            as_ego.setdefault(st.ego, []).append(st)
+            as_nbr.setdefault(st.nbr, []).append(st)
+        odom = p["velocity_source"] == "odom"
+        for uav in sorted(set(as_ego) | set(as_nbr)):
+            cb = self._velocity_callback(as_ego.get(uav, []), as_nbr.get(uav, []), odom)
+            if odom:
+                self.create_subscription(Odometry, self.topics.name("odom", uav), cb, qos)
+            else:
+                self.create_subscription(TwistStamped, self.topics.name("twist", uav), cb, qos)
+        for e, st in self.pairs.items():
+            self.create_subscription(Range, self.topics.name("range", *e), lambda m, st=st: self._on_range(st, m), qos)
+            if self._need_bearing:
+                self.create_subscription(Vector3Stamped, self.topics.name("bearing", *e),
+                                         lambda m, st=st: self._on_bearing(st, m), qos)
+        if p["subscribe_peer_poses"]:
+            k = int(p["num_uavs"])
+            for e in directed_edges(k, None):
+                if e not in self.pairs:
+                    self.create_subscription(PoseWithCovarianceStamped, self.topics.name("pose", *e),
+                                             lambda m, e=e: self._on_peer_pose(e, m), 10)
+
+    # ------------------------------------------------------------------ inputs
+    def _velocity_callback(self, egos: list[PairState], nbrs: list[PairState], odom: bool):
+        def _cb(msg) -> None:
+            stamp = stamp_to_ns(msg.header.stamp)
+            if odom:
+                v = _odom_velocity(msg)
+            else:
+                v = vector3_to_array(msg.twist.linear)
+            with self._lock:
+                for st in egos:
+                    st.assembler.add_twist1(stamp, v)
+                    self._collect(st)
+                for st in nbrs:
+                    st.assembler.add_twist2(stamp, v)
+                    self._collect(st)
+
+        return _cb
+
+    def _on_range(self, st: PairState, msg: Range) -> None:
+        with self._lock:
+            st.assembler.add_range(stamp_to_ns(msg.header.stamp), msg.range, msg.min_range, msg.max_range)
+            self._collect(st)
+
+    def _on_bearing(self, st: PairState, msg: Vector3Stamped) -> None:
+        with self._lock:
+            st.assembler.add_bearing(stamp_to_ns(msg.header.stamp), vector3_to_array(msg.vector), msg.header.frame_id)
+            self._collect(st)
+
+    def _on_peer_pose(self, e: tuple[int, int], msg: PoseWithCovarianceStamped) -> None:
+        try:
+            est = PoseEstimate(pose_from_msg(msg.pose.pose), covariance_from_msg(msg.pose.covariance),
+                               stamp_to_ns(msg.header.stamp))
+        except ValueError as exc:
+            self._warn(f"peer:{e}", f"peer pose uav_{e[0]} -> uav_{e[1]} ignored: {exc}")
+            return
+        with self._lock:
+            self.book[e] = est
+
+    def _collect(self, st: PairState) -> None:
+        """Move the pair's complete windows to its pending list (lock held); line the pair up for the solver."""
+        while (w := st.assembler.pop_window()) is not None:
+            if len(st.pending) >= int(self._p["queue_per_pair"]):
+                old, _ = st.pending.popleft()
+                st.stats["windows_dropped"] += 1
+                self._warn(f"{st.key}:dropped", f"uav_{st.ego} -> uav_{st.nbr}: solver busy, dropped the window "
+                                                f"ending at {old.last_stamp_ns} ns")
+            st.pending.append((w, time.perf_counter()))
+            if st.key not in self._ready:
+                self._ready.append(st.key)
+            self._wake.notify()
+
+    def _warn(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        last = self._last_warn_s.get(key)
+        if last is not None and now - last < float(self.get_parameter("warn_throttle_s").value):
+            return
+        self._last_warn_s[key] = now
+        self.get_logger().warning(text)
+
+    # ----------------------------------------------------------------- solver
+    def _noise(self) -> NoiseModel:
+        g = self.get_parameter
+        return noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
+                                 float(g("d_ref_m").value), float(g("eta").value))
+
+    def _work(self) -> None:
+        fastipm.warm_up()
+        fastlm.warm_up()
+        laplace.warm_up()
+        self.ready.set()
+        while True:
+            with self._wake:
+                while not self._ready and not self._stop:
+                    self._wake.wait(0.5)
+                if self._stop:
+                    return
+                key = self._ready.popleft()
+                st = self.pairs[key]
+                w, arrival = st.pending.popleft()
+                if st.pending:
+                    self._ready.append(key)  # round robin: back of the line
+            self._solve(st, w, arrival)
+
+    def _solve(self, st: PairState, w: StampedWindow, arrival_s: float) -> None:
+        cpu0 = time.thread_time()
+        try:
+            res = pipeline.solve_window(self._method, w, self._noise(),
+                                        constraints=str(self.get_parameter("constraints").value),
+                                        refine=bool(self.get_parameter("refine").value))
+        except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
+            with self._lock:
+                st.stats["solver_errors"] += 1
+                st.stats["last_status"], st.stats["last_message"] = "error", f"{type(exc).__name__}: {exc}"
+            self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {type(exc).__name__}: {exc}")
+            return
+        published = False
+        cov_ok = bool(np.all(np.isfinite(res.cov_ros)))
+        if res.confident and cov_ok:
+            frame = self.topics.name("frame", st.ego)
+            try:
+                self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns))
+                published = True
+            except Exception as exc:  # noqa: BLE001 - context shut down while solving
+                self.get_logger().debug(f"publish failed: {exc}")
+        latency = time.perf_counter() - arrival_s
+        cpu = time.thread_time() - cpu0
+        with self._lock:
+            s = st.stats
+            s["windows_solved"] += 1
+            s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
+            self.solve_log.append((st.key, res.solve_time_s, cpu))
+            if published:
+                s["windows_published"] += 1
+                s["latency_s"] = latency
+                st.latencies_s.append(latency)
+                self.latencies_s.append(latency)
+                st.estimate = PoseEstimate(res.pose, res.cov_ros, w.last_stamp_ns)
+                st.last_positions_m = (w.p1_m[-1].copy(), w.p2_m[-1].copy())
+                self.book[st.key] = st.estimate
+                s["last_status"], s["last_message"] = res.status, res.message
+            else:
+                s["windows_not_confident"] += 1
+                s["last_status"] = res.status if res.status != "ok" else "failed"
+                s["last_message"] = res.message or "covariance not finite"
+
+    # ------------------------------------------------------------ diagnostics
+    def run_cycle_tests(self) -> list:
+        """Test every triangle of the known estimates; the result is kept in ``cycle_tests``."""
+        with self._lock:
+            book = dict(self.book)
+        tests = triangle_tests(book, float(self.get_parameter("cycle_threshold_chi2").value))
+        with self._lock:
+            self.cycle_tests = tests
+        return tests
+
+    def diagnostic_statuses(self) -> list[DiagnosticStatus]:
+        """One status per pair (with its triangles' cycle tests) and one per ego."""
+        tests = self.run_cycle_tests()
+        out = []
+        fqn = self.get_fully_qualified_name()
+        per_ego: dict[int, list[int]] = {}
+        for _, st in sorted(self.pairs.items(), key=lambda kv: kv[0]):
+            mine = [t for t in tests if st.ego in t.triangle and st.nbr in t.triangle]
+            failed = [t for t in mine if not t.consistent]
+            with self._lock:
+                s = dict(st.stats)
+                asm = st.assembler
+                n_rej, rej = asm.rejected_total, dict(asm.rejections)
+                new = {"rejected": n_rej - st.reported["rejected"], "dropped": s["windows_dropped"] -
+                       st.reported["dropped"], "errors": s["solver_errors"] - st.reported["errors"]}
+                st.reported = {"rejected": n_rej, "dropped": s["windows_dropped"], "errors": s["solver_errors"]}
+                accepted, waiting = asm.accepted, asm.pending
+            level, text = _level(s["last_status"], s["last_message"], new["rejected"], new["dropped"], new["errors"])
+            if failed and level == DiagnosticStatus.OK:
+                level, text = DiagnosticStatus.WARN, f"{len(failed)} of {len(mine)} triangles inconsistent"
+            per_ego.setdefault(st.ego, []).append(len(failed))
+            values = {
+                "ego": st.ego, "neighbour": st.nbr, "method": self._method,
+                "status": s["last_status"], "status_message": s["last_message"], "samples_used": s["samples_used"],
+                "samples_accepted": accepted, "samples_waiting": waiting, "rejected_total": n_rej,
+                **{f"rejected.{r}": rej.get(r, 0) for r in REASONS},
+                **{k: s[k] for k in ("windows_solved", "windows_published", "windows_not_confident",
+                                     "windows_dropped", "solver_errors")},
+                "solve_time_s": f"{s['solve_time_s']:.6f}", "latency_s": f"{s['latency_s']:.6f}",
+                "cycle_tests": len(mine), "cycle_failures": len(failed),
+                "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",
+                "cycle_failed_triangles": " ".join("-".join(map(str, t.triangle)) for t in failed),
+            }
+            ds = DiagnosticStatus(level=level, name=f"{fqn}: uav_{st.ego}/uav_{st.nbr} relative pose",
+                                  message=text, hardware_id=f"uav_{st.ego}")
+            ds.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+            out.append(ds)
+        n_fail = sum(not t.consistent for t in tests)
+        for ego in sorted(per_ego):
+            level = DiagnosticStatus.WARN if n_fail else DiagnosticStatus.OK
+            ds = DiagnosticStatus(level=level, name=f"{fqn}: uav_{ego} swarm",
+                                  message=f"{n_fail} of {len(tests)} triangles inconsistent" if tests
+                                  else "no triangle to test yet", hardware_id=f"uav_{ego}")
+            ds.values = [KeyValue(key=k, value=str(v)) for k, v in {
+                "pairs": len(per_ego[ego]),
+                "pairs_estimated": sum(1 for st in self.pairs.values() if st.ego == ego and st.estimate is not None),
+                "triangles_tested": len(tests), "triangles_inconsistent": n_fail,
+                "inconsistent": " ".join("-".join(map(str, t.triangle)) for t in tests if not t.consistent),
+            }.items()]
+            out.append(ds)
+        return out
+
+    def publish_diagnostics(self) -> None:
+        """Publish :meth:`diagnostic_statuses` on ``/diagnostics``."""
+        arr = DiagnosticArray(status=self.diagnostic_statuses())
+        arr.header.stamp = self.get_clock().now().to_msg()
+        try:
+            self._diag_pub.publish(arr)
+        except Exception as exc:  # noqa: BLE001 - context shut down
+            self.get_logger().debug(f"diagnostics publish failed: {exc}")
+
+    def markers(self) -> MarkerArray:
+        """Every estimated neighbour: its position (3-sigma ellipsoid) and the range line, in the ego's frame."""
+        arr = MarkerArray()
+        with self._lock:
+            items = [(st.key, st.estimate, st.last_positions_m) for st in self.pairs.values()
+                     if st.estimate is not None and st.last_positions_m is not None]
+        for n, (key, est, (p_ego, p_nbr)) in enumerate(sorted(items)):
+            arr.markers.extend(pair_markers(n, key, est, p_ego, p_nbr, self.topics.name("frame", key[0]),
+                                            "estimate", (0.1, 0.4, 1.0)))
+        return arr
+
+    def publish_markers(self) -> None:
+        """Publish :meth:`markers` on ``relative_pose_markers``."""
+        try:
+            self._marker_pub.publish(self.markers())
+        except Exception as exc:  # noqa: BLE001 - context shut down
+            self.get_logger().debug(f"markers publish failed: {exc}")
+
+    def destroy_node(self) -> None:
+        """Stop the solver thread, then destroy the node."""
+        with self._wake:
+            self._stop = True
+            self._wake.notify_all()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=30.0)
+        super().destroy_node()
+
+
+def _odom_velocity(msg: Odometry) -> np.ndarray:
+    """``Odometry.twist`` (child frame axes) rotated into the odometry frame with ``pose.orientation``."""
+    q = msg.pose.pose.orientation
+    v = vector3_to_array(msg.twist.twist.linear)
+    qa = np.array([q.x, q.y, q.z, q.w], float)
+    n = float(np.linalg.norm(qa))
+    if not np.isfinite(n) or abs(n - 1.0) > 1e-3:
+        return np.full(3, np.nan)  # rejected by the assembler as nonfinite
+    return matrix_from_quat(qa / n) @ v
+
+
+def make_executor(kind: str, context=None):
+    """``events`` (rclpy.experimental.EventsExecutor) or ``single`` (SingleThreadedExecutor)."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(context=context)
+
+
+def main(args: list[str] | None = None) -> int:
+    """``ros2 run relloc_ros swarm_estimator --ros-args -p ego_id:=3 -p num_uavs:=6`` (or ``-p composed:=true``).
+
+    ``RELLOC_ROS_EXECUTOR=single`` selects the SingleThreadedExecutor instead of the EventsExecutor.
+    """
+    import os
+
+    import rclpy
+    from rclpy.exceptions import ExternalShutdownException, ParameterException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SwarmEstimatorNode()
+        executor = make_executor(os.environ.get("RELLOC_ROS_EXECUTOR", "events"))
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterException, ValueError) as exc:
+        print(f"swarm_estimator: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
