@@ -69,6 +69,9 @@ setup(
             "evaluate = relloc_ros.evaluate:main",
             "experiments = relloc_ros.experiments:main",
             "demo_cli = relloc_ros.demo_cli:main",
+            "swarm_estimator = relloc_ros.ros.swarm_estimator:main",
+            "swarm_simulator = relloc_ros.ros.swarm_simulator:main",
+            "swarm_demo = relloc_ros.ros.swarm_demo:main",
         ],
     },
 )
