@@ -65,8 +65,9 @@ class SwarmTopics:
             name_ok = _NAME.match(sample) if f.name != "frame" else re.match(r"^[A-Za-z0-9_/]+$", sample)
             if not name_ok:
                 raise TopicError(f"topic pattern {f.name}={pattern!r} gives the invalid name {sample!r}")
-            if pattern.format(i=0, j=1) == pattern.format(i=1, j=0) and f.name in PAIR_FIELDS:
-                raise TopicError(f"topic pattern {f.name}={pattern!r} does not tell (0, 1) from (1, 0)")
+            if f.name in PAIR_FIELDS and pattern.format(i=1, j=11) == pattern.format(i=11, j=1):
+                raise TopicError(f"topic pattern {f.name}={pattern!r} does not tell (1, 11) from (11, 1): "
+                                 "separate {i} and {j}")
 
     def name(self, kind: str, i: int, j: int | None = None) -> str:
         """The name of ``kind`` (a field of this class) for UAV ``i`` (and neighbour ``j``)."""
