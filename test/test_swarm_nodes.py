@@ -1,0 +1,184 @@
+"""Swarm simulator and estimator nodes over DDS on loopback (one ROS domain per test, conftest)."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import Range  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
+
+from relloc_ros.geometry import rotation_angle_rad  # noqa: E402
+from relloc_ros.noise import NoiseModel  # noqa: E402
+from relloc_ros.pipeline import solve_window  # noqa: E402
+from relloc_ros.ros.conversions import qos_profile  # noqa: E402
+from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode  # noqa: E402
+from relloc_ros.ros.swarm_simulator import SwarmRun, SwarmSimulatorNode  # noqa: E402
+from relloc_ros.swarm import SwarmTopics  # noqa: E402
+
+pytestmark = pytest.mark.ros
+RELIABLE = qos_profile("reliable", "keep_all", 1000)
+_ns = itertools.count()
+N = 20
+
+
+def _params(**kw) -> list[Parameter]:
+    return [Parameter(k, value=v) for k, v in kw.items()]
+
+
+@pytest.fixture
+def rig(ros_context):
+    """``make(cls, **kw)`` builds a node in this test's context and namespace; an executor spins them all."""
+    ns = f"/relloc_swarm_test_{next(_ns)}"
+    nodes: list[Node] = []
+    executor = SingleThreadedExecutor(context=ros_context)
+
+    def make(cls, **kw):
+        node = cls(context=ros_context, namespace=ns, **kw)
+        nodes.append(node)
+        executor.add_node(node)
+        return node
+
+    yield make, executor
+    for n in reversed(nodes):
+        executor.remove_node(n)
+        n.destroy_node()
+
+
+def _estimator(make, spin_until, executor, **kw) -> SwarmEstimatorNode:
+    est = make(SwarmEstimatorNode, parameter_overrides=_params(
+        method="sdr_toa_aoa", window_size=N, qos_reliability="reliable", qos_history="keep_all", **kw))
+    assert spin_until(executor, est.ready.is_set, 120.0), "solver kernels not ready"
+    return est
+
+
+def _error(sim: SwarmSimulatorNode, est: SwarmEstimatorNode, key) -> tuple[float, float]:
+    truth, e = sim.run.swarm.relative_pose(*key), est.pairs[key].estimate.pose
+    return rotation_angle_rad(truth.R, e.R), float(np.linalg.norm(truth.t_m - e.t_m))
+
+
+def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig, spin_until):
+    make, executor = rig
+    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True)
+    got = {"pose": [], "diag": [], "markers": []}
+    listener = make(Node, node_name="listener")
+    listener.create_subscription(PoseWithCovarianceStamped, "uav_0/neighbours/uav_1/relative_pose",
+                                 got["pose"].append, 10)
+    listener.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 50)
+    listener.create_subscription(MarkerArray, "relative_pose_markers", got["markers"].append, 50)
+    sim = make(SwarmSimulatorNode, parameter_overrides=_params(
+        num_uavs=3, seed=2, samples=2 * N, speedup=20.0, noise_free=True, wait_for_subscribers=1, truth_every=10))
+    assert spin_until(executor, lambda: all(st.stats["windows_published"] >= 2 for st in est.pairs.values())
+                      and got["pose"], 60.0), {k: st.stats for k, st in est.pairs.items()}
+    assert sorted(est.pairs) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
+    run = SwarmRun(3, seed=2, samples=2 * N)  # the same swarm without ROS
+    chunk = run.chunk(0)
+    noise = NoiseModel.from_db(-20.0, eta=0.3)
+    for key, st in est.pairs.items():
+        rot, t = _error(sim, est, key)
+        assert rot <= 1e-4 and t <= 1e-3, (key, rot, t)
+        w = chunk.window(*key, N, N)  # the second window, in the core; sensor_msgs/Range carries float32
+        w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))
+        ref = solve_window("sdr_toa_aoa", w, noise)
+        assert rotation_angle_rad(ref.pose.R, st.estimate.pose.R) < 1e-8
+        assert np.allclose(ref.pose.t_m, st.estimate.pose.t_m, atol=1e-7)
+        assert np.allclose(ref.cov_ros, st.estimate.cov_ros, rtol=1e-5, atol=1e-12)
+    assert got["pose"][0].header.frame_id == "uav_0/odom"
+    assert spin_until(executor, lambda: any(len(a.status) == 9 for a in got["diag"])
+                      and {m.ns for a in got["markers"] for m in a.markers} >= {"estimate", "truth"}, 10.0)
+    diag = next(a for a in reversed(got["diag"]) if len(a.status) == 9)  # 6 pairs + 3 egos
+    pair = next(s for s in diag.status if s.name.endswith("uav_0/uav_1 relative pose"))
+    values = {kv.key: kv.value for kv in pair.values}
+    assert values["cycle_tests"] == "1" and values["cycle_failures"] == "0" and values["status"] == "ok"
+    assert int(values["windows_published"]) >= 2 and values["rejected_total"] == "0"
+
+
+class _CorruptRelay(Node):
+    """Forwards the simulator's ranges; UAV 3's are scaled by 1.3 and a NaN burst hits (1, 3)."""
+
+    def __init__(self, context, namespace: str, num_uavs: int):
+        super().__init__("relay", context=context, namespace=namespace)
+        t = SwarmTopics()
+        raw = SwarmTopics(range="raw/uwb/uav_{i}/uav_{j}/range")
+        self.nan_sent = 0
+        for i, j in itertools.permutations(range(num_uavs), 2):
+            pub = self.create_publisher(Range, t.name("range", i, j), RELIABLE)
+            self.create_subscription(Range, raw.name("range", i, j),
+                                     lambda m, pub=pub, e=(i, j): self._forward(pub, e, m), RELIABLE)
+
+    def _forward(self, pub, e, msg: Range) -> None:
+        if 3 in e:
+            msg.range *= 1.3
+        if e == (1, 3):
+            bad = Range()
+            bad.header = msg.header
+            bad.range = float("nan")
+            pub.publish(bad)
+            self.nan_sent += 1
+        pub.publish(msg)
+
+
+def test_one_corrupt_uav_does_not_harm_the_other_pairs(rig, spin_until, ros_context):
+    make, executor = rig
+    est = _estimator(make, spin_until, executor, num_uavs=4, composed=True)
+    relay = make(lambda **kw: _CorruptRelay(num_uavs=4, **kw))
+    sim = make(SwarmSimulatorNode, parameter_overrides=_params(
+        num_uavs=4, seed=5, samples=N, speedup=20.0, noise_free=True, wait_for_subscribers=1,
+        topic_range="raw/uwb/uav_{i}/uav_{j}/range"))
+    clean = [k for k in est.pairs if 3 not in k]
+    assert spin_until(executor, lambda: sim.done and all(
+        est.pairs[k].stats["windows_solved"] + est.pairs[k].stats["solver_errors"] >= 1 for k in est.pairs), 60.0)
+    for key in clean:
+        rot, t = _error(sim, est, key)
+        assert est.pairs[key].stats["windows_published"] == 1 and rot <= 1e-4 and t <= 1e-3, (key, rot, t)
+        assert est.pairs[key].assembler.rejected_total == 0
+    assert relay.nan_sent == N and est.pairs[(1, 3)].assembler.rejections.get("nonfinite") == N
+    statuses = {s.name.rsplit(": ", 1)[1]: s for s in est.diagnostic_statuses()}
+    tests = est.cycle_tests
+    assert all(t.consistent for t in tests if 3 not in t.triangle)
+    with_3 = [t for t in tests if 3 in t.triangle]
+    assert len(with_3) == 3 and not any(t.consistent for t in with_3)  # scaled ranges: confident, wrong poses
+    for key in (k for k in est.pairs if 3 in k and est.pairs[k].estimate is not None):
+        rot, t = _error(sim, est, key)
+        if rot > 1e-2 or t > 0.5:  # a confident wrong pose is flagged by the triangles it belongs to
+            values = {kv.key: kv.value for kv in statuses[f"uav_{key[0]}/uav_{key[1]} relative pose"].values}
+            assert int(values["cycle_failures"]) > 0, (key, rot, t, values)
+
+
+def test_per_ego_nodes_with_odometry_exchange_poses_for_the_cycle_test(rig, spin_until):
+    make, executor = rig
+    egos = [_estimator(make, spin_until, executor, num_uavs=3, ego_id=k, velocity_source="odom",
+                       subscribe_peer_poses=True) for k in range(3)]
+    make(SwarmSimulatorNode, parameter_overrides=_params(
+        num_uavs=3, seed=2, samples=N, speedup=20.0, noise_free=True, wait_for_subscribers=1,
+        velocity_output="odom"))
+    assert [sorted(e.pairs) for e in egos] == [[(0, 1), (0, 2)], [(1, 0), (1, 2)], [(2, 0), (2, 1)]]
+    assert spin_until(executor, lambda: all(len(e.book) == 6 for e in egos), 60.0), [sorted(e.book) for e in egos]
+    tests = egos[0].run_cycle_tests()  # (0, 1, 2) needs T_12, estimated by ego 1 in its own node
+    assert [t.triangle for t in tests] == [(0, 1, 2)] and tests[0].consistent
+
+
+@pytest.mark.parametrize("overrides, why", [
+    ({"ego_id": 5, "num_uavs": 3}, "ego_id"),
+    ({"neighbours": [0], "ego_id": 0}, "neighbours"),
+    ({"initial_positions_m": [0.0, 0.0, 0.0], "num_uavs": 3}, "initial_positions_m"),
+])
+def test_bad_swarm_configuration_is_refused_with_a_reason(ros_context, overrides, why):
+    with pytest.raises(ValueError, match=why):
+        SwarmEstimatorNode(context=ros_context, parameter_overrides=_params(**overrides))
+
+
+def test_bad_topic_pattern_parameter_is_refused(ros_context):
+    with pytest.raises(InvalidParameterValueException, match="topic_range"):
+        SwarmEstimatorNode(context=ros_context, parameter_overrides=_params(topic_range="uwb/uav_{i}/range"))
