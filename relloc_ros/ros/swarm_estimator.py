@@ -154,7 +154,9 @@ class SwarmEstimatorNode(Node):
             ``subscribe_peer_poses``, the peers').
         cycle_tests: the last triangle tests (:func:`relloc_ros.swarm.triangle_tests`).
         latencies_s: every published pose's latency, last sample's arrival -> published (s).
-        solve_log: (pair, solve_time_s, cpu_s) of every solved window (bounded).
+        solve_log: (pair, solve_time_s, solver thread CPU s, latency_s) of every solved window (bounded).
+        solver_idle_s: time the solver thread waited for a window (s).
+        messages_received: input messages taken by the callbacks (each counted once, however many pairs it feeds).
         ready: set once the solver thread has compiled (or loaded) its kernels.
     """
 
@@ -184,7 +186,9 @@ class SwarmEstimatorNode(Node):
         self.book: dict[tuple[int, int], PoseEstimate] = {}
         self.cycle_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
-        self.solve_log: deque[tuple[tuple[int, int], float, float]] = deque(maxlen=100_000)
+        self.solve_log: deque[tuple[tuple[int, int], float, float, float]] = deque(maxlen=100_000)
+        self.messages_received = 0
+        self.solver_idle_s = 0.0
         self._ego_reported: dict[int, int] = {}
         self._subscribe(p)
         self._pose_pubs = {e: self.create_publisher(PoseWithCovarianceStamped, self.topics.name("pose", *e), 10)
@@ -262,6 +266,7 @@ class SwarmEstimatorNode(Node):
             else:
                 v = vector3_to_array(msg.twist.linear)
             with self._lock:
+                self.messages_received += 1
                 for st in egos:
                     st.assembler.add_twist1(stamp, v)
                     self._collect(st)
@@ -273,11 +278,13 @@ class SwarmEstimatorNode(Node):
 
     def _on_range(self, st: PairState, msg: Range) -> None:
         with self._lock:
+            self.messages_received += 1
             st.assembler.add_range(stamp_to_ns(msg.header.stamp), msg.range, msg.min_range, msg.max_range)
             self._collect(st)
 
     def _on_bearing(self, st: PairState, msg: Vector3Stamped) -> None:
         with self._lock:
+            self.messages_received += 1
             st.assembler.add_bearing(stamp_to_ns(msg.header.stamp), vector3_to_array(msg.vector), msg.header.frame_id)
             self._collect(st)
 
@@ -326,7 +333,9 @@ class SwarmEstimatorNode(Node):
         while True:
             with self._wake:
                 while not self._ready and not self._stop:
+                    t_idle = time.perf_counter()
                     self._wake.wait(0.5)
+                    self.solver_idle_s += time.perf_counter() - t_idle
                 if self._stop:
                     return
                 key = self._ready.popleft()
@@ -363,7 +372,7 @@ class SwarmEstimatorNode(Node):
             s = st.stats
             s["windows_solved"] += 1
             s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
-            self.solve_log.append((st.key, res.solve_time_s, cpu))
+            self.solve_log.append((st.key, res.solve_time_s, cpu, latency))
             if published:
                 s["windows_published"] += 1
                 s["latency_s"] = latency

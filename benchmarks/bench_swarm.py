@@ -1,0 +1,199 @@
+"""Swarm in real time: every ego of a K-UAV swarm composed in one process, fed over DDS by the simulator.
+
+The swarm simulator runs in its own process (as drivers would) and publishes at the real 5 Hz; the
+composed swarm estimator (every UAV an ego, one subscription per topic) runs here. Per configuration:
+windows solved / dropped, p95 latency (a window's last sample arriving -> its pose published or
+withheld), CPU per pair-estimate (solver thread), process CPU, intake CPU per message ((process CPU -
+solver CPU) / messages), mean NEES per pair of the published poses, and the RMSE of the fused
+estimate (:func:`relloc_ros.swarm.fuse`) against the pairwise ones on snapshots of the estimates.
+
+Configurations: K = 10 (90 directed pairs = 45 pairs x 2 egos), ranges + bearings at 5 Hz, sliding
+windows (stride 1), N = 25, TOA-AOA, with the EventsExecutor and the SingleThreadedExecutor; TOA-only
+with stride 5; K = 3..10 with a linear fit of CPU per second against the number of pairs.
+
+Usage: ``python benchmarks/bench_swarm.py [--duration 30] [--sweep-duration 10] [--quick]``.
+Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a random ``ROS_DOMAIN_ID`` when not set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from relloc_ros.ros.demo import prepare_environment  # noqa: E402
+
+prepare_environment()
+
+import rclpy  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode, make_executor  # noqa: E402
+from relloc_ros.swarm import fuse, make_swarm, pose_error  # noqa: E402
+
+SEED = 7
+if os.environ.get("BENCH_SWITCH_S"):
+    sys.setswitchinterval(float(os.environ["BENCH_SWITCH_S"]))
+
+
+def _simulator(k: int, aoa: bool, samples: int) -> subprocess.Popen:
+    args = [sys.executable, "-m", "relloc_ros.ros.swarm_simulator", "--ros-args",
+            "-p", f"num_uavs:={k}", "-p", f"seed:={SEED}", "-p", f"samples:={samples}", "-p", "loop:=false",
+            "-p", f"with_bearings:={'true' if aoa else 'false'}", "-p", "wait_for_subscribers:=1",
+            "-p", "truth_every:=1000000", "--log-level", "warn"]
+    return subprocess.Popen(args, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _rmse(truth: dict, book: dict) -> tuple[float, float]:
+    e = np.array([pose_error(truth[k], book[k].pose) for k in book])
+    return float(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1)))), float(np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))))
+
+
+def run(k: int, method: str, stride: int, window: int, duration_s: float, executor_kind: str,
+        snapshots: int = 0) -> dict:
+    """One configuration for ``duration_s`` of simulated (= wall) time; returns its figures."""
+    aoa = method != "sdr_toa"
+    rclpy.init()
+    est = SwarmEstimatorNode(parameter_overrides=[
+        Parameter("num_uavs", value=k), Parameter("composed", value=True), Parameter("method", value=method),
+        Parameter("window_size", value=window), Parameter("window_stride", value=stride),
+        Parameter("qos_reliability", value="reliable"), Parameter("qos_history", value="keep_all"),
+        Parameter("markers_period_s", value=0.0), Parameter("diagnostics_period_s", value=5.0),
+        Parameter("warn_throttle_s", value=3600.0)])
+    executor = make_executor(executor_kind)
+    executor.add_node(est)
+    while not est.ready.is_set():
+        executor.spin_once(timeout_sec=0.1)
+    samples = int(round(duration_s * 5.0))
+    sim = _simulator(k, aoa, samples)
+    truth_sw = make_swarm(k, SEED, max_range_m=1000.0)
+    truth = {e: truth_sw.relative_pose(*e) for e in truth_sw.edges}
+    books: list[dict] = []
+    nees: dict = {e: [] for e in truth}
+    seen: dict = {}
+    # wait for the first sample, then measure the run
+    while est.messages_received == 0:
+        executor.spin_once(timeout_sec=0.1)
+    wall0, cpu0, idle0 = time.perf_counter(), time.process_time(), est.solver_idle_s
+    next_snap = wall0 + duration_s / (snapshots + 1)
+    while sim.poll() is None or time.perf_counter() - wall0 < duration_s + 2.0:
+        executor.spin_once(timeout_sec=0.05)
+        now = time.perf_counter()
+        if snapshots and now >= next_snap and len(books) < snapshots:
+            books.append(dict(est.book))
+            next_snap += duration_s / (snapshots + 1)
+        for key, st in est.pairs.items():  # NEES of every new published pose
+            e = st.estimate
+            if e is not None and seen.get(key) != e.stamp_ns:
+                seen[key] = e.stamp_ns
+                err = pose_error(truth[key], e.pose)
+                nees[key].append(float(err @ np.linalg.solve(e.cov_ros, err)))
+        if sim.poll() is not None and not any(st.pending for st in est.pairs.values()) and now - wall0 > duration_s:
+            break
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    with est._lock:
+        log = list(est.solve_log)
+        stats = {key: dict(st.stats) for key, st in est.pairs.items()}
+        msgs = est.messages_received
+        idle = est.solver_idle_s - idle0
+    est.destroy_node()
+    rclpy.try_shutdown()
+    if sim.poll() is None:
+        sim.terminate()
+    sim.wait(timeout=10)
+    solver_cpu = float(sum(x[2] for x in log))
+    solver_wall = float(sum(x[1] for x in log))
+    lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
+    per_pair_nees = [np.mean(v) for v in nees.values() if v]
+    out = {
+        "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window, "executor": executor_kind,
+        "wall_s": wall, "solved": sum(s["windows_solved"] for s in stats.values()),
+        "published": sum(s["windows_published"] for s in stats.values()),
+        "dropped": sum(s["windows_dropped"] for s in stats.values()),
+        "lat_p50_ms": float(np.median(lat)), "lat_p95_ms": float(np.percentile(lat, 95)),
+        "cpu_per_estimate_ms": 1e3 * solver_cpu / max(len(log), 1), "process_cpu_per_s": cpu / wall,
+        "wall_per_estimate_ms": 1e3 * solver_wall / max(len(log), 1), "solver_busy": solver_wall / wall,
+        "solver_idle": idle / wall,
+        "messages": msgs, "intake_us_per_msg": 1e6 * (cpu - solver_cpu) / max(msgs, 1),
+        "nees_mean": float(np.mean(per_pair_nees)) if per_pair_nees else float("nan"),
+        "nees_pair_min": float(np.min(per_pair_nees)) if per_pair_nees else float("nan"),
+        "nees_pair_max": float(np.max(per_pair_nees)) if per_pair_nees else float("nan"),
+    }
+    if books:
+        pair_r, fused_r = [], []
+        for b in books:
+            b = {e: z for e, z in b.items() if e in truth}
+            if len(b) < 2:
+                continue
+            f = fuse(b)
+            pair_r.append(_rmse(truth, b))
+            fused_r.append(_rmse(truth, {e: f.relative[e] for e in b}))
+        if pair_r:
+            out["rmse_pair"] = tuple(np.mean(pair_r, axis=0))
+            out["rmse_fused"] = tuple(np.mean(fused_r, axis=0))
+    return out
+
+
+def _row(r: dict) -> str:
+    return (f"| {r['k']} | {r['pairs']} | {r['method']} | {r['stride']} | {r['executor']} | {r['solved']} | "
+            f"{r['published']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
+            f"{r['cpu_per_estimate_ms']:.2f} | {r['process_cpu_per_s']:.2f} | {r['messages'] / r['wall_s']:.0f} | "
+            f"{r['intake_us_per_msg']:.0f} | {r['nees_mean']:.2f} ({r['nees_pair_min']:.2f}-{r['nees_pair_max']:.2f}) |")
+
+
+HEADER = ("| K | directed pairs | method | stride | executor | windows solved | published | dropped | "
+          "latency p50 (ms) | p95 (ms) | CPU per estimate (ms) | process CPU (cores) | msgs/s | "
+          "intake CPU per msg (us) | mean NEES (pair min-max) |\n|" + "---|" * 15)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per main configuration (default 30)")
+    ap.add_argument("--sweep-duration", type=float, default=10.0, help="seconds per K of the sweep (default 10)")
+    ap.add_argument("--quick", action="store_true", help="K = 10 TOA-AOA with one executor only")
+    ap.add_argument("--executor", default="events", choices=("events", "single"), help="executor of --quick")
+    args = ap.parse_args(argv)
+    print(f"bench_swarm: ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']} (LOCALHOST), load average before "
+          f"{os.getloadavg()[0]:.2f}, {os.cpu_count()} cores")
+    rows = []
+    main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3)
+    rows.append(main_run)
+    print(HEADER)
+    print(_row(main_run), flush=True)
+    print(f"solver: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate, busy {main_run['solver_busy']:.2f}, idle {main_run['solver_idle']:.2f}")
+    if not args.quick:
+        for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single"),
+                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events")):
+            r = run(duration_s=args.duration, **cfg)
+            rows.append(r)
+            print(_row(r), flush=True)
+    if "rmse_pair" in main_run:
+        (pt, pr), (ft, fr) = main_run["rmse_pair"], main_run["rmse_fused"]
+        print(f"\nfused vs pairwise (K = 10, TOA-AOA, 3 snapshots of the latest estimates): pairwise RMSE t {pt:.3f} m"
+              f" / rot {pr:.4f} rad, fused {ft:.3f} m / {fr:.4f} rad (ratio {ft / pt:.2f} / {fr / pr:.2f})")
+    if not args.quick:
+        sweep = [run(k, "sdr_toa_aoa", 1, 25, args.sweep_duration, "events") for k in range(3, 11)]
+        print("\nK sweep (TOA-AOA, stride 1, N = 25, EventsExecutor): K, directed pairs, process CPU (cores), "
+              "solver CPU per estimate (ms), dropped")
+        for r in sweep:
+            print(f"  K = {r['k']:2d}: {r['pairs']:3d} pairs, {r['process_cpu_per_s']:.3f} cores, "
+                  f"{r['cpu_per_estimate_ms']:.2f} ms, dropped {r['dropped']}, p95 {r['lat_p95_ms']:.1f} ms")
+        x = np.array([r["pairs"] for r in sweep], float)
+        y = np.array([r["process_cpu_per_s"] for r in sweep])
+        b, a = np.polyfit(x, y, 1)
+        r2 = 1 - np.sum((y - (a + b * x)) ** 2) / np.sum((y - y.mean()) ** 2)
+        print(f"  linear fit: cores = {a:.4f} + {b:.5f} x pairs (R^2 = {r2:.4f}); "
+              f"{1e3 * b / 5.0:.2f} ms CPU per pair-sample at 5 Hz")
+    print(f"load average after {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
