@@ -185,12 +185,16 @@ def main(argv: list[str] | None = None) -> int:
         for r in sweep:
             print(f"  K = {r['k']:2d}: {r['pairs']:3d} pairs, {r['process_cpu_per_s']:.3f} cores, "
                   f"{r['cpu_per_estimate_ms']:.2f} ms, dropped {r['dropped']}, p95 {r['lat_p95_ms']:.1f} ms")
-        x = np.array([r["pairs"] for r in sweep], float)
-        y = np.array([r["process_cpu_per_s"] for r in sweep])
-        b, a = np.polyfit(x, y, 1)
-        r2 = 1 - np.sum((y - (a + b * x)) ** 2) / np.sum((y - y.mean()) ** 2)
-        print(f"  linear fit: cores = {a:.4f} + {b:.5f} x pairs (R^2 = {r2:.4f}); "
-              f"{1e3 * b / 5.0:.2f} ms CPU per pair-sample at 5 Hz")
+        for name, rows_fit in (("all K", sweep), ("K without dropped windows", [r for r in sweep if not r["dropped"]])):
+            if len(rows_fit) < 3:
+                print(f"  linear fit over {name}: fewer than 3 points")
+                continue
+            x = np.array([r["pairs"] for r in rows_fit], float)
+            y = np.array([r["process_cpu_per_s"] for r in rows_fit])
+            b, a = np.polyfit(x, y, 1)
+            r2 = 1 - np.sum((y - (a + b * x)) ** 2) / np.sum((y - y.mean()) ** 2)
+            print(f"  linear fit over {name}: cores = {a:.4f} + {b:.5f} x pairs (R^2 = {r2:.4f}); "
+                  f"{1e3 * b / 5.0:.2f} ms CPU per pair-sample at 5 Hz")
     print(f"load average after {os.getloadavg()[0]:.2f}")
     return 0
 
