@@ -145,7 +145,8 @@ def _row(r: dict) -> str:
     return (f"| {r['k']} | {r['pairs']} | {r['method']} | {r['stride']} | {r['executor']} | {r['solved']} | "
             f"{r['published']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
             f"{r['cpu_per_estimate_ms']:.2f} | {r['process_cpu_per_s']:.2f} | {r['messages'] / r['wall_s']:.0f} | "
-            f"{r['intake_us_per_msg']:.0f} | {r['nees_mean']:.2f} ({r['nees_pair_min']:.2f}-{r['nees_pair_max']:.2f}) |")
+            f"{r['intake_us_per_msg']:.0f} | {r['nees_mean']:.2f} "
+            f"({r['nees_pair_min']:.2f}-{r['nees_pair_max']:.2f}) |")
 
 
 HEADER = ("| K | directed pairs | method | stride | executor | windows solved | published | dropped | "
@@ -167,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(main_run)
     print(HEADER)
     print(_row(main_run), flush=True)
-    print(f"solver: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate, busy {main_run['solver_busy']:.2f}, idle {main_run['solver_idle']:.2f}")
+    print(f"solver thread: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate, in solve_window "
+          f"{main_run['solver_busy']:.2f} of the time, waiting for a window {main_run['solver_idle']:.2f}")
     if not args.quick:
         for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single"),
                     dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events")):
