@@ -86,7 +86,7 @@ def _role(role: str, timeout_s: float) -> int:
             sim = SwarmSimulatorNode(parameter_overrides=[
                 Parameter("num_uavs", value=2), Parameter("seed", value=3), Parameter("samples", value=15),
                 Parameter("loop", value=True), Parameter("speedup", value=4.0),
-                Parameter("wait_for_subscribers", value=2)])  # both egos, one in each namespace
+                Parameter("wait_for_subscribers", value=1)])  # (1, 0) is subscribed by ego 1 across the veth
             nodes.append(sim)
             ex.add_node(sim)
         want = {(0, 1), (1, 0)}
