@@ -238,3 +238,14 @@ def test_snapshot_png_is_written(tmp_path):
     out = tmp_path / "s.png"
     snapshot_png(str(out), 0, mine, loc[0], {1: loc[1], 2: loc[2]}, {j: sw.relative_pose(0, j) for j in (1, 2)})
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+def test_fusion_edge_jacobian_matches_finite_differences():
+    from relloc_ros.swarm.fusion import _edge_jacobian, _predict
+
+    rng = np.random.default_rng(9)
+    xi, xj = _random_estimate(rng).pose, _random_estimate(rng).pose
+    p = _predict(xi, xj)
+    Ji, Jj = _edge_jacobian(xi, xj)
+    assert np.allclose(Ji, _numeric_jacobian(lambda d: pose_error(_predict(perturb(xi, d), xj), p)), atol=1e-6)
+    assert np.allclose(Jj, _numeric_jacobian(lambda d: pose_error(_predict(xi, perturb(xj, d)), p)), atol=1e-6)

@@ -18,13 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import hat
 from ..scenario import Pose
 from .consistency import CHI2_999_6DOF
 from .frames import PoseEstimate, compose, invert, perturb, pose_error
 
 __all__ = ["FusionResult", "fuse"]
-
-_STEP = 1e-6  # finite-difference step of the edge Jacobians (m and rad)
 
 
 @dataclass(frozen=True)
@@ -78,15 +77,18 @@ def _predict(xi: Pose, xj: Pose) -> Pose:
     return Pose(xi.R.T @ xj.R, xi.R.T @ (np.asarray(xj.t_m) - np.asarray(xi.t_m)))
 
 
-def _edge_jacobian(xi: Pose, xj: Pose, ref: Pose) -> tuple[np.ndarray, np.ndarray]:
-    """d err(predict(xi, xj), ref) / d (delta_i, delta_j), central differences, 6 x 6 each."""
-    Ji, Jj = np.zeros((6, 6)), np.zeros((6, 6))
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = _STEP
-        Ji[:, k] = (pose_error(_predict(perturb(xi, d), xj), ref) - pose_error(_predict(perturb(xi, -d), xj), ref))
-        Jj[:, k] = (pose_error(_predict(xi, perturb(xj, d)), ref) - pose_error(_predict(xi, perturb(xj, -d)), ref))
-    return Ji / (2 * _STEP), Jj / (2 * _STEP)
+def _edge_jacobian(xi: Pose, xj: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """d err(P(delta), P) / d (delta_i, delta_j) for ``P = X_i^-1 X_j`` (left perturbations, ROS order), 6 x 6 each.
+
+    ``X_j -> (exp(th) R_j, t_j + tau)``: ``dt_P = R_i^T tau``, ``dth_P = R_i^T th``;
+    ``X_i -> (exp(th) R_i, t_i + tau)``: ``dt_P = -R_i^T tau + R_i^T [t_j - t_i]x th``, ``dth_P = -R_i^T th``.
+    """
+    RiT = xi.R.T
+    Jj = np.zeros((6, 6))
+    Jj[:3, :3], Jj[3:, 3:] = RiT, RiT
+    Ji = -Jj
+    Ji[:3, 3:] = RiT @ hat(np.asarray(xj.t_m, float) - np.asarray(xi.t_m, float))
+    return Ji, Jj
 
 
 def _gauss_newton(edges: Mapping[tuple[int, int], PoseEstimate], frames: dict[int, Pose], anchor: int,
@@ -102,7 +104,7 @@ def _gauss_newton(edges: Mapping[tuple[int, int], PoseEstimate], frames: dict[in
         H, g = np.zeros((dim, dim)), np.zeros(dim)
         for (i, j), z in edges.items():
             r = pose_error(z.pose, _predict(frames[i], frames[j]))
-            Ji, Jj = _edge_jacobian(frames[i], frames[j], z.pose)
+            Ji, Jj = _edge_jacobian(frames[i], frames[j])
             # r(delta) = err(Z, P(delta)) = -err(P(delta), P) - ... : to first order r + dr with dr = -J delta
             blocks = [(idx[i], -Ji)] if i in idx else []
             if j in idx:
@@ -132,8 +134,7 @@ def _edge_chi2(edges: Mapping[tuple[int, int], PoseEstimate], frames: dict[int, 
 
 
 def _pair_covariance(frames: dict[int, Pose], cov: np.ndarray, idx: dict[int, int], i: int, j: int) -> np.ndarray:
-    p = _predict(frames[i], frames[j])
-    Ji, Jj = _edge_jacobian(frames[i], frames[j], p)
+    Ji, Jj = _edge_jacobian(frames[i], frames[j])
     G, cols = [], []
     for k, Jk in ((i, Ji), (j, Jj)):
         if k in idx:
