@@ -57,7 +57,7 @@ def _rmse(truth: dict, book: dict) -> tuple[float, float]:
 
 
 def run(k: int, method: str, stride: int, window: int, duration_s: float, executor_kind: str,
-        snapshots: int = 0) -> dict:
+        snapshots: int = 0, solver_processes: int = 0) -> dict:
     """One configuration for ``duration_s`` of simulated (= wall) time; returns its figures."""
     aoa = method != "sdr_toa"
     rclpy.init()
@@ -66,7 +66,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         Parameter("window_size", value=window), Parameter("window_stride", value=stride),
         Parameter("qos_reliability", value="reliable"), Parameter("qos_history", value="keep_all"),
         Parameter("markers_period_s", value=0.0), Parameter("diagnostics_period_s", value=5.0),
-        Parameter("warn_throttle_s", value=3600.0)])
+        Parameter("warn_throttle_s", value=3600.0), Parameter("solver_processes", value=solver_processes)])
     executor = make_executor(executor_kind)
     executor.add_node(est)
     while not est.ready.is_set():
@@ -113,7 +113,8 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
     per_pair_nees = [np.mean(v) for v in nees.values() if v]
     out = {
-        "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window, "executor": executor_kind,
+        "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window,
+        "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else ""),
         "wall_s": wall, "solved": sum(s["windows_solved"] for s in stats.values()),
         "published": sum(s["windows_published"] for s in stats.values()),
         "dropped": sum(s["windows_dropped"] for s in stats.values()),
@@ -160,11 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweep-duration", type=float, default=10.0, help="seconds per K of the sweep (default 10)")
     ap.add_argument("--quick", action="store_true", help="K = 10 TOA-AOA with one executor only")
     ap.add_argument("--executor", default="events", choices=("events", "single"), help="executor of --quick")
+    ap.add_argument("--solver-processes", type=int, default=0, help="solver worker processes of --quick")
     args = ap.parse_args(argv)
     print(f"bench_swarm: ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']} (LOCALHOST), load average before "
           f"{os.getloadavg()[0]:.2f}, {os.cpu_count()} cores")
     rows = []
-    main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3)
+    main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3,
+                   solver_processes=args.solver_processes if args.quick else 0)
     rows.append(main_run)
     print(HEADER)
     print(_row(main_run), flush=True)
@@ -172,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{main_run['solver_busy']:.2f} of the time, waiting for a window {main_run['solver_idle']:.2f}")
     if not args.quick:
         for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single"),
+                    dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events", solver_processes=2),
                     dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events")):
             r = run(duration_s=args.duration, **cfg)
             rows.append(r)

@@ -68,9 +68,10 @@ def _error(sim: SwarmSimulatorNode, est: SwarmEstimatorNode, key) -> tuple[float
     return rotation_angle_rad(truth.R, e.R), float(np.linalg.norm(truth.t_m - e.t_m))
 
 
-def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig, spin_until):
+@pytest.mark.parametrize("solver_processes", [0, 2])
+def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig, spin_until, solver_processes):
     make, executor = rig
-    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True)
+    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True, solver_processes=solver_processes)
     got = {"pose": [], "diag": [], "markers": []}
     listener = make(Node, node_name="listener")
     listener.create_subscription(PoseWithCovarianceStamped, "uav_0/neighbours/uav_1/relative_pose",

@@ -17,7 +17,9 @@ pays the middleware once per message.
 
 Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
 oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
-thread, so a pair that produces windows fast cannot starve the others.
+thread (or, with ``solver_processes:=n``, n dispatcher threads each handing its window to one of n worker
+processes: the same ``solve_window``, past the GIL), so a pair that produces windows fast cannot starve
+the others.
 """
 
 from __future__ import annotations
@@ -36,12 +38,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Range
 from visualization_msgs.msg import MarkerArray
 
-from .. import fastipm, fastlm, laplace, pipeline
+from .. import pipeline
 from ..assembler import NS_PER_S, REASONS, AssemblerConfig, SampleAssembler, StampedWindow
 from ..geometry import matrix_from_quat
 from ..noise import NoiseModel
 from ..swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, triangle_tests
 from ..swarm.scenario import directed_edges
+from ..swarm.solver import solve_timed, warm_up
 from .conversions import (
     ParamSpec,
     covariance_from_msg,
@@ -110,6 +113,8 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_positions_m", [0.0], "each UAV's position in its own local frame at its first twist, "
               "3 per UAV; [0.0] = all at their origin", lambda v: None if len(v) == 1 and float(v[0]) == 0.0
               or (len(v) % 3 == 0 and np.all(np.isfinite(np.asarray(v, float)))) else "3 finite numbers per UAV"),
+    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (and n "
+              "dispatcher threads) solve, past the GIL, same solve_window", int_at_least(0)),
     ParamSpec("queue_per_pair", 1, "complete windows a pair may hold for the solver; when full the oldest is "
               "dropped and counted", int_at_least(1)),
     ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
@@ -198,8 +203,12 @@ class SwarmEstimatorNode(Node):
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if float(p["markers_period_s"]) > 0:
             self.create_timer(float(p["markers_period_s"]), self.publish_markers)
-        self._worker = threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)
-        self._worker.start()
+        n_proc = int(p["solver_processes"])
+        self._pool = _solver_pool(n_proc) if n_proc else None
+        self._workers = [threading.Thread(target=self._work, args=(k == 0,), name=f"{node_name}_solver{k}",
+                                          daemon=True) for k in range(max(1, n_proc))]
+        for t in self._workers:
+            t.start()
         egos = sorted({e[0] for e in self._edges})
         self.get_logger().info(f"egos {egos}, {len(self._edges)} pairs, method {self._method}, "
                                f"N = {p['window_size']}, stride {p['window_stride'] or p['window_size']}")
@@ -325,11 +334,15 @@ class SwarmEstimatorNode(Node):
         return noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
                                  float(g("d_ref_m").value), float(g("eta").value))
 
-    def _work(self) -> None:
-        fastipm.warm_up()
-        fastlm.warm_up()
-        laplace.warm_up()
-        self.ready.set()
+    def _work(self, first: bool) -> None:
+        if first:
+            if self._pool is None:
+                warm_up()
+            else:
+                for f in [self._pool.submit(warm_up) for _ in self._workers]:
+                    f.result()
+            self.ready.set()
+        self.ready.wait()
         while True:
             with self._wake:
                 while not self._ready and not self._stop:
@@ -346,11 +359,13 @@ class SwarmEstimatorNode(Node):
             self._solve(st, w, arrival)
 
     def _solve(self, st: PairState, w: StampedWindow, arrival_s: float) -> None:
-        cpu0 = time.thread_time()
+        args = (self._method, w, self._noise(), str(self.get_parameter("constraints").value),
+                bool(self.get_parameter("refine").value))
         try:
-            res = pipeline.solve_window(self._method, w, self._noise(),
-                                        constraints=str(self.get_parameter("constraints").value),
-                                        refine=bool(self.get_parameter("refine").value))
+            if self._pool is None:
+                res, cpu = solve_timed(*args)
+            else:
+                res, cpu = self._pool.submit(solve_timed, *args).result()
         except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
             with self._lock:
                 st.stats["solver_errors"] += 1
@@ -367,7 +382,6 @@ class SwarmEstimatorNode(Node):
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")
         latency = time.perf_counter() - arrival_s
-        cpu = time.thread_time() - cpu0
         with self._lock:
             s = st.stats
             s["windows_solved"] += 1
@@ -481,9 +495,20 @@ class SwarmEstimatorNode(Node):
         with self._wake:
             self._stop = True
             self._wake.notify_all()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout=30.0)
+        for t in self._workers:
+            if t.is_alive() and threading.current_thread() is not t:
+                t.join(timeout=30.0)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
         super().destroy_node()
+
+
+def _solver_pool(n: int):
+    """``n`` spawned worker processes (no rclpy in them: they import the core only)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _odom_velocity(msg: Odometry) -> np.ndarray:
