@@ -51,6 +51,19 @@ def _simulator(k: int, aoa: bool, samples: int) -> subprocess.Popen:
     return subprocess.Popen(args, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+def _children_cpu_s(est: SwarmEstimatorNode) -> float:
+    """CPU time (s) of the estimator's solver worker processes so far (Linux /proc)."""
+    pool = getattr(est, "_pool", None)
+    total = 0.0
+    for pid in (pool._processes if pool is not None else {}):
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
 def _rmse(truth: dict, book: dict) -> tuple[float, float]:
     e = np.array([pose_error(truth[k], book[k].pose) for k in book])
     return float(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1)))), float(np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))))
@@ -82,6 +95,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     while est.messages_received == 0:
         executor.spin_once(timeout_sec=0.1)
     wall0, cpu0, idle0 = time.perf_counter(), time.process_time(), est.solver_idle_s
+    child0 = _children_cpu_s(est)
     next_snap = wall0 + duration_s / (snapshots + 1)
     while sim.poll() is None or time.perf_counter() - wall0 < duration_s + 2.0:
         executor.spin_once(timeout_sec=0.05)
@@ -97,7 +111,8 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
                 nees[key].append(float(err @ np.linalg.solve(e.cov_ros, err)))
         if sim.poll() is not None and not any(st.pending for st in est.pairs.values()) and now - wall0 > duration_s:
             break
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    wall, own_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    cpu = own_cpu + _children_cpu_s(est) - child0
     with est._lock:
         log = list(est.solve_log)
         stats = {key: dict(st.stats) for key, st in est.pairs.items()}
@@ -121,8 +136,10 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         "lat_p50_ms": float(np.median(lat)), "lat_p95_ms": float(np.percentile(lat, 95)),
         "cpu_per_estimate_ms": 1e3 * solver_cpu / max(len(log), 1), "process_cpu_per_s": cpu / wall,
         "wall_per_estimate_ms": 1e3 * solver_wall / max(len(log), 1), "solver_busy": solver_wall / wall,
-        "solver_idle": idle / wall,
-        "messages": msgs, "intake_us_per_msg": 1e6 * (cpu - solver_cpu) / max(msgs, 1),
+        "solver_idle": idle / wall / max(1, solver_processes),
+        # intake: this process's CPU less the solves run in it (none when worker processes solve)
+        "messages": msgs, "intake_us_per_msg": 1e6 * (own_cpu - (0.0 if solver_processes else solver_cpu))
+        / max(msgs, 1),
         "nees_mean": float(np.mean(per_pair_nees)) if per_pair_nees else float("nan"),
         "nees_pair_min": float(np.min(per_pair_nees)) if per_pair_nees else float("nan"),
         "nees_pair_max": float(np.max(per_pair_nees)) if per_pair_nees else float("nan"),
