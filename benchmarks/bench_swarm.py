@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             b, a = np.polyfit(x, y, 1)
             r2 = 1 - np.sum((y - (a + b * x)) ** 2) / np.sum((y - y.mean()) ** 2)
             print(f"  linear fit over {name}: cores = {a:.4f} + {b:.5f} x pairs (R^2 = {r2:.4f}); "
-                  f"{1e3 * b / 5.0:.2f} ms CPU per pair-sample at 5 Hz")
+                  f"{1e3 * b:.2f} ms CPU per pair per second (the runs include the first window's fill)")
     print(f"load average after {os.getloadavg()[0]:.2f}")
     return 0
 
