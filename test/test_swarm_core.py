@@ -249,3 +249,14 @@ def test_fusion_edge_jacobian_matches_finite_differences():
     Ji, Jj = _edge_jacobian(xi, xj)
     assert np.allclose(Ji, _numeric_jacobian(lambda d: pose_error(_predict(perturb(xi, d), xj), p)), atol=1e-6)
     assert np.allclose(Jj, _numeric_jacobian(lambda d: pose_error(_predict(xi, perturb(xj, d)), p)), atol=1e-6)
+
+
+def test_reverse_test_flags_one_wrong_direction_of_a_pair():
+    from relloc_ros.swarm import reverse_tests
+
+    sw, book = _noisy_book(4, seed=3)
+    assert all(t.consistent for t in reverse_tests(book))
+    bad = dict(book)
+    bad[(2, 1)] = _rotated(book[(2, 1)], 0.3)
+    verdict = {t.triangle: t.consistent for t in reverse_tests(bad)}
+    assert len(verdict) == 6 and verdict.pop((1, 2, 1)) is False and all(verdict.values())

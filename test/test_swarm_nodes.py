@@ -102,6 +102,7 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
     pair = next(s for s in diag.status if s.name.endswith("uav_0/uav_1 relative pose"))
     values = {kv.key: kv.value for kv in pair.values}
     assert values["cycle_tests"] == "1" and values["cycle_failures"] == "0" and values["status"] == "ok"
+    assert values["reverse_consistent"] == "True"  # uav_0 -> uav_1 against uav_1 -> uav_0
     assert int(values["windows_published"]) >= 2 and values["rejected_total"] == "0"
 
 

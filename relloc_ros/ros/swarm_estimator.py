@@ -42,7 +42,7 @@ from .. import pipeline
 from ..assembler import NS_PER_S, REASONS, AssemblerConfig, SampleAssembler, StampedWindow
 from ..geometry import matrix_from_quat
 from ..noise import NoiseModel
-from ..swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, triangle_tests
+from ..swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
 from ..swarm.scenario import directed_edges
 from ..swarm.solver import solve_timed, warm_up
 from .conversions import (
@@ -158,6 +158,7 @@ class SwarmEstimatorNode(Node):
         book: (i, j) -> the last published estimate of every pair known here (own and, with
             ``subscribe_peer_poses``, the peers').
         cycle_tests: the last triangle tests (:func:`relloc_ros.swarm.triangle_tests`).
+        reverse_tests: the last tests of the pairs estimated both ways (:func:`relloc_ros.swarm.reverse_tests`).
         latencies_s: every published pose's latency, last sample's arrival -> published (s).
         solve_log: (pair, solve_time_s, solver thread CPU s, latency_s) of every solved window (bounded).
         solver_idle_s: time the solver thread waited for a window (s).
@@ -190,6 +191,7 @@ class SwarmEstimatorNode(Node):
         self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
         self.book: dict[tuple[int, int], PoseEstimate] = {}
         self.cycle_tests: list = []
+        self.reverse_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
         self.solve_log: deque[tuple[tuple[int, int], float, float, float]] = deque(maxlen=100_000)
         self.messages_received = 0
@@ -403,12 +405,14 @@ class SwarmEstimatorNode(Node):
 
     # ------------------------------------------------------------ diagnostics
     def run_cycle_tests(self) -> list:
-        """Test every triangle of the known estimates; the result is kept in ``cycle_tests``."""
+        """Test every triangle of the known estimates (kept in ``cycle_tests``) and both directions of every
+        pair estimated both ways (kept in ``reverse_tests``); returns the triangles' tests."""
         with self._lock:
             book = dict(self.book)
-        tests = triangle_tests(book, float(self.get_parameter("cycle_threshold_chi2").value))
+        gate = float(self.get_parameter("cycle_threshold_chi2").value)
+        tests, rev = triangle_tests(book, gate), reverse_tests(book, gate)
         with self._lock:
-            self.cycle_tests = tests
+            self.cycle_tests, self.reverse_tests = tests, rev
         return tests
 
     def diagnostic_statuses(self) -> list[DiagnosticStatus]:
@@ -420,6 +424,7 @@ class SwarmEstimatorNode(Node):
         for _, st in sorted(self.pairs.items(), key=lambda kv: kv[0]):
             mine = [t for t in tests if st.ego in t.triangle and st.nbr in t.triangle]
             failed = [t for t in mine if not t.consistent]
+            rev = next((t for t in self.reverse_tests if set(t.triangle) == {st.ego, st.nbr}), None)
             with self._lock:
                 s = dict(st.stats)
                 asm = st.assembler
@@ -429,8 +434,11 @@ class SwarmEstimatorNode(Node):
                 st.reported = {"rejected": n_rej, "dropped": s["windows_dropped"], "errors": s["solver_errors"]}
                 accepted, waiting = asm.accepted, asm.pending
             level, text = _level(s["last_status"], s["last_message"], new["rejected"], new["dropped"], new["errors"])
-            if failed and level == DiagnosticStatus.OK:
-                level, text = DiagnosticStatus.WARN, f"{len(failed)} of {len(mine)} triangles inconsistent"
+            if (failed or (rev is not None and not rev.consistent)) and level == DiagnosticStatus.OK:
+                level = DiagnosticStatus.WARN
+                text = f"{len(failed)} of {len(mine)} triangles inconsistent" + (
+                    f"; the two directions disagree (chi2 {rev.chi2:.3g})" if rev is not None and not rev.consistent
+                    else "")
             per_ego.setdefault(st.ego, []).append(len(failed))
             values = {
                 "ego": st.ego, "neighbour": st.nbr, "method": self._method,
@@ -443,6 +451,8 @@ class SwarmEstimatorNode(Node):
                 "cycle_tests": len(mine), "cycle_failures": len(failed),
                 "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",
                 "cycle_failed_triangles": " ".join("-".join(map(str, t.triangle)) for t in failed),
+                "reverse_chi2": f"{rev.chi2:.3g}" if rev is not None else "nan",
+                "reverse_consistent": rev.consistent if rev is not None else "",
             }
             ds = DiagnosticStatus(level=level, name=f"{fqn}: uav_{st.ego}/uav_{st.nbr} relative pose",
                                   message=text, hardware_id=f"uav_{st.ego}")

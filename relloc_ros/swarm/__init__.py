@@ -5,7 +5,7 @@ Every directed pair (i, j) is one single-pair problem of the core: UAV i's local
 and its windows are solved by :func:`relloc_ros.pipeline.solve_window` unchanged.
 """
 
-from .consistency import CHI2_999_6DOF, CycleTest, cycle_test, triangle_tests
+from .consistency import CHI2_999_6DOF, CycleTest, cycle_test, reverse_tests, triangle_tests
 from .frames import PoseEstimate, compose, invert, pose_error
 from .fusion import FusionResult, fuse
 from .scenario import SwarmMeasurements, SwarmScenario, all_pairs, make_swarm, simulate_swarm
@@ -27,6 +27,7 @@ __all__ = [
     "invert",
     "make_swarm",
     "pose_error",
+    "reverse_tests",
     "simulate_swarm",
     "triangle_tests",
 ]

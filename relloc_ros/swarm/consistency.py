@@ -16,9 +16,10 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
+from ..scenario import Pose
 from .frames import PoseEstimate, compose, invert, pose_error
 
-__all__ = ["CycleTest", "cycle_test", "triangle_tests", "edge_estimate", "CHI2_999_6DOF"]
+__all__ = ["CycleTest", "cycle_test", "triangle_tests", "reverse_tests", "edge_estimate", "CHI2_999_6DOF"]
 
 #: 99.9 % quantile of chi-square with 6 degrees of freedom (22.46).
 CHI2_999_6DOF = float(chi2.ppf(0.999, 6))
@@ -26,7 +27,7 @@ CHI2_999_6DOF = float(chi2.ppf(0.999, 6))
 
 @dataclass(frozen=True)
 class CycleTest:
-    """One triangle's test: the UAVs (a, b, c), the statistic, its threshold and the verdict."""
+    """One cycle's test: the UAVs (a, b, c) of a triangle, or (i, j, i) for the two directions of a pair."""
 
     triangle: tuple[int, int, int]
     chi2: float
@@ -74,3 +75,17 @@ def triangle_tests(book: Mapping[tuple[int, int], PoseEstimate],
         if ab is not None and bc is not None and ac is not None:
             out.append(cycle_test(ab, bc, ac, (a, b, c), threshold))
     return out
+
+
+def reverse_tests(book: Mapping[tuple[int, int], PoseEstimate],
+                  threshold: float = CHI2_999_6DOF) -> list[CycleTest]:
+    """The two directions of every pair i < j estimated both ways: ``T_ij T_ji`` against the identity.
+
+    Each ego estimates the pair from its own bearings (the ranges are shared), so a confident wrong pose
+    of one direction shows here even when every triangle through the other direction passes. The
+    test's ``triangle`` is ``(i, j, i)``. The shared ranges make the two directions correlated; the
+    statistic treats them as independent (it is then conservative for range-dominated errors).
+    """
+    identity = PoseEstimate(Pose(np.eye(3), np.zeros(3)), np.zeros((6, 6)))
+    return [cycle_test(book[(i, j)], book[(j, i)], identity, (i, j, i), threshold)
+            for i, j in sorted(book) if i < j and (j, i) in book]
