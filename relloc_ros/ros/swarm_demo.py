@@ -99,6 +99,10 @@ def main(argv: list[str] | None = None) -> int:
         bad = [t for t in tests if not t.consistent]
         print(f"cycle consistency: {len(tests) - len(bad)} of {len(tests)} triangles consistent"
               + (f"; inconsistent: {' '.join('-'.join(map(str, t.triangle)) for t in bad)}" if bad else ""))
+        rev = est.reverse_tests
+        bad_rev = [t for t in rev if not t.consistent]
+        print(f"both directions: {len(rev) - len(bad_rev)} of {len(rev)} pairs agree"
+              + (f"; disagree: {' '.join(f'{t.triangle[0]}-{t.triangle[1]}' for t in bad_rev)}" if bad_rev else ""))
         if len(book) >= 2:
             fused = fuse(book)
 

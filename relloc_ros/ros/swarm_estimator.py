@@ -551,7 +551,8 @@ def main(args: list[str] | None = None) -> int:
     import os
 
     import rclpy
-    from rclpy.exceptions import ExternalShutdownException, ParameterException
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=args)
     node = None
@@ -559,7 +560,8 @@ def main(args: list[str] | None = None) -> int:
         node = SwarmEstimatorNode()
         executor = make_executor(os.environ.get("RELLOC_ROS_EXECUTOR", "events"))
         executor.add_node(node)
-        executor.spin()
+        while rclpy.ok():  # SIGINT shuts the context down (EventsExecutor.spin() does not return on it)
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, ValueError) as exc:
