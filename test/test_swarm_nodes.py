@@ -96,6 +96,8 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
         assert np.allclose(ref.pose.t_m, st.estimate.pose.t_m, atol=1e-7)
         assert np.allclose(ref.cov_ros, st.estimate.cov_ros, rtol=1e-5, atol=1e-12)
     assert got["pose"][0].header.frame_id == "uav_0/odom"
+    got["diag"].clear()
+    est.publish_diagnostics()  # now, after every pair's second window
     assert spin_until(executor, lambda: any(len(a.status) == 9 for a in got["diag"])
                       and {m.ns for a in got["markers"] for m in a.markers} >= {"estimate", "truth"}, 10.0)
     diag = next(a for a in reversed(got["diag"]) if len(a.status) == 9)  # 6 pairs + 3 egos
