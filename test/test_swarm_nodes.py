@@ -186,3 +186,36 @@ def test_bad_swarm_configuration_is_refused_with_a_reason(ros_context, overrides
 def test_bad_topic_pattern_parameter_is_refused(ros_context):
     with pytest.raises(InvalidParameterValueException, match="topic_range"):
         SwarmEstimatorNode(context=ros_context, parameter_overrides=_params(topic_range="uwb/uav_{i}/range"))
+
+
+def test_ellipsoid_marker_axes_are_the_3_sigma_lengths():
+    from relloc_ros.geometry import matrix_from_quat
+    from relloc_ros.ros.swarm_markers import ellipsoid_axes
+
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    cov = rot @ np.diag([1.0, 4.0, 9.0]) @ rot.T  # axes: y, -x, z
+    size, q = ellipsoid_axes(cov)
+    assert np.allclose(size, [6.0, 12.0, 18.0])
+    axes = matrix_from_quat(q)  # the marker's local x, y, z are the covariance's eigenvectors
+    assert np.allclose(axes @ np.diag((size / 6.0) ** 2) @ axes.T, cov)
+    assert np.allclose(np.abs(axes), np.abs(rot))
+
+
+def test_swarm_estimator_executable_exits_cleanly_on_sigint(ros_domain_id):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    p = subprocess.Popen([sys.executable, "-m", "relloc_ros.ros.swarm_estimator", "--ros-args", "-p", "num_uavs:=3",
+                          "-p", "ego_id:=1"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:  # wait until the node is up
+            if "pairs, method" in line:
+                break
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=60) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
