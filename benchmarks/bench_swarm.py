@@ -97,13 +97,17 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     wall0, cpu0, idle0 = time.perf_counter(), time.process_time(), est.solver_idle_s
     child0 = _children_cpu_s(est)
     next_snap = wall0 + duration_s / (snapshots + 1)
+    last_check = wall0
     while sim.poll() is None or time.perf_counter() - wall0 < duration_s + 2.0:
         executor.spin_once(timeout_sec=0.05)
         now = time.perf_counter()
         if snapshots and now >= next_snap and len(books) < snapshots:
             books.append(dict(est.book))
             next_snap += duration_s / (snapshots + 1)
-        for key, st in est.pairs.items():  # NEES of every new published pose
+        if now - last_check < 0.1:
+            continue
+        last_check = now
+        for key, st in est.pairs.items():  # NEES of every new published pose (10 times a second)
             e = st.estimate
             if e is not None and seen.get(key) != e.stamp_ns:
                 seen[key] = e.stamp_ns
@@ -159,6 +163,57 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     return out
 
 
+_PUBLISHER = """
+import sys, time, rclpy
+from rclpy.node import Node
+from sensor_msgs.msg import Range
+from relloc_ros.ros.conversions import qos_profile, range_msg
+topics, rounds = int(sys.argv[1]), int(sys.argv[2])
+rclpy.init(); n = Node("intake_pub"); q = qos_profile("reliable", "keep_all", 1000)
+pubs = [n.create_publisher(Range, f"intake/t{k}", q) for k in range(topics)]
+while any(p.get_subscription_count() < 1 for p in pubs):
+    time.sleep(0.05)
+time.sleep(0.5)
+for r in range(rounds):
+    for p in pubs:
+        p.publish(range_msg(10**9 + r * 2 * 10**8, 30.0, "uav_0/odom"))
+    time.sleep(0.002)
+time.sleep(1.0)
+"""
+
+
+def intake(executor_kind: str, raw: bool, topics: int = 90, rounds: int = 60) -> float:
+    """CPU (us) of this process per Range message taken by a trivial callback (publisher in another process)."""
+    from sensor_msgs.msg import Range
+
+    from relloc_ros.ros.conversions import qos_profile
+
+    rclpy.init()
+    node = rclpy.create_node("intake_sub")
+    got = [0]
+
+    def cb(_msg) -> None:
+        got[0] += 1
+
+    q = qos_profile("reliable", "keep_all", 1000)
+    for k in range(topics):
+        node.create_subscription(Range, f"intake/t{k}", cb, q, raw=raw)
+    ex = make_executor(executor_kind)
+    ex.add_node(node)
+    pub = subprocess.Popen([sys.executable, "-c", _PUBLISHER, str(topics), str(rounds)], env=dict(os.environ))
+    while got[0] == 0:
+        ex.spin_once(timeout_sec=0.05)
+    cpu0 = time.process_time()
+    n0 = got[0]
+    while got[0] < topics * rounds and pub.poll() is None:
+        ex.spin_once(timeout_sec=0.05)
+    cpu, n = time.process_time() - cpu0, got[0] - n0
+    pub.wait(timeout=30)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 1e6 * cpu / max(n, 1)
+
+
 def _row(r: dict) -> str:
     return (f"| {r['k']} | {r['pairs']} | {r['method']} | {r['stride']} | {r['executor']} | {r['solved']} | "
             f"{r['published']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
@@ -179,9 +234,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="K = 10 TOA-AOA with one executor only")
     ap.add_argument("--executor", default="events", choices=("events", "single"), help="executor of --quick")
     ap.add_argument("--solver-processes", type=int, default=0, help="solver worker processes of --quick")
+    ap.add_argument("--intake-only", action="store_true", help="only the rclpy intake measurement")
     args = ap.parse_args(argv)
+    ap_intake = args.intake_only
     print(f"bench_swarm: ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']} (LOCALHOST), load average before "
           f"{os.getloadavg()[0]:.2f}, {os.cpu_count()} cores")
+    print("rclpy intake (90 Range topics, 5400 messages from another process, trivial callback): CPU per message")
+    for kind in ("events", "single"):
+        for raw in (False, True):
+            print(f"  {kind:6s} {'raw (serialized bytes)' if raw else 'deserialized':24s} "
+                  f"{intake(kind, raw):6.0f} us", flush=True)
+    if ap_intake:
+        return 0
     rows = []
     main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3,
                    solver_processes=args.solver_processes if args.quick else 0)
