@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.geometry import rotation_angle_rad, so3_exp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
-from relloc_ros.scenario import Pose, dead_reckon
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_exp
+from relloc_ros.core.types import Pose
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.sim.scenario import dead_reckon
 from relloc_ros.swarm import (
     CHI2_999_6DOF,
     PoseEstimate,

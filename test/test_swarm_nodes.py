@@ -19,9 +19,9 @@ from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
-from relloc_ros.geometry import rotation_angle_rad  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
-from relloc_ros.pipeline import solve_window  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.so3 import rotation_angle_rad  # noqa: E402
+from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
 from relloc_ros.ros.conversions import qos_profile  # noqa: E402
 from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode  # noqa: E402
 from relloc_ros.ros.swarm_simulator import SwarmRun, SwarmSimulatorNode  # noqa: E402
@@ -189,7 +189,7 @@ def test_bad_topic_pattern_parameter_is_refused(ros_context):
 
 
 def test_ellipsoid_marker_axes_are_the_3_sigma_lengths():
-    from relloc_ros.geometry import matrix_from_quat
+    from relloc_ros.core.so3 import matrix_from_quat
     from relloc_ros.ros.swarm_markers import ellipsoid_axes
 
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])

@@ -36,7 +36,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns the exit code."""
-    from .demo import prepare_environment
+    from relloc_ros.ros.demo import prepare_environment
 
     prepare_environment()
     args = _parse(sys.argv[1:] if argv is None else argv)
@@ -44,12 +44,12 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.parameter import Parameter
 
-    from .. import pipeline
-    from ..geometry import rotation_angle_rad
-    from ..swarm import fuse, pose_error
-    from ..swarm.snapshot import snapshot_png
-    from .swarm_estimator import SwarmEstimatorNode, make_executor
-    from .swarm_simulator import SwarmSimulatorNode
+    from relloc_ros.core.so3 import rotation_angle_rad
+    from relloc_ros.estimation import pipeline
+    from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode, make_executor
+    from relloc_ros.ros.swarm_simulator import SwarmSimulatorNode
+    from relloc_ros.swarm import fuse, pose_error
+    from relloc_ros.swarm.snapshot import snapshot_png
 
     def params(**kw):
         return [Parameter(k, value=v) for k, v in kw.items()]

@@ -9,8 +9,8 @@ frame -> UAV i's, ``frame_id`` = ``uav_{i}/odom``), ``relative_pose_markers``
 consistency of the triangles the pair belongs to, and one per ego).
 
 Each directed pair is the single-pair problem of :mod:`relloc_ros.ros.estimator`: its own
-:class:`~relloc_ros.assembler.SampleAssembler` (UAV 1 = ego, UAV 2 = neighbour) and
-:func:`relloc_ros.pipeline.solve_window` on its windows, so the numbers are those of the single-pair
+:class:`~relloc_ros.io.assembler.SampleAssembler` (UAV 1 = ego, UAV 2 = neighbour) and
+:func:`relloc_ros.estimation.pipeline.solve_window` on its windows, so the numbers are those of the single-pair
 estimator. A topic is subscribed once per node and fanned out to every pair that needs it (UAV k's twist
 feeds all pairs with k as ego or neighbour), so a composed node (``composed:=true``, every UAV an ego)
 pays the middleware once per message.
@@ -38,20 +38,19 @@ from rclpy.node import Node
 from sensor_msgs.msg import Range
 from visualization_msgs.msg import MarkerArray
 
-from .. import pipeline
-from ..assembler import NS_PER_S, REASONS, AssemblerConfig, SampleAssembler, StampedWindow
-from ..geometry import matrix_from_quat
-from ..noise import NoiseModel
-from ..swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
-from ..swarm.scenario import directed_edges
-from ..swarm.solver import solve_timed, warm_up
-from .conversions import (
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import matrix_from_quat
+from relloc_ros.core.types import NS_PER_S
+from relloc_ros.estimation import pipeline
+from relloc_ros.io.assembler import REASONS, AssemblerConfig, SampleAssembler, StampedWindow
+from relloc_ros.ros.conversions import (
     ParamSpec,
     covariance_from_msg,
     declare_validated,
     in_range,
     int_at_least,
     is_bool,
+    noise_from_params,
     one_of,
     param_values,
     pose_from_msg,
@@ -60,8 +59,11 @@ from .conversions import (
     stamp_to_ns,
     vector3_to_array,
 )
-from .estimator import ESTIMATOR_PARAMS, _level, noise_from_params
-from .swarm_markers import pair_markers
+from relloc_ros.ros.estimator import ESTIMATOR_PARAMS, _level
+from relloc_ros.ros.swarm_markers import pair_markers
+from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
+from relloc_ros.swarm.scenario import directed_edges
+from relloc_ros.swarm.solver import solve_timed, start_kernels
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
 
@@ -339,9 +341,9 @@ class SwarmEstimatorNode(Node):
     def _work(self, first: bool) -> None:
         if first:
             if self._pool is None:
-                warm_up()
+                start_kernels()
             else:
-                for f in [self._pool.submit(warm_up) for _ in self._workers]:
+                for f in [self._pool.submit(start_kernels) for _ in self._workers]:
                     f.result()
             self.ready.set()
         self.ready.wait()

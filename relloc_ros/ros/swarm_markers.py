@@ -9,8 +9,8 @@ import numpy as np
 from geometry_msgs.msg import Point
 from visualization_msgs.msg import Marker
 
-from ..geometry import project_to_so3, quat_from_matrix
-from ..swarm.frames import PoseEstimate, point_with_covariance
+from relloc_ros.core.so3 import project_to_so3, quat_from_matrix
+from relloc_ros.swarm.frames import PoseEstimate, point_with_covariance
 
 __all__ = ["pair_markers", "ellipsoid_axes"]
 

@@ -26,11 +26,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import Range
 from visualization_msgs.msg import MarkerArray
 
-from ..assembler import NS_PER_S
-from ..noise import NoiseModel
-from ..swarm import SwarmMeasurements, SwarmScenario, SwarmTopics, make_swarm, simulate_swarm
-from ..swarm.frames import PoseEstimate
-from .conversions import (
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import NS_PER_S
+from relloc_ros.ros.conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
     ParamSpec,
@@ -40,6 +38,7 @@ from .conversions import (
     in_range,
     int_at_least,
     is_bool,
+    noise_from_params,
     ns_to_stamp,
     one_of,
     param_values,
@@ -48,9 +47,10 @@ from .conversions import (
     range_msg,
     twist_msg,
 )
-from .estimator import noise_from_params
-from .swarm_estimator import TOPIC_PARAMS, _int_list
-from .swarm_markers import pair_markers
+from relloc_ros.ros.swarm_estimator import TOPIC_PARAMS, _int_list
+from relloc_ros.ros.swarm_markers import pair_markers
+from relloc_ros.swarm import SwarmMeasurements, SwarmScenario, SwarmTopics, make_swarm, simulate_swarm
+from relloc_ros.swarm.frames import PoseEstimate
 
 __all__ = ["SwarmSimulatorNode", "SwarmRun", "SWARM_SIMULATOR_PARAMS", "main"]
 
@@ -216,7 +216,7 @@ def _spin_until_done(executor, node: SwarmSimulatorNode) -> None:
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros swarm_simulator [--ros-args -p num_uavs:=6 -p loop:=true ...]``."""
-    from .conversions import run_node
+    from relloc_ros.ros.conversions import run_node
 
     return run_node("swarm_simulator", SwarmSimulatorNode, _spin_until_done, args)
 

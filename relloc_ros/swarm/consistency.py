@@ -16,8 +16,8 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
-from ..scenario import Pose
-from .frames import PoseEstimate, compose, invert, pose_error
+from relloc_ros.core.types import Pose
+from relloc_ros.swarm.frames import PoseEstimate, compose, invert, pose_error
 
 __all__ = ["CycleTest", "cycle_test", "triangle_tests", "reverse_tests", "edge_estimate", "CHI2_999_6DOF"]
 

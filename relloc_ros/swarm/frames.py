@@ -3,7 +3,7 @@
 A :class:`PoseEstimate` of the pair (i, j) maps UAV j's local frame to UAV i's:
 ``p_i = R p_j + t``. Its covariance is 6 x 6 in ROS order ``(x, y, z, rot X, rot Y, rot Z)``
 with the rotation perturbation on the left, ``R = exp([dtheta]x) R_hat`` (about i's axes),
-exactly as :func:`relloc_ros.pipeline.solve_window` publishes it. The first-order
+exactly as :func:`relloc_ros.estimation.pipeline.solve_window` publishes it. The first-order
 propagation of composition and inversion below is checked against finite differences in
 ``test/test_swarm_core.py``.
 """
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import exp_left, hat, project_to_so3, so3_log
-from ..scenario import Pose
+from relloc_ros.core.so3 import exp_left, hat, project_to_so3, so3_log
+from relloc_ros.core.types import Pose
 
 __all__ = ["PoseEstimate", "compose", "invert", "pose_error", "perturb", "point_with_covariance"]
 

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import hat
-from ..scenario import Pose
-from .consistency import CHI2_999_6DOF
-from .frames import PoseEstimate, compose, invert, perturb, pose_error
+from relloc_ros.core.so3 import hat
+from relloc_ros.core.types import Pose
+from relloc_ros.swarm.consistency import CHI2_999_6DOF
+from relloc_ros.swarm.frames import PoseEstimate, compose, invert, perturb, pose_error
 
 __all__ = ["FusionResult", "fuse"]
 

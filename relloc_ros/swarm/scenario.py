@@ -17,7 +17,7 @@ Measurements (:func:`simulate_swarm`): one range per unordered pair and sample, 
 directions (a two-way ranging exchange), with the paper's noise model; one bearing per directed pair
 (i, j) (the paper's u: unit vector i -> j in j's axes, measured on j), independent per direction. A pair
 farther apart than ``max_range_m`` at a sample has no measurement there. Every draw comes from one
-``numpy.random.Generator``; per directed pair the draws are :func:`relloc_ros.scenario.simulate`'s.
+``numpy.random.Generator``; per directed pair the draws are :func:`relloc_ros.sim.scenario.simulate`'s.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import so3_exp
-from ..noise import NoiseModel
-from ..scenario import Pose, Scenario, Window, simulate, true_ranges
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_exp
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.sim.scenario import Scenario, simulate, true_ranges
 
 __all__ = ["SwarmScenario", "SwarmMeasurements", "make_swarm", "simulate_swarm", "all_pairs", "directed_edges"]
 
@@ -121,7 +122,7 @@ class SwarmScenario:
         return Pose(fi.R.T @ fj.R, fi.R.T @ (fj.t_m - fi.t_m))
 
     def pair_scenario(self, i: int, j: int, start: int, stop: int) -> Scenario:
-        """Samples ``[start, stop)`` of pair (i, j) as a single-pair :class:`~relloc_ros.scenario.Scenario`."""
+        """Samples ``[start, stop)`` of pair (i, j) as a single-pair :class:`~relloc_ros.sim.scenario.Scenario`."""
         ts = self.stamps_s(start, stop)
         loc = self.local_tracks_m(ts)
         return Scenario(f"uav_{i}-uav_{j}", self.relative_pose(i, j), loc[i], loc[j], ts)

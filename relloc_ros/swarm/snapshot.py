@@ -9,8 +9,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..scenario import Pose
-from .frames import PoseEstimate, point_with_covariance
+from relloc_ros.core.types import Pose
+from relloc_ros.swarm.frames import PoseEstimate, point_with_covariance
 
 __all__ = ["snapshot_png"]
 

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import time
 
-from .. import fastipm, fastlm, laplace, pipeline
-from ..noise import NoiseModel
-from ..scenario import Window
+from relloc_ros import kernels
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Window
+from relloc_ros.estimation import pipeline
 
-__all__ = ["warm_up", "solve_timed"]
+__all__ = ["start_kernels", "solve_timed"]
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel the methods use."""
-    fastipm.warm_up()
-    fastlm.warm_up()
-    laplace.warm_up()
+def start_kernels() -> str:
+    """Start loading or compiling the kernels in this process's background (numpy path meanwhile); the state."""
+    kernels.start_warm_up()
+    return kernels.state()
 
 
 def solve_timed(method: str, w: Window, noise: NoiseModel, constraints: str,

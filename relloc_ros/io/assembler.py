@@ -50,8 +50,7 @@ are renormalised), ``bearing_wrong_frame`` (``expected_bearing_frame`` set and
 the frame differs), ``duplicate_stamp`` and ``out_of_order_stamp`` (per stream),
 ``range_without_twist``, ``missing_bearing``. Every rejection is also reported
 to the optional ``on_reject(Rejection)`` callback (the node logs it, throttled).
-Nothing that was good is dropped because something else was bad.
-"""
+Nothing that was good is dropped because something else was bad."""
 
 from __future__ import annotations
 
@@ -63,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from .scenario import Window
+from relloc_ros.core.types import NS_PER_S, Window
 
 __all__ = [
     "config_from_params",
@@ -74,11 +73,11 @@ __all__ = [
     "StampedWindow",
     "REASONS",
     "STREAMS",
-    "NS_PER_S",
 ]
 
-NS_PER_S = 1_000_000_000
+
 STREAMS = ("range", "bearing", "twist1", "twist2")
+
 REASONS = (
     "nonfinite",
     "range_nonpositive",
@@ -91,10 +90,8 @@ REASONS = (
     "missing_bearing",
 )
 
-
 class AssemblerError(ValueError):
     """An invalid assembler configuration (the message names the value)."""
-
 
 @dataclass(frozen=True)
 class AssemblerConfig:
@@ -151,7 +148,6 @@ class AssemblerConfig:
         """The effective stride (``window_size`` when ``window_stride`` is 0)."""
         return int(self.window_stride) or int(self.window_size)
 
-
 @dataclass(frozen=True)
 class Rejection:
     """One rejected input: which stream, why, its stamp and a human-readable detail."""
@@ -161,10 +157,9 @@ class Rejection:
     stamp_ns: int
     detail: str
 
-
 @dataclass(frozen=True)
 class StampedWindow(Window):
-    """A :class:`~relloc_ros.scenario.Window` that also keeps the exact integer stamps (ns)."""
+    """A :class:`~relloc_ros.core.types.Window` that also keeps the exact integer stamps (ns)."""
 
     stamps_ns: np.ndarray | None = None
 
@@ -172,7 +167,6 @@ class StampedWindow(Window):
     def last_stamp_ns(self) -> int:
         """Stamp of the window's last sample (ns): the stamp of the published pose."""
         return int(self.stamps_ns[-1])
-
 
 @dataclass
 class _Track:
@@ -201,7 +195,6 @@ class _Track:
             k = len(self.stamps) - keep
             del self.stamps[:k], self.p_m[:k], self.v_mps[:k]
 
-
 @dataclass
 class _Sample:
     stamp_ns: int
@@ -209,7 +202,6 @@ class _Sample:
     p2_m: np.ndarray
     d_m: float
     u: np.ndarray | None
-
 
 def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
     """Index of the stamp nearest ``stamp_ns`` within ``tol_ns``, or None."""
@@ -221,7 +213,6 @@ def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
                 best = j
     return best
 
-
 def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     """``x`` as a float (3,) array, or None when it is not 3 finite numbers."""
     try:
@@ -231,7 +222,6 @@ def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         return None
     return a
-
 
 class SampleAssembler:
     """Match, check, dead-reckon and window the four input streams (see the module docstring).
@@ -448,7 +438,6 @@ class SampleAssembler:
         if len(self._bearing_stamps) > keep:
             k = len(self._bearing_stamps) - keep
             del self._bearing_stamps[:k], self._bearings[:k]
-
 
 def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> AssemblerConfig:
     """The assembler configuration from the estimator node's parameter names (seconds, metres).
