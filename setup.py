@@ -122,6 +122,9 @@ setup(
             "evaluate_odom = relloc_ros.experiments.evaluate_odom:main",
             "experiments = relloc_ros.experiments.figures:main",
             "demo_cli = relloc_ros.experiments.demo_cli:main",
+            "swarm_estimator = relloc_ros.ros.swarm_estimator:main",
+            "swarm_simulator = relloc_ros.ros.swarm_simulator:main",
+            "swarm_demo = relloc_ros.ros.swarm_demo:main",
         ],
     },
 )
