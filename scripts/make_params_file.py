@@ -15,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from relloc_ros.ros.estimator import ESTIMATOR_PARAMS  # noqa: E402
+from relloc_ros.ros.params import ESTIMATOR_PARAMS  # noqa: E402
 
 OUT = ROOT / "config" / "estimator.yaml"
 HEADER = "".join(line + "\n" for line in (

@@ -49,7 +49,7 @@ from relloc_ros.io.topics import CONFIG_KEY, CONFIG_TOPIC, INPUT_TOPICS, REQUIRE
 
 __all__ = ["EvalSettings", "WindowRow", "Evaluation", "EvaluateError", "evaluate_bag", "settings_from", "main"]
 
-#: The estimator node's defaults (``relloc_ros.ros.estimator.ESTIMATOR_PARAMS``; a test keeps them equal).
+#: The estimator node's defaults (``relloc_ros.ros.params.ESTIMATOR_PARAMS``; a test keeps them equal).
 DEFAULTS: dict[str, Any] = {
     "method": "sdr_toa",
     "window_size": 25,

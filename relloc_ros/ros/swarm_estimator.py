@@ -59,7 +59,7 @@ from relloc_ros.ros.conversions import (
     stamp_to_ns,
     vector3_to_array,
 )
-from relloc_ros.ros.estimator import ESTIMATOR_PARAMS, _level
+from relloc_ros.ros.params import ESTIMATOR_PARAMS, diagnostic_level
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
 from relloc_ros.swarm.scenario import directed_edges
@@ -396,9 +396,10 @@ class SwarmEstimatorNode(Node):
                 s["latency_s"] = latency
                 st.latencies_s.append(latency)
                 self.latencies_s.append(latency)
-                st.estimate = PoseEstimate(res.pose, res.cov_ros, w.last_stamp_ns)
-                st.last_positions_m = (w.p1_m[-1].copy(), w.p2_m[-1].copy())
-                self.book[st.key] = st.estimate
+                if st.estimate is None or w.last_stamp_ns >= st.estimate.stamp_ns:  # solver threads may finish
+                    st.estimate = PoseEstimate(res.pose, res.cov_ros, w.last_stamp_ns)  # out of order: newest wins
+                    st.last_positions_m = (w.p1_m[-1].copy(), w.p2_m[-1].copy())
+                    self.book[st.key] = st.estimate
                 s["last_status"], s["last_message"] = res.status, res.message
             else:
                 s["windows_not_confident"] += 1
@@ -435,7 +436,8 @@ class SwarmEstimatorNode(Node):
                        st.reported["dropped"], "errors": s["solver_errors"] - st.reported["errors"]}
                 st.reported = {"rejected": n_rej, "dropped": s["windows_dropped"], "errors": s["solver_errors"]}
                 accepted, waiting = asm.accepted, asm.pending
-            level, text = _level(s["last_status"], s["last_message"], new["rejected"], new["dropped"], new["errors"])
+            level, text = diagnostic_level(s["last_status"], s["last_message"], new["rejected"], new["dropped"],
+                                           new["errors"])
             if (failed or (rev is not None and not rev.consistent)) and level == DiagnosticStatus.OK:
                 level = DiagnosticStatus.WARN
                 text = f"{len(failed)} of {len(mine)} triangles inconsistent" + (

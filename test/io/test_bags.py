@@ -213,7 +213,7 @@ def test_evaluate_cli_csv_and_overrides(tmp_path, capsys):
 
 def test_evaluate_defaults_are_the_estimator_node_defaults():
     pytest.importorskip("rclpy")
-    from relloc_ros.ros.estimator import ESTIMATOR_PARAMS
+    from relloc_ros.ros.params import ESTIMATOR_PARAMS
 
     node = {p.name: p.default for p in ESTIMATOR_PARAMS}
     for k, v in evaluate.DEFAULTS.items():

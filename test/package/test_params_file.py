@@ -13,7 +13,8 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.context import Context  # noqa: E402
 from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
 
-from relloc_ros.ros.estimator import ESTIMATOR_PARAMS, EstimatorNode  # noqa: E402
+from relloc_ros.ros.estimator import EstimatorNode  # noqa: E402
+from relloc_ros.ros.params import ESTIMATOR_PARAMS  # noqa: E402
 
 PARAMS_FILE = Path(__file__).resolve().parents[2] / "config" / "estimator.yaml"
 NODE_KEY = "/**/relloc_estimator"

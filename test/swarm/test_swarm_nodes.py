@@ -20,7 +20,7 @@ from sensor_msgs.msg import Range  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from relloc_ros.core.noise import NoiseModel  # noqa: E402
-from relloc_ros.core.so3 import rotation_angle_rad  # noqa: E402
+from relloc_ros.core.so3 import rotation_angle_rad, so3_log  # noqa: E402
 from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
 from relloc_ros.ros.conversions import qos_profile  # noqa: E402
 from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode  # noqa: E402
@@ -92,9 +92,11 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
         w = chunk.window(*key, N, N)  # the second window, in the core; sensor_msgs/Range carries float32
         w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))
         ref = solve_window("sdr_toa_aoa", w, noise)
-        assert rotation_angle_rad(ref.pose.R, st.estimate.pose.R) < 1e-8
-        assert np.allclose(ref.pose.t_m, st.estimate.pose.t_m, atol=1e-7)
-        assert np.allclose(ref.cov_ros, st.estimate.cov_ros, rtol=1e-5, atol=1e-12)
+        # the same solve_window; worker processes may answer on the numpy path while their kernels load, and
+        # the two back ends agree to 1e-3 standard deviations (docs/design.md, benchmarks/bench_backends.py)
+        e = np.concatenate([st.estimate.pose.t_m - ref.pose.t_m, so3_log(st.estimate.pose.R @ ref.pose.R.T)])
+        assert float(np.sqrt(e @ np.linalg.solve(ref.cov_ros, e))) < 1e-3, key
+        assert np.allclose(ref.cov_ros, st.estimate.cov_ros, rtol=1e-4, atol=1e-12)
     assert got["pose"][0].header.frame_id == "uav_0/odom"
     got["diag"].clear()
     est.publish_diagnostics()  # now, after every pair's second window

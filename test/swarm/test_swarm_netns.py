@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 pytestmark = pytest.mark.ros
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "swarm_netns.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "swarm_netns.py"
 
 
 def test_two_estimators_in_two_network_namespaces_exchange_poses():
