@@ -40,6 +40,24 @@ Rules:
   :meth:`flush` decides every waiting range at the end of a recording.
 - Windows: ``window_size`` consecutive accepted samples; the next window starts
   ``window_stride`` samples later (= window_size: disjoint batches; 1: sliding).
+- Stream hygiene (docs/robustness.md): a stamp <= 0 (``stamp_invalid``) or more
+  than ``max_stamp_lead_ns`` ahead of the newest stamp of every other stream
+  (``stamp_far_future``) is rejected; a twist faster than ``max_speed_mps``
+  (``twist_implausible_speed``) or changing faster than ``max_accel_mps2`` from
+  the previous twist of its segment (``twist_implausible_accel``) is rejected.
+  A stamp more than ``max_twist_gap_ns`` *behind* its stream's last stamp that
+  agrees (within that gap) with the newest stamp of the other streams is a
+  clock reset of that stream (its last stamp was the glitch): the stream's
+  entries at or after it are discarded (``stamp_jump_back``) and it is
+  accepted; otherwise (e.g. a looped bag) it is ``out_of_order_stamp``. A twist more than
+  ``max_twist_gap_ns`` after the previous one starts a new segment of the
+  dead-reckoned track (``track_breaks``): the new segment starts at the last
+  position (the motion across the gap is unknown), and a window never holds
+  samples of two segments (the buffered samples are dropped at a break).
+- Buffers are bounded by stamp, not by arrival order: a stream's entries are
+  dropped only once they are older than any range still to come can match
+  (the oldest waiting range, else the newest range, minus ``sync_tolerance_ns``);
+  ``history`` is only a memory cap per stream.
 
 Rejection reasons (keys of :attr:`SampleAssembler.rejections`, see ``REASONS``):
 ``nonfinite`` (NaN or inf anywhere in a message), ``range_nonpositive``,
@@ -89,6 +107,11 @@ REASONS = (
     "out_of_order_stamp",
     "range_without_twist",
     "missing_bearing",
+    "stamp_invalid",
+    "stamp_far_future",
+    "stamp_jump_back",
+    "twist_implausible_speed",
+    "twist_implausible_accel",
 )
 
 
@@ -111,7 +134,13 @@ class AssemblerConfig:
         max_waiting: decide the oldest waiting range once more than this many wait.
         bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
         expected_bearing_frame: required ``frame_id`` of bearings ("" = any).
-        history: samples of each stream kept for matching (bounds memory).
+        history: memory cap per stream (entries kept for matching; pruning is by stamp, this is a last resort).
+        max_speed_mps: a twist faster than this is rejected.
+        max_accel_mps2: a twist whose velocity differs from the previous one of its segment by more than
+            this times the stamp difference is rejected.
+        max_twist_gap_ns: a twist gap beyond this breaks the track; a stamp this far behind its stream's
+            last stamp is a clock reset.
+        max_stamp_lead_ns: a stamp this far ahead of the newest stamp of every other stream is rejected.
     """
 
     window_size: int = 25
@@ -121,10 +150,14 @@ class AssemblerConfig:
     p2_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
     sync_tolerance_ns: int = 20_000_000
     match_timeout_ns: int = 0
-    max_waiting: int = 200
+    max_waiting: int = 10_000
     bearing_unit_tol: float = 1e-3
     expected_bearing_frame: str = ""
-    history: int = 2000
+    history: int = 100_000
+    max_speed_mps: float = 100.0
+    max_accel_mps2: float = 100.0
+    max_twist_gap_ns: int = 1_000_000_000
+    max_stamp_lead_ns: int = 300 * 1_000_000_000
 
     def __post_init__(self) -> None:
         if int(self.window_size) != self.window_size or self.window_size < 6:
@@ -145,6 +178,10 @@ class AssemblerConfig:
             raise AssemblerError(f"bearing_unit_tol must be in (0, 1), got {self.bearing_unit_tol!r}")
         if self.history < 2:
             raise AssemblerError(f"history must be >= 2, got {self.history!r}")
+        for name in ("max_speed_mps", "max_accel_mps2", "max_twist_gap_ns", "max_stamp_lead_ns"):
+            x = getattr(self, name)
+            if not (isinstance(x, (int, float)) and np.isfinite(x) and x > 0):
+                raise AssemblerError(f"{name} must be a finite number > 0, got {x!r}")
 
     @property
     def stride(self) -> int:
@@ -176,30 +213,50 @@ class StampedWindow(Window):
 
 @dataclass
 class _Track:
-    """Dead-reckoned twist stream: stamps, positions at the stamps, velocities."""
+    """Dead-reckoned twist stream: stamps, positions at the stamps, velocities, segment ids."""
 
     p0_m: np.ndarray
     stamps: list[int] = field(default_factory=list)
     p_m: list[np.ndarray] = field(default_factory=list)
     v_mps: list[np.ndarray] = field(default_factory=list)
+    seg: list[int] = field(default_factory=list)
+    segments: int = 0  # segments started after the first (track breaks)
 
-    def append(self, stamp_ns: int, v_mps: np.ndarray) -> None:
+    def append(self, stamp_ns: int, v_mps: np.ndarray, max_gap_ns: int) -> bool:
+        """Append a twist; returns True when it starts a new segment (gap beyond ``max_gap_ns``)."""
+        broke = False
         if self.stamps:
-            dt_s = (stamp_ns - self.stamps[-1]) / NS_PER_S
-            p = self.p_m[-1] + self.v_mps[-1] * dt_s
+            dt_ns = stamp_ns - self.stamps[-1]
+            if dt_ns > max_gap_ns:
+                p, broke = self.p_m[-1].copy(), True
+                self.segments += 1
+            else:
+                p = self.p_m[-1] + self.v_mps[-1] * (dt_ns / NS_PER_S)
         else:
             p = self.p0_m.copy()
         self.stamps.append(stamp_ns)
         self.p_m.append(p)
         self.v_mps.append(v_mps)
+        self.seg.append(self.segments)
+        return broke
 
     def position_m(self, i: int, stamp_ns: int) -> np.ndarray:
         return self.p_m[i] + self.v_mps[i] * ((stamp_ns - self.stamps[i]) / NS_PER_S)
 
-    def prune(self, keep: int) -> None:
-        if len(self.stamps) > keep:
-            k = len(self.stamps) - keep
-            del self.stamps[:k], self.p_m[:k], self.v_mps[:k]
+    def discard_from(self, stamp_ns: int) -> int:
+        """Drop the entries at or after ``stamp_ns`` (a clock reset); returns how many."""
+        k = bisect.bisect_left(self.stamps, stamp_ns)
+        n = len(self.stamps) - k
+        del self.stamps[k:], self.p_m[k:], self.v_mps[k:], self.seg[k:]
+        return n
+
+    def prune(self, before_ns: int | None, keep: int) -> None:
+        """Drop entries older than ``before_ns`` (the newest always stays) and beyond the cap ``keep``."""
+        k = len(self.stamps) - keep
+        if before_ns is not None:
+            k = max(k, min(bisect.bisect_left(self.stamps, before_ns), len(self.stamps) - 1))
+        if k > 0:
+            del self.stamps[:k], self.p_m[:k], self.v_mps[:k], self.seg[:k]
 
 
 @dataclass
@@ -209,6 +266,7 @@ class _Sample:
     p2_m: np.ndarray
     d_m: float
     u: np.ndarray | None
+    seg: tuple[int, int, int] = (0, 0, 0)  # (UAV 1 segment, UAV 2 segment, range clock epoch)
 
 
 def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
@@ -257,6 +315,10 @@ class SampleAssembler:
         self._pending: deque[tuple[int, float]] = deque()
         self._samples: deque[_Sample] = deque()
         self._skip = 0
+        self._last_seg: tuple[int, int, int] | None = None
+        self._future_candidate: dict[str, int] = {}
+        self._epoch = 0  # range clock resets
+        self.track_breaks = 0
 
     # ------------------------------------------------------------------ inputs
     def add_range(
@@ -325,9 +387,9 @@ class SampleAssembler:
     def pop_window(self) -> StampedWindow | None:
         """The next complete window, or None; advances by the stride."""
         n = self.config.window_size
-        if len(self._samples) < n:
+        s = self._first_samples_of_one_segment(n)
+        if s is None:
             return None
-        s = list(self._samples)[:n]
         stamps_ns = np.array([x.stamp_ns for x in s], dtype=np.int64)
         u = np.array([x.u for x in s]) if self.config.need_bearing else None
         w = StampedWindow(
@@ -343,6 +405,17 @@ class SampleAssembler:
             self._samples.popleft()
         self._skip = self.config.stride - drop
         return w
+
+    def _first_samples_of_one_segment(self, n: int) -> list[_Sample] | None:
+        """The first ``n`` buffered samples; samples before a break within them are dropped (never windowed)."""
+        while len(self._samples) >= n:
+            s = [self._samples[i] for i in range(n)]
+            j = next((i for i in range(1, n) if s[i].seg != s[0].seg), None)
+            if j is None:
+                return s
+            for _ in range(j):
+                self._samples.popleft()
+        return None
 
     def flush(self) -> None:
         """Decide every waiting range now (end of a recording): match what is there, reject the rest."""
@@ -371,26 +444,92 @@ class SampleAssembler:
         return reason
 
     def _check_order(self, stream: str, stamp_ns: int) -> str | None:
+        """Stamp checks of one message (see the module docstring); commits the stamp when it passes."""
+        bad = self._check_stamp(stream, stamp_ns)
+        if bad is None:
+            self._commit_stamp(stream, stamp_ns)
+        return bad
+
+    def _check_stamp(self, stream: str, stamp_ns: int) -> str | None:
+        """``stamp_invalid``, ``stamp_far_future``, ``duplicate_stamp``, ``out_of_order_stamp`` or None (no commit)."""
+        cfg = self.config
+        if stamp_ns <= 0:
+            return self._reject(stream, "stamp_invalid", stamp_ns, f"{stream} stamp {stamp_ns} ns is not positive")
+        others = [v for k, v in self._last_stamp.items() if k != stream and v is not None]
+        lead = stamp_ns - max(others) if others else 0
+        if lead > cfg.max_stamp_lead_ns:
+            cand = self._future_candidate.get(stream)
+            self._future_candidate[stream] = stamp_ns
+            if cand is None or not 0 < stamp_ns - cand <= cfg.max_twist_gap_ns:
+                return self._reject(stream, "stamp_far_future", stamp_ns,
+                                    f"{stream} stamp {lead / NS_PER_S:.6g} s ahead of every other stream")
+        else:
+            self._future_candidate.pop(stream, None)
         last = self._last_stamp[stream]
         if last is not None and stamp_ns == last:
             return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
-        if last is not None and stamp_ns < last:
+        if last is not None and stamp_ns < last and not self._is_reset(stamp_ns, last, others):
             return self._reject(
                 stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns before previous {last} ns"
             )
-        self._last_stamp[stream] = stamp_ns
         return None
+
+    def _is_reset(self, stamp_ns: int, last_ns: int, others: list[int]) -> bool:
+        """A stamp behind its stream's last one is a clock reset of that stream when it jumped back more than
+        ``max_twist_gap_ns`` and agrees (within that gap) with the other streams' newest stamp, or no other
+        stream has one: the stream's last stamp was the glitch. A looped bag (every stream behind) is not."""
+        gap = self.config.max_twist_gap_ns
+        return last_ns - stamp_ns > gap and (not others or abs(stamp_ns - max(others)) <= gap)
+
+    def _commit_stamp(self, stream: str, stamp_ns: int) -> None:
+        """Record the stream's new stamp; a stamp far behind the last one is a clock reset of that stream."""
+        last = self._last_stamp[stream]
+        self._last_stamp[stream] = stamp_ns
+        if last is None or stamp_ns > last:
+            return
+        if stream == "twist1":
+            n = self._tw1.discard_from(stamp_ns)
+        elif stream == "twist2":
+            n = self._tw2.discard_from(stamp_ns)
+        elif stream == "bearing":
+            k = bisect.bisect_left(self._bearing_stamps, stamp_ns)
+            n = len(self._bearing_stamps) - k
+            del self._bearing_stamps[k:], self._bearings[k:]
+        else:
+            n = sum(1 for x, _ in self._pending if x >= stamp_ns)
+            self._pending = deque(x for x in self._pending if x[0] < stamp_ns)
+            self._epoch += 1
+        self._reject(stream, "stamp_jump_back", stamp_ns,
+                     f"{stream} stamp jumped back {(last - stamp_ns) / NS_PER_S:.6g} s: clock reset, "
+                     f"{n} newer entries discarded")
+
+    def _break(self) -> None:
+        """Count a break and restart the stride; :meth:`pop_window` never lets a window span it."""
+        self.track_breaks += 1
+        self._skip = 0
 
     def _add_twist(self, stream: str, track: _Track, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
         self.received[stream] += 1
         stamp_ns = int(stamp_ns)
+        cfg = self.config
         v = _vec3(v_mps)
         if v is None:
             return self._reject(stream, "nonfinite", stamp_ns, f"{stream} velocity {v_mps!r} is not 3 finite numbers")
-        bad = self._check_order(stream, stamp_ns)
+        speed = float(np.linalg.norm(v))
+        if speed > cfg.max_speed_mps:
+            return self._reject(stream, "twist_implausible_speed", stamp_ns,
+                                f"{stream} speed {speed:.6g} m/s above {cfg.max_speed_mps:.6g} m/s")
+        bad = self._check_stamp(stream, stamp_ns)
         if bad:
             return bad
-        track.append(stamp_ns, v)
+        if track.stamps and 0 < stamp_ns - track.stamps[-1] <= cfg.max_twist_gap_ns:
+            dt_s = (stamp_ns - track.stamps[-1]) / NS_PER_S
+            accel = float(np.linalg.norm(v - track.v_mps[-1])) / dt_s
+            if accel > cfg.max_accel_mps2:
+                return self._reject(stream, "twist_implausible_accel", stamp_ns,
+                                    f"{stream} velocity change {accel:.6g} m/s^2 above {cfg.max_accel_mps2:.6g}")
+        self._commit_stamp(stream, stamp_ns)
+        track.append(stamp_ns, v, cfg.max_twist_gap_ns)
         self._resolve()
         return None
 
@@ -431,10 +570,13 @@ class SampleAssembler:
             self._pending.popleft()
             u = self._bearings[ib] if ib is not None else None
             p1, p2 = self._tw1.position_m(i1, stamp_ns), self._tw2.position_m(i2, stamp_ns)
-            self._accept(_Sample(stamp_ns, p1, p2, d, u))
+            self._accept(_Sample(stamp_ns, p1, p2, d, u, (self._tw1.seg[i1], self._tw2.seg[i2], self._epoch)))
         self._prune()
 
     def _accept(self, s: _Sample) -> None:
+        if self._last_seg is not None and s.seg != self._last_seg:
+            self._break()
+        self._last_seg = s.seg
         self.accepted += 1
         if self._skip > 0:
             self._skip -= 1
@@ -442,11 +584,16 @@ class SampleAssembler:
         self._samples.append(s)
 
     def _prune(self) -> None:
+        """Drop entries no range still to come can match (by stamp), then apply the memory cap."""
         keep = self.config.history
-        self._tw1.prune(keep)
-        self._tw2.prune(keep)
-        if len(self._bearing_stamps) > keep:
-            k = len(self._bearing_stamps) - keep
+        ref = self._pending[0][0] if self._pending else self._last_stamp["range"]
+        before = None if ref is None else ref - self.config.sync_tolerance_ns
+        self._tw1.prune(before, keep)
+        self._tw2.prune(before, keep)
+        k = len(self._bearing_stamps) - keep
+        if before is not None:
+            k = max(k, bisect.bisect_left(self._bearing_stamps, before))
+        if k > 0:
             del self._bearing_stamps[:k], self._bearings[:k]
 
 
@@ -466,4 +613,24 @@ def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> Assembl
         max_waiting=int(params["max_waiting_ranges"]),
         bearing_unit_tol=float(params["bearing_unit_tolerance"]),
         expected_bearing_frame=str(params["bearing_frame"]),
+        **_hygiene_from_params(params),
     )
+
+
+#: Stream-hygiene parameters of the estimator node (name, AssemblerConfig field, scale to the field's unit).
+HYGIENE_PARAMS = (
+    ("max_speed_mps", "max_speed_mps", 1.0),
+    ("max_accel_mps2", "max_accel_mps2", 1.0),
+    ("max_twist_gap_s", "max_twist_gap_ns", NS_PER_S),
+    ("max_stamp_lead_s", "max_stamp_lead_ns", NS_PER_S),
+)
+
+
+def _hygiene_from_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The hygiene fields present in ``params`` (absent ones keep the AssemblerConfig defaults)."""
+    out: dict[str, Any] = {}
+    for name, fld, scale in HYGIENE_PARAMS:
+        if name in params:
+            x = float(params[name]) * scale
+            out[fld] = int(round(x)) if fld.endswith("_ns") else x
+    return out

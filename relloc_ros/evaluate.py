@@ -59,7 +59,7 @@ DEFAULTS: dict[str, Any] = {
     "eta": 0.3,
     "sync_tolerance_s": 0.02,
     "match_timeout_s": 0.0,
-    "max_waiting_ranges": 200,
+    "max_waiting_ranges": 10_000,
     "bearing_unit_tolerance": 1e-3,
     "bearing_frame": "",
     "constraints": "tight",

@@ -87,8 +87,16 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               in_range(0.0, 10.0)),
     ParamSpec("match_timeout_s", 0.0, "if > 0: give up on a range's twists / bearing once a range this much newer "
               "(stamp time) arrived; 0 = off (safe for fast bag replay)", in_range(0.0, 3600.0)),
-    ParamSpec("max_waiting_ranges", 200, "ranges that may wait for their twists / bearing; beyond, the oldest is "
-              "decided with what has arrived", int_at_least(1)),
+    ParamSpec("max_waiting_ranges", 10_000, "ranges that may wait for their twists / bearing (a memory bound for a "
+              "silent stream); beyond, the oldest is decided with what has arrived", int_at_least(1)),
+    ParamSpec("max_speed_mps", 100.0, "a twist faster than this (m/s) is rejected as implausible",
+              in_range(0.0, lo_open=True)),
+    ParamSpec("max_accel_mps2", 100.0, "a twist whose velocity changes faster than this (m/s^2) from the previous "
+              "one is rejected as implausible", in_range(0.0, lo_open=True)),
+    ParamSpec("max_twist_gap_s", 1.0, "a twist gap beyond this (s) breaks the dead-reckoned track (no window spans "
+              "it); a stamp this far behind its stream's last one is a clock reset", in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("max_stamp_lead_s", 300.0, "a stamp this far (s) ahead of every other stream is rejected unless the "
+              "next one of its stream confirms it", in_range(0.0, 1e9, lo_open=True)),
     ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
               in_range(0.0, 0.5, lo_open=True)),
     ParamSpec("bearing_frame", "", "required bearing header.frame_id (UAV 2's frame); empty = any",
