@@ -94,7 +94,8 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("max_accel_mps2", 100.0, "a twist whose velocity changes faster than this (m/s^2) from the previous "
               "one is rejected as implausible", in_range(0.0, lo_open=True)),
     ParamSpec("max_twist_gap_s", 1.0, "a twist gap beyond this (s) breaks the dead-reckoned track (no window spans "
-              "it); a stamp this far behind its stream's last one is a clock reset", in_range(0.0, 3600.0, lo_open=True)),
+              "it); a stamp this far behind its stream's last one is a clock reset",
+              in_range(0.0, 3600.0, lo_open=True)),
     ParamSpec("max_stamp_lead_s", 300.0, "a stamp this far (s) ahead of every other stream is rejected unless the "
               "next one of its stream confirms it", in_range(0.0, 1e9, lo_open=True)),
     ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
