@@ -49,6 +49,7 @@ with a vague prior, huge along the unobservable directions.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -64,6 +65,7 @@ from .ambiguity import (
     observability,
     search_candidates,
 )
+from .canonical import Frames, frames_of, left_cov_back, left_fisher_back, pose_back, ros_cov_back, to_canonical
 from .crlb import Crlb, left_jacobian
 from .geometry import so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
@@ -176,6 +178,34 @@ def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) ->
     return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), 6, cond)
 
 
+def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable: bool, frames: Frames) -> Crlb:
+    """The canonical-frame :class:`Crlb` in the original frames at ``pose`` (the original-frame estimate).
+
+    The covariances are mapped directly (not re-inverted): far from the origin the original-frame information
+    is badly conditioned while the canonical one is not.
+    """
+    T = np.eye(6)
+    T[:3, :3] = left_jacobian(pose.phi_rad)
+    F_left = left_fisher_back(fisher_left_c, pose.R, frames)
+    F = T.T @ F_left @ T
+    F = 0.5 * (F + F.T)
+    ev = np.linalg.eigvalsh(F)
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    if not observable:
+        inf = np.full((6, 6), np.inf)
+        return Crlb(F, inf, inf, bound_c.rank, cond)
+    cov_left = left_cov_back(bound_c.cov_left, pose.R, frames)
+    Ti = np.linalg.inv(T)
+    cov = Ti @ cov_left @ Ti.T
+    return Crlb(F, 0.5 * (cov + cov.T), cov_left, 6, cond)
+
+
+def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
+    """The convex estimate in the original frames."""
+    p = pose_back(Pose(e.R, e.t_m), frames)
+    return dataclasses.replace(e, R=p.R, t_m=p.t_m, phi_rad=so3_log(p.R))
+
+
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
     return _ros_order(np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR))
 
@@ -264,6 +294,8 @@ def solve_window(
     t0 = time.perf_counter()
     with_bearings = method in BEARING_METHODS
     validate_window(w, 6, need_bearings=with_bearings)
+    frames = frames_of(w)  # solve in the window's own frames: invariant to both odometry origins and axes
+    w = to_canonical(w, frames)
     L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
     lik = Likelihood(w, noise, with_bearings)
     if not refine:
@@ -275,7 +307,8 @@ def solve_window(
             cert, path = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan")), "sdp"
         pose = Pose(e.R, e.t_m)
         _, _, F = lik.evaluate(pose.R, pose.t_m)
-        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False)
+        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False,
+                       frames=frames)
     e, cert, path, extra = _convex_answer(method, w, noise, constraints, lik)
     quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
@@ -292,7 +325,7 @@ def solve_window(
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
         prof = profile_covariance(lik, best, laplace)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
-                   obs=obs, laplace=laplace, prof=prof)
+                   obs=obs, laplace=laplace, prof=prof, frames=frames)
 
 
 def _laplace_message(check: LaplaceCheck) -> str:
@@ -306,9 +339,10 @@ def _laplace_message(check: LaplaceCheck) -> str:
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
             cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
             obs: Observability | None = None, laplace: LaplaceCheck | None = None,
-            prof: tuple[np.ndarray, float] | None = None) -> WindowResult:
+            prof: tuple[np.ndarray, float] | None = None, frames: Frames | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
+    canonical_pose = pose
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates, inflation = "ok", "", (), float("nan")
     if not obs.observable:
@@ -331,6 +365,12 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         cov, inflation = _ros_order(prof[0]), prof[1]
     else:
         cov, inflation = ros_covariance(bound), 1.0
+    if frames is not None:  # back to the window's original frames
+        pose = pose_back(canonical_pose, frames)
+        bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
+        cov = ros_cov_back(cov, pose.R, frames)
+        candidates = tuple(pose_back(c, frames) for c in candidates)
+        e = _estimate_back(e, frames)
     ratio = laplace.ratio if laplace is not None else float("nan")
     ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
     return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,

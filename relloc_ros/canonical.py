@@ -1,0 +1,131 @@
+"""The window's own frames: both tracks centred and turned to axes fixed by the tracks' shapes.
+
+:func:`relloc_ros.pipeline.solve_window` solves every window in these frames and maps the answer back,
+so its result does not depend on where either odometry origin sits or how its axes are turned (moved by
+1e6 m or rotated: the same status, and the same pose expressed in the moved frames to ~1e-15 relative;
+docs/robustness.md).
+
+Frame ``k`` (k = 1: UAV 1's global frame, k = 2: UAV 2's local frame) has its origin at the centroid
+``m_k`` of the window's track ``p_k`` and axes ``A_k`` (rows): ``x_k = A_k (p_k - m_k)``. The axes come
+from the track alone (so they turn with the frame): ``e1`` along the chord from the first to the last
+position, ``e2`` towards the position farthest from that line, ``e3 = e1 x e2``. A (nearly) straight track
+has no second direction; its ``e2`` is then the coordinate axis most orthogonal to ``e1`` (rotation
+invariance is lost only there, and such a window is unobservable anyway).
+
+With ``p1 = R p2 + t`` the canonical pose is ``R_c = A1 R A2^T``, ``t_c = A1 (R m2 + t - m1)``, bearings
+(UAV 2's axes) ``u_c = A2 u``; back: ``R = A1^T R_c A2``, ``t = A1^T t_c + m1 - R m2``. The left
+perturbation maps as ``dtheta = A1^T dtheta_c``, ``dt = A1^T dt_c + [R m2]x A1^T dtheta_c``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import hat
+from .scenario import Pose, Window
+
+__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "left_cov_back", "left_fisher_back"]
+
+#: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
+STRAIGHT_REL = 1e-9
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Centroids (m) and axes (rows) of both canonical frames."""
+
+    m1_m: np.ndarray
+    A1: np.ndarray
+    m2_m: np.ndarray
+    A2: np.ndarray
+
+
+def _axes(x: np.ndarray) -> np.ndarray:
+    """Rows e1, e2, e3 of the canonical axes of the centred track ``x`` (N, 3)."""
+    chord = x[-1] - x[0]
+    extent = float(np.max(np.linalg.norm(x, axis=1))) if x.size else 0.0
+    n = float(np.linalg.norm(chord))
+    if extent == 0.0 or n <= STRAIGHT_REL * extent:
+        # no chord (a closed or stationary track): the farthest position from the centroid
+        far = x[int(np.argmax(np.linalg.norm(x, axis=1)))] if extent > 0 else np.array([1.0, 0.0, 0.0])
+        chord, n = far, float(np.linalg.norm(far))
+    e1 = chord / n
+    off = x - np.outer(x @ e1, e1)
+    dist = np.linalg.norm(off, axis=1)
+    k = int(np.argmax(dist))
+    if dist[k] > STRAIGHT_REL * max(extent, 1.0):
+        e2 = off[k] / dist[k]
+    else:
+        axis = np.eye(3)[int(np.argmin(np.abs(e1)))]
+        e2 = axis - (axis @ e1) * e1
+        e2 /= np.linalg.norm(e2)
+    return np.stack([e1, e2, np.cross(e1, e2)])
+
+
+def frames_of(w: Window) -> Frames:
+    """The canonical frames of a (validated) window."""
+    p1, p2 = np.asarray(w.p1_m, float), np.asarray(w.p2_m, float)
+    m1, m2 = p1.mean(axis=0), p2.mean(axis=0)
+    return Frames(m1, _axes(p1 - m1), m2, _axes(p2 - m2))
+
+
+def to_canonical(w: Window, f: Frames) -> Window:
+    """The window in the canonical frames (same type, stamps kept)."""
+    u = None if w.u is None else np.asarray(w.u, float) @ f.A2.T
+    return dataclasses.replace(w, p1_m=(np.asarray(w.p1_m, float) - f.m1_m) @ f.A1.T,
+                               p2_m=(np.asarray(w.p2_m, float) - f.m2_m) @ f.A2.T, u=u)
+
+
+def pose_back(p: Pose, f: Frames) -> Pose:
+    """A canonical pose in the window's original frames."""
+    R = f.A1.T @ p.R @ f.A2
+    return Pose(R, f.A1.T @ p.t_m + f.m1_m - R @ f.m2_m)
+
+
+def _jacobian_ros(R: np.ndarray, f: Frames) -> np.ndarray:
+    """d(t, dtheta) / d(t_c, dtheta_c) at the original-frame rotation ``R`` (ROS order)."""
+    J = np.zeros((6, 6))
+    J[:3, :3] = f.A1.T
+    J[:3, 3:] = hat(R @ f.m2_m) @ f.A1.T
+    J[3:, 3:] = f.A1.T
+    return J
+
+
+def ros_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """A ROS-order covariance ``(t, dtheta)`` from the canonical frames to the original ones (symmetrised)."""
+    if not np.all(np.isfinite(cov_c)):
+        return np.full((6, 6), np.inf)
+    J = _jacobian_ros(R, f)
+    c = J @ cov_c @ J.T
+    return 0.5 * (c + c.T)
+
+
+def _jacobian_left(R: np.ndarray, f: Frames) -> np.ndarray:
+    """d(dtheta, t) / d(dtheta_c, t_c) (the left-perturbation order of :mod:`relloc_ros.crlb`)."""
+    J = np.zeros((6, 6))
+    J[:3, :3] = f.A1.T
+    J[3:, :3] = hat(R @ f.m2_m) @ f.A1.T
+    J[3:, 3:] = f.A1.T
+    return J
+
+
+def left_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """A left-perturbation covariance ``(dtheta, t)`` to the original frames."""
+    if not np.all(np.isfinite(cov_c)):
+        return np.full((6, 6), np.inf)
+    J = _jacobian_left(R, f)
+    c = J @ cov_c @ J.T
+    return 0.5 * (c + c.T)
+
+
+def left_fisher_back(F_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """A left-perturbation Fisher information ``(dtheta, t)`` to the original frames: ``J^-T F_c J^-1``."""
+    Ji = np.zeros((6, 6))  # the exact inverse of _jacobian_left
+    Ji[:3, :3] = f.A1
+    Ji[3:, :3] = -f.A1 @ hat(R @ f.m2_m)
+    Ji[3:, 3:] = f.A1
+    F = Ji.T @ F_c @ Ji
+    return 0.5 * (F + F.T)
