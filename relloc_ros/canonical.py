@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import hat
+from .geometry import exp_left, hat, so3_log
 from .scenario import Pose, Window
 
 __all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "left_cov_back", "left_fisher_back"]
@@ -129,3 +129,27 @@ def left_fisher_back(F_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
     Ji[3:, 3:] = f.A1
     F = Ji.T @ F_c @ Ji
     return 0.5 * (F + F.T)
+
+
+def ros_cov_back_unscented(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray:
+    """A canonical ROS-order covariance mapped to the original frames through the exact (nonlinear) map.
+
+    The 12 symmetric sigma points ``+-sqrt(6)`` along the columns of a square root of ``cov_c``, each pose
+    mapped with :func:`pose_back`, their spread about the mapped estimate. Equal to :func:`ros_cov_back` for a
+    linear map; beyond it, it carries the second-order term of a rotation about a far origin: a rotation error
+    ``theta`` moves ``t`` by ``|R m2| theta^2 / 2`` along the lever arm, where the linear map claims nothing.
+    """
+    if not np.all(np.isfinite(cov_c)):
+        return np.full((6, 6), np.inf)
+    ev, V = np.linalg.eigh(0.5 * (cov_c + cov_c.T))
+    S = V * np.sqrt(np.clip(ev, 0.0, None))[None, :] * np.sqrt(6.0)
+    p0 = pose_back(pose_c, f)
+    ys = []
+    for sgn in (1.0, -1.0):
+        for j in range(6):
+            d = sgn * S[:, j]
+            p = pose_back(Pose(exp_left(d[3:]) @ pose_c.R, pose_c.t_m + d[:3]), f)
+            ys.append(np.concatenate([p.t_m - p0.t_m, so3_log(p.R @ p0.R.T)]))
+    Y = np.array(ys)
+    c = Y.T @ Y / Y.shape[0]
+    return 0.5 * (c + c.T)

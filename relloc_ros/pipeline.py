@@ -65,13 +65,23 @@ from .ambiguity import (
     observability,
     search_candidates,
 )
-from .canonical import Frames, frames_of, left_cov_back, left_fisher_back, pose_back, ros_cov_back, to_canonical
+from .canonical import (
+    Frames,
+    frames_of,
+    left_cov_back,
+    left_fisher_back,
+    pose_back,
+    ros_cov_back,
+    ros_cov_back_unscented,
+    to_canonical,
+)
 from .crlb import Crlb, left_jacobian
 from .geometry import so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
 from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
 from .noise import NoiseModel
 from .refine import Likelihood
+from .robust import OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
 from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
 
@@ -100,7 +110,8 @@ class WindowResult:
         cov_ros: 6 x 6 covariance in ROS order (x, y, z, rot X, rot Y, rot Z), left perturbation.
         bound: the CRLB at the estimate.
         sdr: the raw convex (SDR / CWLS) estimate, before refinement.
-        status: "ok", "unobservable", "ambiguous" or "failed".
+        status: "ok", "unobservable", "ambiguous", "inconsistent" (the residuals are too large even without
+            the outliers, or too many outliers) or "failed".
         message: human-readable reason for a status other than "ok".
         candidates: the distinct likelihood minima (and valley points) within the ambiguity threshold, best
             first (when ambiguous).
@@ -118,6 +129,12 @@ class WindowResult:
         covariance_inflation: largest variance factor of the published covariance over the CRLB (``ok``
             only: 1 when ``cov_ros`` is the CRLB, > 1 when it is the profile-likelihood covariance of a window
             whose 3-sigma ratio is below :data:`relloc_ros.laplace.PROFILE_COV_GATE`; nan for other statuses).
+        consistency_chi2, consistency_dof: the residual chi-square of the answer and its dof
+            (:func:`relloc_ros.robust.consistency`; nan / 0 when not tested).
+        outliers_removed: ranges plus bearings left out by the robust pass (:mod:`relloc_ros.robust`).
+        range_outliers, bearing_outliers: their sample indices in the window (a range outlier leaves out its
+            sample, bearing included; ``bearing_outliers`` lists samples that lost only their bearing).
+        outlier_stamps_ns: stamps of the samples with an outlier (from ``stamps_ns``, else ``stamps_s``).
     """
 
     method: str
@@ -138,6 +155,12 @@ class WindowResult:
     laplace_ratio: float = float("nan")
     laplace_ratio_outer: float = float("nan")
     covariance_inflation: float = float("nan")
+    consistency_chi2: float = float("nan")
+    consistency_dof: int = 0
+    outliers_removed: int = 0
+    range_outliers: tuple[int, ...] = ()
+    bearing_outliers: tuple[int, ...] = ()
+    outlier_stamps_ns: tuple[int, ...] = ()
 
     @property
     def confident(self) -> bool:
@@ -198,6 +221,32 @@ def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable
     Ti = np.linalg.inv(T)
     cov = Ti @ cov_left @ Ti.T
     return Crlb(F, 0.5 * (cov + cov.T), cov_left, 6, cond)
+
+
+#: A published pose is ``ambiguous`` when the map to the original frames bends its Gaussian (the exact map's
+#: covariance exceeds the linear one by more than :data:`LEVER_BEND_RATIO` in some direction) and the rotation
+#: is this uncertain (rad, sqrt of the trace of its block): the pose is then a banana of the lever arm's radius.
+LEVER_ROTATION_SD_RAD = 0.1
+LEVER_BEND_RATIO = 2.0
+
+
+def _bent_by_lever(cov_c: np.ndarray, cov_ut: np.ndarray, pose: Pose, frames: Frames) -> str:
+    """Why the published Gaussian would be dishonest in the original frames ("" when it is not)."""
+    sd_rot = float(np.sqrt(max(np.trace(cov_c[3:, 3:]), 0.0)))
+    if sd_rot <= LEVER_ROTATION_SD_RAD:
+        return ""
+    lin = ros_cov_back(cov_c, pose.R, frames)
+    try:
+        L = np.linalg.cholesky(lin)
+    except np.linalg.LinAlgError:
+        return ""
+    Li = np.linalg.inv(L)
+    bend = float(np.linalg.eigvalsh(Li @ cov_ut @ Li.T)[-1])
+    if bend <= LEVER_BEND_RATIO:
+        return ""
+    lever = float(np.linalg.norm(pose.R @ frames.m2_m))
+    return (f"pose not Gaussian in the published frames: rotation sd {sd_rot:.3f} rad about UAV 2's origin"
+            f" {lever:.0f} m from its track bends the covariance {bend:.1f}x")
 
 
 def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
@@ -274,7 +323,8 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
 
 
 def solve_window(
-    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True
+    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True,
+    robust: bool = True, outlier_sigma: float = OUTLIER_SIGMA,
 ) -> WindowResult:
     """Estimate the pose of one window and attach a covariance, a certificate and a status.
 
@@ -285,6 +335,9 @@ def solve_window(
         constraints: SDP constraint set of the ``sdr_*`` methods ("tight" or "paper";
             the fast certified path is used with "tight" only).
         refine: run the ML refinement and the ambiguity search (the raw answer stays in ``sdr``).
+        robust: test the refined answer's residuals and, when they are too large, solve again without the
+            outliers (:mod:`relloc_ros.robust`; needs ``refine``).
+        outlier_sigma: a sample this many standard deviations off is an outlier (the robust pass only).
 
     Raises:
         ValueError: unknown method or an invalid window (see ``validate_window``).
@@ -313,6 +366,18 @@ def solve_window(
     quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
+    check, fit = None, None
+    if robust:
+        check = consistency(lik, best.pose)
+        if not check.passed:
+            # outliers: leave them out one at a time, then solve the inliers' window again from that estimate
+            fit = remove_outliers(w, noise, with_bearings, best.pose, outlier_sigma)
+            lik = fit.likelihood
+            L_m = length_scale_m(fit.window.p1_m, fit.window.p2_m, fit.window.d_m)
+            starts = [fit.pose, *(grid_starts_toa(lik, top=GRID_STARTS_TOA) if extra else [])]
+            cands = search_candidates(lik, starts, L_m, mirrors=not quick)
+            best = cands.best
+            check = consistency(lik, best.pose)
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:
@@ -325,7 +390,31 @@ def solve_window(
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
         prof = profile_covariance(lik, best, laplace)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
-                   obs=obs, laplace=laplace, prof=prof, frames=frames)
+                   obs=obs, laplace=laplace, prof=prof, frames=frames, check=check, fit=fit, stamps=_stamps_ns(w))
+
+
+def _stamps_ns(w: Window) -> np.ndarray | None:
+    """The window's integer stamps (ns) when it has them (a StampedWindow), else from ``stamps_s``."""
+    s = getattr(w, "stamps_ns", None)
+    if s is not None:
+        return np.asarray(s, dtype=np.int64)
+    return None if w.stamps_s is None else np.round(np.asarray(w.stamps_s) * 1e9).astype(np.int64)
+
+
+def _outlier_fields(fit: OutlierFit | None, stamps: np.ndarray | None) -> dict:
+    """The outlier attributes of :class:`WindowResult`."""
+    if fit is None:
+        return {}
+    rng, brg = fit.range_outliers, fit.bearing_outliers
+    idx = tuple(sorted(set(rng) | set(brg)))
+    st = () if stamps is None else tuple(int(stamps[i]) for i in idx)
+    return {"range_outliers": rng, "bearing_outliers": brg, "outliers_removed": len(rng) + len(brg),
+            "outlier_stamps_ns": st}
+
+
+def _outlier_note(fit: OutlierFit) -> str:
+    return (f"{len(fit.range_outliers)} range and {len(fit.bearing_outliers)} bearing outliers removed"
+            f" (samples {', '.join(str(i) for i in sorted(set(fit.range_outliers) | set(fit.bearing_outliers)))})")
 
 
 def _laplace_message(check: LaplaceCheck) -> str:
@@ -339,7 +428,9 @@ def _laplace_message(check: LaplaceCheck) -> str:
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
             cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
             obs: Observability | None = None, laplace: LaplaceCheck | None = None,
-            prof: tuple[np.ndarray, float] | None = None, frames: Frames | None = None) -> WindowResult:
+            prof: tuple[np.ndarray, float] | None = None, frames: Frames | None = None,
+            check: Consistency | None = None, fit: OutlierFit | None = None,
+            stamps: np.ndarray | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
     canonical_pose = pose
@@ -364,14 +455,32 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     elif prof is not None:
         cov, inflation = _ros_order(prof[0]), prof[1]
     else:
-        cov, inflation = ros_covariance(bound), 1.0
+        cov, inflation = None, 1.0  # the CRLB: ros_covariance(bound) below, in the original frames
+    if fit is not None and status in ("ok", "ambiguous") and check is not None and not check.passed:
+        status, candidates, inflation = "inconsistent", (), float("nan")
+        message = (f"residual chi-square {check.chi2:.1f} above {check.threshold:.1f} ({check.dof} dof) even with "
+                   + _outlier_note(fit))
+        cov = _vague_covariance(fisher_left)
+    elif fit is not None and fit.range_outliers + fit.bearing_outliers:
+        message = _outlier_note(fit) + (f"; {message}" if message else "")
     if frames is not None:  # back to the window's original frames
         pose = pose_back(canonical_pose, frames)
         bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
-        cov = ros_cov_back(cov, pose.R, frames)
+        if status == "ok":  # the published covariance: through the exact map (a far origin bends it)
+            c_ok = ros_covariance(_bound_from_fisher(canonical_pose, fisher_left, True)) if cov is None else cov
+            cov = ros_cov_back_unscented(c_ok, canonical_pose, frames)
+            bent = _bent_by_lever(c_ok, cov, pose, frames)
+            if bent:
+                status, message, candidates, inflation = "ambiguous", bent, (pose,), float("nan")
+        else:
+            cov = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
         candidates = tuple(pose_back(c, frames) for c in candidates)
         e = _estimate_back(e, frames)
     ratio = laplace.ratio if laplace is not None else float("nan")
     ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
+    if cov is None:
+        cov = ros_covariance(bound)
+    chi2_fields = {} if check is None else {"consistency_chi2": check.chi2, "consistency_dof": check.dof}
     return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation)
+                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation,
+                        **chi2_fields, **_outlier_fields(fit, stamps))

@@ -180,6 +180,20 @@ class Likelihood:
             per += self._tile(self.bw, k) * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq))
         return per.reshape(k, -1).sum(1)
 
+    def residuals(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Squared normalised residuals at ``(R, t)``: ranges ``(d - r)^2 / v(r)`` (N,), chi-square 1 dof each,
+        and bearings ``angle(u0, u)^2 / s_q^2`` (N,), chi-square 2 dof each (0 where ``bw`` is 0; None without
+        bearings). The bearing residual is the angle, not its sine: a bearing pointing backwards is far off."""
+        _, g, r = self._rows(R[None], t[None])
+        v, _ = self._var(r)
+        z2 = (self.d - r) ** 2 / v
+        if not self.with_bearings:
+            return z2, None
+        ug = self.u @ R.T
+        gh = g / r[:, None]
+        ang = np.arctan2(np.linalg.norm(_cross(gh, ug), axis=1), np.einsum("ni,ni->n", gh, ug))
+        return z2, np.where(self.bw > 0, ang * ang / (self.eta2 * v), 0.0)
+
     def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """NLL, its gradient (6,) and the Fisher information (6, 6) over ``(dtheta left, t)``."""
         f, g, F = self.evaluate_batch(R[None], t[None])

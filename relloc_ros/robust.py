@@ -1,0 +1,177 @@
+"""Outliers in a window: a residual chi-square test, and the samples to leave out when it fails.
+
+NLOS ranges (a positive bias of metres on a UWB range) and wild bearings (a reflection, a wrong peak)
+are not Gaussian noise; the ML estimate bends to explain them and its CRLB then claims an accuracy it
+does not have. :func:`relloc_ros.pipeline.solve_window` therefore tests every refined answer:
+
+1. **Consistency test** (:func:`consistency`): at the ML estimate the squared normalised residuals, ranges
+   ``(d - r)^2 / v(r)`` (1 dof each) and bearings ``angle^2 / s_q^2`` (2 dof each), sum to a chi-square
+   with ``N_r + 2 N_b - 6`` dof. It passes at ``CONSISTENCY_P = 0.999`` (a clean window fails it once in a
+   thousand). Clean windows stop here: the test costs one residual evaluation.
+2. **Outlier removal** (:func:`remove_outliers`, only when the test fails): backward elimination with a
+   redescending (skipped, zero weight beyond the threshold) loss. Repeatedly the single least likely
+   sample is given weight 0 and the ML estimate is refined again from the last one on the rest, until the
+   test passes and no remaining sample lies beyond ``outlier_sigma`` (default :data:`OUTLIER_SIGMA` = 4)
+   standard deviations (a bearing: the same tail probability for its 2 dof). Samples left out are then
+   re-admitted when they fit the final estimate within the threshold (the contaminated first fit can
+   push a good sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
+   kernels weight bearings per sample, ranges not); a bearing outlier only its bearing.
+   One at a time, because a least-squares fit spreads a large outlier over the good samples: 2-3 NLOS
+   ranges of 1-3 m at 0.1 m noise put several good ranges above 4 sigma in the first fit.
+3. The window is then solved on its inliers (candidate search, Laplace check: the covariance is the
+   inliers' CRLB), and tested again. A window that fails it even then, or needs more than
+   :data:`MAX_OUTLIER_FRACTION` of its ranges or bearings removed, is ``inconsistent`` (not published).
+
+Why 4 sigma: a clean sample exceeds it with probability 6e-5 (0.2 % of the clean windows of 25 samples
+with bearings would lose one, if they reached step 2 at all, which only 0.1 % do); an NLOS bias of 0.5 m
+at 0.1 m noise is 5 sigma, so every bias of at least 1 m is far beyond it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.special import log_ndtr
+from scipy.stats import chi2
+
+from .noise import NoiseModel
+from .refine import Likelihood, refine_batch
+from .scenario import Pose, Window
+
+__all__ = [
+    "CONSISTENCY_P",
+    "OUTLIER_SIGMA",
+    "MAX_OUTLIER_FRACTION",
+    "Consistency",
+    "OutlierFit",
+    "consistency",
+    "remove_outliers",
+    "inlier_likelihood",
+]
+
+#: Probability of the chi-square consistency test: a clean window fails it with probability 1 - this.
+CONSISTENCY_P = 0.999
+#: A sample more than this many standard deviations off (bearings: at the same tail probability) is an outlier.
+OUTLIER_SIGMA = 4.0
+#: A window needing more than this fraction of its ranges (or bearings) removed is ``inconsistent``.
+MAX_OUTLIER_FRACTION = 0.3
+#: Refinement iterations per elimination step (a warm start: a few are enough).
+STEP_ITER = 20
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """The residual chi-square test at one estimate."""
+
+    chi2: float
+    dof: int
+    threshold: float
+
+    @property
+    def passed(self) -> bool:
+        """The residuals are as small as Gaussian noise makes them (at :data:`CONSISTENCY_P`)."""
+        return self.dof > 0 and self.chi2 <= self.threshold
+
+
+@dataclass(frozen=True)
+class OutlierFit:
+    """The result of :func:`remove_outliers` (masks over the window's samples)."""
+
+    range_inlier: np.ndarray
+    bearing_inlier: np.ndarray | None
+    pose: Pose
+    window: Window
+    likelihood: Likelihood
+
+    @property
+    def range_outliers(self) -> tuple[int, ...]:
+        """Indices of the samples left out for their range."""
+        return tuple(int(i) for i in np.flatnonzero(~self.range_inlier))
+
+    @property
+    def bearing_outliers(self) -> tuple[int, ...]:
+        """Indices of the samples whose bearing alone was left out."""
+        if self.bearing_inlier is None:
+            return ()
+        return tuple(int(i) for i in np.flatnonzero(~self.bearing_inlier & self.range_inlier))
+
+
+@lru_cache(maxsize=512)
+def _threshold(dof: int) -> float:
+    return float(chi2.isf(1.0 - CONSISTENCY_P, dof)) if dof > 0 else 0.0
+
+
+def _logsf(z2: np.ndarray, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Log tail probabilities of the range (1 dof) and bearing (2 dof) residuals."""
+    lr = np.log(2.0) + log_ndtr(-np.sqrt(z2))
+    return lr, None if q is None else -0.5 * q
+
+
+def consistency(lik: Likelihood, pose: Pose) -> Consistency:
+    """The chi-square test of ``lik``'s window at ``pose`` (bearings with weight 0 do not count)."""
+    z2, q = lik.residuals(pose.R, pose.t_m)
+    total, dof = float(np.sum(z2)), z2.size - 6
+    if q is not None:
+        nb = int(np.count_nonzero(lik.bw))
+        total += float(np.sum(q))
+        dof += 2 * nb
+    return Consistency(total, dof, _threshold(dof))
+
+
+def inlier_likelihood(w: Window, noise: NoiseModel, with_bearings: bool, range_inlier: np.ndarray,
+                      bearing_inlier: np.ndarray | None) -> tuple[Window, Likelihood]:
+    """The window of the range inliers and its likelihood with the bearing outliers at weight 0."""
+    k = np.flatnonzero(range_inlier)
+    sub = Window(w.p1_m[k], w.p2_m[k], w.d_m[k], None if w.u is None else w.u[k],
+                 None if w.stamps_s is None else w.stamps_s[k])
+    lik = Likelihood(sub, noise, with_bearings)
+    if with_bearings and bearing_inlier is not None:
+        lik.bw = lik.bw * bearing_inlier[k]
+    return sub, lik
+
+
+def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Pose,
+                    outlier_sigma: float = OUTLIER_SIGMA) -> OutlierFit:
+    """Backward elimination from ``start`` (see the module docstring); never removes beyond the caps."""
+    n = w.n
+    full = Likelihood(w, noise, with_bearings)
+    r_in = np.ones(n, dtype=bool)
+    b_in = (full.bw > 0) if with_bearings else None
+    nb0 = int(np.count_nonzero(b_in)) if b_in is not None else 0
+    limit_lr = float(np.log(2.0) + log_ndtr(-outlier_sigma))  # log tail probability of the threshold
+    max_r = max(int(MAX_OUTLIER_FRACTION * n), 0)
+    max_b = int(MAX_OUTLIER_FRACTION * nb0)
+    pose = start
+    _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
+    for _ in range(max_r + max_b + 1):
+        pose = refine_batch(lik, [pose], max_iter=STEP_ITER)[0].pose
+        lr, lb = _logsf(*full.residuals(pose.R, pose.t_m))
+        lr = np.where(r_in, lr, 0.0)
+        lb = None if lb is None else np.where(b_in & r_in, lb, 0.0)
+        worst_r = int(np.argmin(lr))
+        worst_b = int(np.argmin(lb)) if lb is not None else -1
+        take_bearing = lb is not None and lb[worst_b] < lr[worst_r]
+        worst = lb[worst_b] if take_bearing else lr[worst_r]
+        if consistency(lik, pose).passed and worst >= limit_lr:
+            break
+        if take_bearing and nb0 - int(np.count_nonzero(b_in & r_in)) < max_b:
+            b_in[worst_b] = False
+        elif not take_bearing and n - int(np.count_nonzero(r_in)) < max_r:
+            r_in[worst_r] = False
+        else:
+            break  # the caps: the caller finds the window inconsistent
+        _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
+    # re-admit what fits the final estimate
+    lr, lb = _logsf(*full.residuals(pose.R, pose.t_m))
+    back_r = ~r_in & (lr >= limit_lr)
+    back_b = None if b_in is None else ~b_in & (full.bw > 0) & (lb >= limit_lr)
+    if back_r.any() or (back_b is not None and back_b.any()):
+        r_in = r_in | back_r
+        if b_in is not None:
+            b_in = b_in | back_b
+        _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
+        pose = refine_batch(lik, [pose], max_iter=STEP_ITER)[0].pose
+    sub, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
+    return OutlierFit(r_in, b_in, pose, sub, lik)
