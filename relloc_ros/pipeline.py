@@ -76,11 +76,11 @@ from .canonical import (
     to_canonical,
 )
 from .crlb import Crlb, left_jacobian
-from .geometry import so3_log
+from .geometry import hat, so3_log
 from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
 from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
 from .noise import NoiseModel
-from .refine import Likelihood
+from .refine import Likelihood, Refined
 from .robust import OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
 from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
@@ -228,21 +228,70 @@ def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable
 #: is this uncertain (rad, sqrt of the trace of its block): the pose is then a banana of the lever arm's radius.
 LEVER_ROTATION_SD_RAD = 0.1
 LEVER_BEND_RATIO = 2.0
+#: The exact map's covariance is published instead of the linearly mapped one when it is this much larger in
+#: some direction (below, the CRLB is published unchanged: the map is linear to well within its precision).
+UT_GATE = 1.1
+#: The Laplace check also probes along the published axes when UAV 2's origin is this many length scales
+#: or more from its track's centroid.
+PUBLISHED_PROBE_MIN = 0.05
 
 
-def _bent_by_lever(cov_c: np.ndarray, cov_ut: np.ndarray, pose: Pose, frames: Frames) -> str:
+def _published_laplace(lik: Likelihood, best: Refined, frames: Frames, L_m: float,
+                       toa_only: bool) -> tuple[LaplaceCheck, Likelihood, Refined, np.ndarray] | None:
+    """The Laplace check in the published parametrisation (None when UAV 2's origin is near the window).
+
+    The published ``(R, t)`` perturbs the rotation about UAV 2's own origin; when that origin is away from the
+    track's centroid (more than :data:`PUBLISHED_PROBE_MIN` length scales), a valley the canonical probes
+    (about the centroid) miss can show along the published axes, where the CRLB would then be dishonest. The
+    probes run on the canonical window with UAV 2's positions shifted back to its origin (axes stay canonical:
+    turning either frame does not change them). Returns the check (flat points in the canonical
+    parametrisation), its likelihood, the estimate and ``J = d(published) / d(canonical)`` (left, (dtheta, t)).
+    """
+    s = frames.A2 @ frames.m2_m
+    if float(np.linalg.norm(s)) <= PUBLISHED_PROBE_MIN * L_m:
+        return None
+    lp = Likelihood(Window(lik.p1, lik.p2 + s, lik.d, lik.u), lik.noise, lik.with_bearings)
+    if lik.bw is not None:
+        lp.bw = lik.bw
+    J = np.eye(6)
+    J[3:, :3] = hat(best.R @ s)
+    Ji = np.eye(6)
+    Ji[3:, :3] = -J[3:, :3]
+    ref = Refined(best.R, best.t_m - best.R @ s, best.nll, best.iterations, best.converged, best.decrement,
+                  Ji.T @ best.fisher_left @ Ji)
+    check = laplace_check(lp, ref, k_outer=LAPLACE_K_OUTER if toa_only else None)
+    flat = []
+    for f in check.flat:  # back to the canonical parametrisation (for the mixture covariance)
+        Jf = np.eye(6)
+        Jf[3:, :3] = hat(f.R @ s)
+        flat.append(Refined(f.R, f.t_m + f.R @ s, f.nll, f.iterations, f.converged, f.decrement,
+                            Jf.T @ f.fisher_left @ Jf))
+    return dataclasses.replace(check, flat=tuple(flat)), lp, ref, J
+
+
+def _published_profile(pub: tuple[LaplaceCheck, Likelihood, Refined, np.ndarray]) -> tuple[np.ndarray, float]:
+    """The profile-likelihood covariance from the published-axes probes, in the canonical parametrisation."""
+    check, lp, ref, J = pub
+    cov_pub, inflation = profile_covariance(lp, ref, check)
+    Ji = np.eye(6)
+    Ji[3:, :3] = -J[3:, :3]
+    c = Ji @ cov_pub @ Ji.T
+    return 0.5 * (c + c.T), inflation
+
+
+def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
+    """Largest variance factor of the exact map's covariance over the linear map's (1 for a linear map)."""
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(lin))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.linalg.eigvalsh(Li @ ut @ Li.T)[-1])
+
+
+def _bent_by_lever(cov_c: np.ndarray, bend: float, pose: Pose, frames: Frames) -> str:
     """Why the published Gaussian would be dishonest in the original frames ("" when it is not)."""
     sd_rot = float(np.sqrt(max(np.trace(cov_c[3:, 3:]), 0.0)))
-    if sd_rot <= LEVER_ROTATION_SD_RAD:
-        return ""
-    lin = ros_cov_back(cov_c, pose.R, frames)
-    try:
-        L = np.linalg.cholesky(lin)
-    except np.linalg.LinAlgError:
-        return ""
-    Li = np.linalg.inv(L)
-    bend = float(np.linalg.eigvalsh(Li @ cov_ut @ Li.T)[-1])
-    if bend <= LEVER_BEND_RATIO:
+    if sd_rot <= LEVER_ROTATION_SD_RAD or bend <= LEVER_BEND_RATIO:
         return ""
     lever = float(np.linalg.norm(pose.R @ frames.m2_m))
     return (f"pose not Gaussian in the published frames: rotation sd {sd_rot:.3f} rad about UAV 2's origin"
@@ -385,10 +434,15 @@ def solve_window(
         # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
         toa_only = not lik.with_bearings or not np.any(lik.bw)
         laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
+        pub = _published_laplace(lik, best, frames, L_m, toa_only) if laplace.valid else None
+        if pub is not None and (not pub[0].valid or pub[0].ratio < laplace.ratio):
+            laplace = pub[0]  # the published axes see a flatter profile than the canonical ones
+        else:
+            pub = None
     prof = None
     if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
-        prof = profile_covariance(lik, best, laplace)
+        prof = profile_covariance(lik, best, laplace) if pub is None else _published_profile(pub)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
                    obs=obs, laplace=laplace, prof=prof, frames=frames, check=check, fit=fit, stamps=_stamps_ns(w))
 
@@ -466,10 +520,15 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     if frames is not None:  # back to the window's original frames
         pose = pose_back(canonical_pose, frames)
         bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
-        if status == "ok":  # the published covariance: through the exact map (a far origin bends it)
+        if status == "ok":  # the published covariance: through the exact map when a far origin bends it
             c_ok = ros_covariance(_bound_from_fisher(canonical_pose, fisher_left, True)) if cov is None else cov
-            cov = ros_cov_back_unscented(c_ok, canonical_pose, frames)
-            bent = _bent_by_lever(c_ok, cov, pose, frames)
+            lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
+            ut = ros_cov_back_unscented(c_ok, canonical_pose, frames)
+            bend = _bend(lin, ut)
+            cov = lin if bend <= UT_GATE else ut
+            if bend > UT_GATE:
+                inflation = max(inflation, bend)
+            bent = _bent_by_lever(c_ok, bend, pose, frames)
             if bent:
                 status, message, candidates, inflation = "ambiguous", bent, (pose,), float("nan")
         else:

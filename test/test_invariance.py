@@ -35,12 +35,21 @@ def test_moved_or_turned_frames_give_the_same_status_and_pose(name, method, move
         w = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
     r0 = solve_window(method, w, NOISE)
     r = solve_window(method, _moved(w, Q1m, b1, Q2m, b2), NOISE)
-    assert r.status == r0.status and r0.status == "ok"
+    assert r0.status == "ok"
+    if method == "sdr_toa" and np.linalg.norm(b2) > 0:
+        # TOA-only, UAV 2's origin 1e6 m from its track: the rotation sd (~0.06 rad) bends the published pose into a
+        # banana 1e6 m in radius; the Laplace check along the published axes withholds it (published anyway, its
+        # mean NEES would be 120: docs/robustness.md). The best candidate is still the same pose.
+        assert r.status == "ambiguous" and r.message.startswith("Laplace check failed")
+    else:
+        assert r.status == r0.status
     R_back = Q1m.T @ r.pose.R @ Q2m  # the estimate expressed back in the original frames
     t_back = Q1m.T @ (r.pose.t_m - b1) + R_back @ Q2m.T @ b2
     scale = 1.0 + np.linalg.norm(b1) + np.linalg.norm(b2)
     assert rotation_angle_rad(R_back, r0.pose.R) <= 1e-9
-    assert np.linalg.norm(t_back - r0.pose.t_m) <= 1e-13 * scale  # measured <= 4e-16 * scale (float64 ulp)
+    assert np.linalg.norm(t_back - r0.pose.t_m) <= 1e-12 * (scale + np.linalg.norm(r0.pose.t_m))  # measured <= 5e-14
+    if r.status != "ok":
+        return
     # the rotation block turns with UAV 1's axes; the covariance stays symmetric PSD and finite
     rot0 = r0.cov_ros[3:, 3:]
     np.testing.assert_allclose(Q1m.T @ r.cov_ros[3:, 3:] @ Q1m, rot0, rtol=1e-6, atol=1e-12 * np.abs(rot0).max())
