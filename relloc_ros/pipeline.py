@@ -81,7 +81,7 @@ from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
 from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
 from .noise import NoiseModel
 from .refine import Likelihood, Refined
-from .robust import OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
+from .robust import INCONSISTENT_P, OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
 from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
 
@@ -426,7 +426,7 @@ def solve_window(
             starts = [fit.pose, *(grid_starts_toa(lik, top=GRID_STARTS_TOA) if extra else [])]
             cands = search_candidates(lik, starts, L_m, mirrors=not quick)
             best = cands.best
-            check = consistency(lik, best.pose)
+            check = consistency(lik, best.pose, INCONSISTENT_P)
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:
@@ -510,10 +510,11 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         cov, inflation = _ros_order(prof[0]), prof[1]
     else:
         cov, inflation = None, 1.0  # the CRLB: ros_covariance(bound) below, in the original frames
-    if fit is not None and status in ("ok", "ambiguous") and check is not None and not check.passed:
+    if fit is not None and status in ("ok", "ambiguous") and check is not None and (fit.capped or not check.passed):
         status, candidates, inflation = "inconsistent", (), float("nan")
-        message = (f"residual chi-square {check.chi2:.1f} above {check.threshold:.1f} ({check.dof} dof) even with "
-                   + _outlier_note(fit))
+        why = "more outliers than the caps allow" if fit.capped else "even"
+        message = (f"residual chi-square {check.chi2:.1f} (threshold {check.threshold:.1f}, {check.dof} dof), {why}"
+                   f" with " + _outlier_note(fit))
         cov = _vague_covariance(fisher_left)
     elif fit is not None and fit.range_outliers + fit.bearing_outliers:
         message = _outlier_note(fit) + (f"; {message}" if message else "")

@@ -10,17 +10,19 @@ does not have. :func:`relloc_ros.pipeline.solve_window` therefore tests every re
    thousand). Clean windows stop here: the test costs one residual evaluation.
 2. **Outlier removal** (:func:`remove_outliers`, only when the test fails): backward elimination with a
    redescending (skipped, zero weight beyond the threshold) loss. Repeatedly the single least likely
-   sample is given weight 0 and the ML estimate is refined again from the last one on the rest, until the
-   test passes and no remaining sample lies beyond ``outlier_sigma`` (default :data:`OUTLIER_SIGMA` = 4)
-   standard deviations (a bearing: the same tail probability for its 2 dof). Samples left out are then
+   sample is given weight 0 and the ML estimate is refined again from the last one on the rest, until no
+   remaining sample lies beyond ``outlier_sigma`` (default :data:`OUTLIER_SIGMA` = 4) standard deviations
+   (a bearing: the same tail probability for its 2 dof). Samples left out are then
    re-admitted when they fit the final estimate within the threshold (the contaminated first fit can
    push a good sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
    kernels weight bearings per sample, ranges not); a bearing outlier only its bearing.
    One at a time, because a least-squares fit spreads a large outlier over the good samples: 2-3 NLOS
    ranges of 1-3 m at 0.1 m noise put several good ranges above 4 sigma in the first fit.
 3. The window is then solved on its inliers (candidate search, Laplace check: the covariance is the
-   inliers' CRLB), and tested again. A window that fails it even then, or needs more than
-   :data:`MAX_OUTLIER_FRACTION` of its ranges or bearings removed, is ``inconsistent`` (not published).
+   inliers' CRLB), and tested again, at :data:`INCONSISTENT_P` = 1 - 1e-6: a clean window whose residuals
+   are merely in the 0.1 % tail has no sample beyond the threshold, loses nothing and passes. A window that
+   fails it even on its inliers, or needs more than :data:`MAX_OUTLIER_FRACTION` of its ranges or bearings
+   removed, is ``inconsistent`` (not published).
 
 Why 4 sigma: a clean sample exceeds it with probability 6e-5 (0.2 % of the clean windows of 25 samples
 with bearings would lose one, if they reached step 2 at all, which only 0.1 % do); an NLOS bias of 0.5 m
@@ -42,6 +44,7 @@ from .scenario import Pose, Window
 
 __all__ = [
     "CONSISTENCY_P",
+    "INCONSISTENT_P",
     "OUTLIER_SIGMA",
     "MAX_OUTLIER_FRACTION",
     "Consistency",
@@ -53,6 +56,8 @@ __all__ = [
 
 #: Probability of the chi-square consistency test: a clean window fails it with probability 1 - this.
 CONSISTENCY_P = 0.999
+#: Probability of the final test on the inliers: a window failing it even then is ``inconsistent``.
+INCONSISTENT_P = 1.0 - 1e-6
 #: A sample more than this many standard deviations off (bearings: at the same tail probability) is an outlier.
 OUTLIER_SIGMA = 4.0
 #: A window needing more than this fraction of its ranges (or bearings) removed is ``inconsistent``.
@@ -84,6 +89,7 @@ class OutlierFit:
     pose: Pose
     window: Window
     likelihood: Likelihood
+    capped: bool = False
 
     @property
     def range_outliers(self) -> tuple[int, ...]:
@@ -98,9 +104,9 @@ class OutlierFit:
         return tuple(int(i) for i in np.flatnonzero(~self.bearing_inlier & self.range_inlier))
 
 
-@lru_cache(maxsize=512)
-def _threshold(dof: int) -> float:
-    return float(chi2.isf(1.0 - CONSISTENCY_P, dof)) if dof > 0 else 0.0
+@lru_cache(maxsize=1024)
+def _threshold(dof: int, p: float) -> float:
+    return float(chi2.isf(1.0 - p, dof)) if dof > 0 else 0.0
 
 
 def _logsf(z2: np.ndarray, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -109,15 +115,15 @@ def _logsf(z2: np.ndarray, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray
     return lr, None if q is None else -0.5 * q
 
 
-def consistency(lik: Likelihood, pose: Pose) -> Consistency:
-    """The chi-square test of ``lik``'s window at ``pose`` (bearings with weight 0 do not count)."""
+def consistency(lik: Likelihood, pose: Pose, p: float = CONSISTENCY_P) -> Consistency:
+    """The chi-square test at probability ``p`` of ``lik``'s window at ``pose`` (bearings of weight 0 do not count)."""
     z2, q = lik.residuals(pose.R, pose.t_m)
     total, dof = float(np.sum(z2)), z2.size - 6
     if q is not None:
         nb = int(np.count_nonzero(lik.bw))
         total += float(np.sum(q))
         dof += 2 * nb
-    return Consistency(total, dof, _threshold(dof))
+    return Consistency(total, dof, _threshold(dof, p))
 
 
 def inlier_likelihood(w: Window, noise: NoiseModel, with_bearings: bool, range_inlier: np.ndarray,
@@ -144,6 +150,7 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
     max_r = max(int(MAX_OUTLIER_FRACTION * n), 0)
     max_b = int(MAX_OUTLIER_FRACTION * nb0)
     pose = start
+    capped = False
     _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
     for _ in range(max_r + max_b + 1):
         pose = refine_batch(lik, [pose], max_iter=STEP_ITER)[0].pose
@@ -154,14 +161,15 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
         worst_b = int(np.argmin(lb)) if lb is not None else -1
         take_bearing = lb is not None and lb[worst_b] < lr[worst_r]
         worst = lb[worst_b] if take_bearing else lr[worst_r]
-        if consistency(lik, pose).passed and worst >= limit_lr:
-            break
+        if worst >= limit_lr:
+            break  # nothing beyond the threshold is left
         if take_bearing and nb0 - int(np.count_nonzero(b_in & r_in)) < max_b:
             b_in[worst_b] = False
         elif not take_bearing and n - int(np.count_nonzero(r_in)) < max_r:
             r_in[worst_r] = False
         else:
-            break  # the caps: the caller finds the window inconsistent
+            capped = True  # outliers left that the caps keep: the window is inconsistent
+            break
         _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
     # re-admit what fits the final estimate
     lr, lb = _logsf(*full.residuals(pose.R, pose.t_m))
@@ -174,4 +182,4 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
         _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
         pose = refine_batch(lik, [pose], max_iter=STEP_ITER)[0].pose
     sub, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
-    return OutlierFit(r_in, b_in, pose, sub, lik)
+    return OutlierFit(r_in, b_in, pose, sub, lik, capped)

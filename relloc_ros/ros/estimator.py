@@ -15,8 +15,8 @@ pending window is dropped (the newest data is the most useful for a live pose)
 and counted (``windows_dropped``). Reception never waits for a solve.
 
 A window whose result is not confident (status unobservable / ambiguous /
-failed) publishes nothing on ``relative_pose``; its status and message go to
-diagnostics at WARN (unobservable, ambiguous) or ERROR (failed, or an exception
+inconsistent / failed) publishes nothing on ``relative_pose``; its status and message go to
+diagnostics at WARN (unobservable, ambiguous, inconsistent) or ERROR (failed, or an exception
 in the solver, which is caught, counted and survived).
 """
 
@@ -106,6 +106,10 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("constraints", "tight", "SDP constraint set: tight (redundant, default) or paper",
               one_of(("tight", "paper")), read_only=False),
     ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer", is_bool, read_only=False),
+    ParamSpec("robust", True, "residual chi-square test of each answer; when it fails, solve again without the "
+              "outliers (relloc_ros.robust; needs refine)", is_bool, read_only=False),
+    ParamSpec("outlier_sigma", 4.0, "a range or bearing this many standard deviations off is an outlier",
+              in_range(2.0, 100.0), read_only=False),
     ParamSpec("qos_reliability", "best_effort",
               "input QoS reliability: best_effort (default: receives from reliable and best-effort publishers), "
               "reliable (lossless replay of a bag at full speed, with keep_all or a deep history), best_available",
@@ -197,6 +201,11 @@ class EstimatorNode(Node):
             "laplace_ratio_outer": float("nan"),
             "covariance_inflation": float("nan"),
             "candidates": "",
+            "consistency_chi2": float("nan"),
+            "consistency_dof": 0,
+            "outliers_last_window": 0,
+            "outlier_stamps_ns": "",
+            "outliers_removed_total": 0,
         }
         self._reported = {"rejected": 0, "dropped": 0, "errors": 0}
 
@@ -292,6 +301,8 @@ class EstimatorNode(Node):
                 self._method, w, self._noise(),
                 constraints=str(self.get_parameter("constraints").value),
                 refine=bool(self.get_parameter("refine").value),
+                robust=bool(self.get_parameter("robust").value),
+                outlier_sigma=float(self.get_parameter("outlier_sigma").value),
             )
         except Exception as exc:  # noqa: BLE001 - a solver failure must not stop the node
             with self._lock:
@@ -321,6 +332,7 @@ class EstimatorNode(Node):
             self.stats["tightness_eig_ratio"] = res.sdr.eig_ratio
             self.stats["fisher_cond"] = res.bound.cond
             self.stats.update(_answer_details(res))
+            self.stats["outliers_removed_total"] += int(res.outliers_removed)
             if published:
                 self.stats["windows_published"] += 1
                 self.stats["latency_s"] = latency
@@ -345,6 +357,7 @@ class EstimatorNode(Node):
             st = dict(self.stats)
             rej = dict(self.assembler.rejections)
             accepted, pending = self.assembler.accepted, self.assembler.pending
+            breaks = self.assembler.track_breaks
             n_rej = self.assembler.rejected_total
             new_rej = n_rej - self._reported["rejected"]
             new_drop = st["windows_dropped"] - self._reported["dropped"]
@@ -376,6 +389,12 @@ class EstimatorNode(Node):
             "laplace_ratio": f"{st['laplace_ratio']:.3g}",
             "laplace_ratio_outer": f"{st['laplace_ratio_outer']:.3g}",
             "covariance_inflation": f"{st['covariance_inflation']:.3g}",
+            "consistency_chi2": f"{st['consistency_chi2']:.4g}",
+            "consistency_dof": st["consistency_dof"],
+            "outliers_last_window": st["outliers_last_window"],
+            "outlier_stamps_ns": st["outlier_stamps_ns"],
+            "outliers_removed_total": st["outliers_removed_total"],
+            "track_breaks": breaks,
         }
         s.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         return s
@@ -403,7 +422,7 @@ def _level(status: str, message: str, new_rej: int, new_drop: int, new_err: int)
     """ERROR: solver failure or exception; WARN: pose withheld, or new rejections / drops; else OK."""
     if status in ("error", "failed") or new_err:
         return DiagnosticStatus.ERROR, f"{status}: {message}"
-    if status in ("unobservable", "ambiguous"):
+    if status in ("unobservable", "ambiguous", "inconsistent"):
         return DiagnosticStatus.WARN, f"{status}: {message} (pose not published)"
     notes = []
     if new_rej:
@@ -439,6 +458,10 @@ def _answer_details(res: pipeline.WindowResult) -> dict[str, object]:
         "laplace_ratio_outer": float(res.laplace_ratio_outer),
         "covariance_inflation": float(res.covariance_inflation),
         "candidates": cands,
+        "consistency_chi2": float(res.consistency_chi2),
+        "consistency_dof": int(res.consistency_dof),
+        "outliers_last_window": int(res.outliers_removed),
+        "outlier_stamps_ns": ", ".join(str(x) for x in res.outlier_stamps_ns),
     }
 
 
