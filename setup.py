@@ -32,6 +32,7 @@ EXTRAS = {
     ],
     "test": [
         "pytest==9.2.0",
+        "hypothesis==6.175.0",
         "ruff==0.17.7",
         "colcon-core==0.21.3",
         "colcon-ros==0.5.0",
