@@ -81,7 +81,7 @@ from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
 from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
 from .noise import NoiseModel
 from .refine import Likelihood, Refined
-from .robust import INCONSISTENT_P, OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
+from .robust import CLEANED_P, INCONSISTENT_P, OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
 from .scenario import Pose, Window, validate_window
 from .sdr import METHODS, Estimate, estimate
 
@@ -426,7 +426,8 @@ def solve_window(
             starts = [fit.pose, *(grid_starts_toa(lik, top=GRID_STARTS_TOA) if extra else [])]
             cands = search_candidates(lik, starts, L_m, mirrors=not quick)
             best = cands.best
-            check = consistency(lik, best.pose, INCONSISTENT_P)
+            cleaned = bool(fit.range_outliers or fit.bearing_outliers)
+            check = consistency(lik, best.pose, CLEANED_P if cleaned else INCONSISTENT_P)
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:

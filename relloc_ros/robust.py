@@ -12,15 +12,18 @@ does not have. :func:`relloc_ros.pipeline.solve_window` therefore tests every re
    redescending (skipped, zero weight beyond the threshold) loss. Repeatedly the single least likely
    sample is given weight 0 and the ML estimate is refined again from the last one on the rest, until no
    remaining sample lies beyond ``outlier_sigma`` (default :data:`OUTLIER_SIGMA` = 4) standard deviations
-   (a bearing: the same tail probability for its 2 dof). Samples left out are then
-   re-admitted when they fit the final estimate within the threshold (the contaminated first fit can
-   push a good sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
+   (a bearing: the same tail probability for its 2 dof) and, once a sample was left out, the test passes on
+   the rest (a TOA-only fit absorbs part of a 0.5-1 m bias: its residual falls below 4 sigma while the
+   window's chi-square stays high). Samples left out are then re-admitted, most plausible first, when they
+   fit the final estimate within the threshold and the window stays consistent with them (the contaminated
+   first fit can push a good sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
    kernels weight bearings per sample, ranges not); a bearing outlier only its bearing.
    One at a time, because a least-squares fit spreads a large outlier over the good samples: 2-3 NLOS
    ranges of 1-3 m at 0.1 m noise put several good ranges above 4 sigma in the first fit.
 3. The window is then solved on its inliers (candidate search, Laplace check: the covariance is the
-   inliers' CRLB), and tested again, at :data:`INCONSISTENT_P` = 1 - 1e-6: a clean window whose residuals
-   are merely in the 0.1 % tail has no sample beyond the threshold, loses nothing and passes. A window that
+   inliers' CRLB), and tested again: at :data:`CLEANED_P` = 0.95 when outliers were left out (the rest must
+   fit well), at :data:`INCONSISTENT_P` = 1 - 1e-6 when none was (a clean window whose residuals are merely in
+   the 0.1 % tail has no sample beyond the threshold, loses nothing and passes). A window that
    fails it even on its inliers, or needs more than :data:`MAX_OUTLIER_FRACTION` of its ranges or bearings
    removed, is ``inconsistent`` (not published).
 
@@ -45,6 +48,7 @@ from .scenario import Pose, Window
 __all__ = [
     "CONSISTENCY_P",
     "INCONSISTENT_P",
+    "CLEANED_P",
     "OUTLIER_SIGMA",
     "MAX_OUTLIER_FRACTION",
     "Consistency",
@@ -56,8 +60,12 @@ __all__ = [
 
 #: Probability of the chi-square consistency test: a clean window fails it with probability 1 - this.
 CONSISTENCY_P = 0.999
-#: Probability of the final test on the inliers: a window failing it even then is ``inconsistent``.
+#: Probability of the final test when nothing was left out (a clean window in the test's 0.1 % tail).
 INCONSISTENT_P = 1.0 - 1e-6
+#: Probability of the final test on the inliers when outliers were left out: a window that had outliers is
+#: published only if the rest fits well (a bias the fit absorbed, or a good sample left out in its place, leaves
+#: the inliers' chi-square in its upper tail: TOA-only windows with two NLOS ranges, bench_robust).
+CLEANED_P = 0.95
 #: A sample more than this many standard deviations off (bearings: at the same tail probability) is an outlier.
 OUTLIER_SIGMA = 4.0
 #: A window needing more than this fraction of its ranges (or bearings) removed is ``inconsistent``.
@@ -161,8 +169,9 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
         worst_b = int(np.argmin(lb)) if lb is not None else -1
         take_bearing = lb is not None and lb[worst_b] < lr[worst_r]
         worst = lb[worst_b] if take_bearing else lr[worst_r]
-        if worst >= limit_lr:
-            break  # nothing beyond the threshold is left
+        removed = n - int(np.count_nonzero(r_in)) + nb0 - int(np.count_nonzero(b_in & r_in) if b_in is not None else 0)
+        if worst >= limit_lr and (removed == 0 or consistency(lik, pose).passed):
+            break  # nothing beyond the threshold is left, and a window with outliers is consistent again
         if take_bearing and nb0 - int(np.count_nonzero(b_in & r_in)) < max_b:
             b_in[worst_b] = False
         elif not take_bearing and n - int(np.count_nonzero(r_in)) < max_r:
@@ -171,14 +180,24 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
             capped = True  # outliers left that the caps keep: the window is inconsistent
             break
         _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
-    # re-admit what fits the final estimate
+    # re-admit, most plausible first, what fits the final estimate and keeps the window consistent
     lr, lb = _logsf(*full.residuals(pose.R, pose.t_m))
-    back_r = ~r_in & (lr >= limit_lr)
-    back_b = None if b_in is None else ~b_in & (full.bw > 0) & (lb >= limit_lr)
-    if back_r.any() or (back_b is not None and back_b.any()):
-        r_in = r_in | back_r
-        if b_in is not None:
-            b_in = b_in | back_b
+    cands = [(lr[i], "r", i) for i in np.flatnonzero(~r_in & (lr >= limit_lr))]
+    if b_in is not None:
+        cands += [(lb[i], "b", i) for i in np.flatnonzero(~b_in & r_in & (full.bw > 0) & (lb >= limit_lr))]
+    changed = False
+    for _, kind, i in sorted(cands, reverse=True):
+        r_try, b_try = r_in.copy(), None if b_in is None else b_in.copy()
+        if kind == "r":
+            r_try[i] = True
+            if b_try is not None and full.bw[i] > 0 and lb[i] >= limit_lr:
+                b_try[i] = True
+        else:
+            b_try[i] = True
+        _, lik_try = inlier_likelihood(w, noise, with_bearings, r_try, b_try)
+        if consistency(lik_try, pose).passed:
+            r_in, b_in, changed = r_try, b_try, True
+    if changed:
         _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
         pose = refine_batch(lik, [pose], max_iter=STEP_ITER)[0].pose
     sub, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
