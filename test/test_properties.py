@@ -42,8 +42,9 @@ def _bad(asm: SampleAssembler, kind: str, stream: str, k: int) -> None:
         if k > 0:
             _good(asm, stream, k - 1)
         return
-    stamp = {"zero_stamp": 0, "far_future": STAMPS[k] + 86_400 * NS_PER_S, "older_stamp": STAMPS[max(k - 1, 0)] - 50_000_000}.get(
-        kind, mid)
+    special = {"zero_stamp": 0, "far_future": STAMPS[k] + 86_400 * NS_PER_S,
+               "older_stamp": STAMPS[max(k - 1, 0)] - 50_000_000}
+    stamp = special.get(kind, mid)
     if stream in ("twist1", "twist2"):
         v = {"spike": (1000.0, 0.0, 0.0), "nan": (np.nan, 0.0, 0.0)}.get(kind, (9.0, 9.0, 9.0))
         if kind in ("negative_range",):
