@@ -24,8 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import exp_left, hat, so3_log
+from .geometry import hat, so3_log_batch
 from .scenario import Pose, Window
+
+
+def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
+    """Rodrigues of the rows (K, 3) -> (K, 3, 3) (the refinement's batch exponential)."""
+    from .refine import exp_left_batch as batch
+
+    return batch(w_rad)
 
 __all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "left_cov_back", "left_fisher_back"]
 
@@ -143,13 +150,24 @@ def ros_cov_back_unscented(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.nda
         return np.full((6, 6), np.inf)
     ev, V = np.linalg.eigh(0.5 * (cov_c + cov_c.T))
     S = V * np.sqrt(np.clip(ev, 0.0, None))[None, :] * np.sqrt(6.0)
+    D = np.concatenate([S.T, -S.T])  # (12, 6) sigma offsets in ROS order (t, dtheta)
     p0 = pose_back(pose_c, f)
-    ys = []
-    for sgn in (1.0, -1.0):
-        for j in range(6):
-            d = sgn * S[:, j]
-            p = pose_back(Pose(exp_left(d[3:]) @ pose_c.R, pose_c.t_m + d[:3]), f)
-            ys.append(np.concatenate([p.t_m - p0.t_m, so3_log(p.R @ p0.R.T)]))
-    Y = np.array(ys)
+    Rs = exp_left_batch(D[:, 3:]) @ pose_c.R  # canonical rotations of the points
+    R_o = np.einsum("ij,kjl,lm->kim", f.A1.T, Rs, f.A2)  # A1^T R_c A2
+    t_o = (pose_c.t_m + D[:, :3]) @ f.A1 + f.m1_m - R_o @ f.m2_m
+    Y = np.concatenate([t_o - p0.t_m, so3_log_batch(R_o @ p0.R.T)], axis=1)
     c = Y.T @ Y / Y.shape[0]
     return 0.5 * (c + c.T)
+
+
+def lever_bend_negligible(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> bool:
+    """The exact map's second-order term ``|R m2| theta^2`` is below a fifth of the linear sd along the lever arm
+    (its variance then adds < 4 %: :func:`ros_cov_back_unscented` would equal the linear map to that)."""
+    a = R @ f.m2_m
+    L = float(np.linalg.norm(a))
+    if L == 0.0 or not np.all(np.isfinite(cov_c)):
+        return True
+    lin = ros_cov_back(cov_c, R, f)
+    var_a = float(a @ lin[:3, :3] @ a) / (L * L)
+    sag = L * float(np.trace(cov_c[3:, 3:]))
+    return sag * sag < 0.04 * var_a
