@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections import OrderedDict
 
 import numpy as np
 
@@ -73,12 +74,14 @@ def run(samples: int, chunk: int, seed: int) -> None:
     pubs = {k: io.create_publisher(t, n, qos) for k, t, n in (
         ("t1", TwistStamped, "uav1/twist"), ("t2", TwistStamped, "uav2/twist"),
         ("b", Vector3Stamped, "bearing"), ("r", Range, "range"))}
-    sent: dict[int, float] = {}
+    sent: OrderedDict[int, float] = OrderedDict()  # send time of each range not yet answered
     got: list[tuple[int, float, float]] = []  # (sample index, latency s, NEES)
     truth = first.pose
 
     def on_pose(m: PoseWithCovarianceStamped) -> None:
         s = stamp_to_ns(m.header.stamp)
+        while sent and next(iter(sent)) < s:  # windows dropped by the node: forget their send times
+            sent.popitem(last=False)
         t_sent = sent.pop(s, None)
         e = pose_error_ros(truth, pose_from_msg(m.pose.pose))
         nees = float(e @ np.linalg.solve(covariance_from_msg(m.pose.covariance), e))
