@@ -41,12 +41,13 @@ Rules:
 - Windows: ``window_size`` consecutive accepted samples; the next window starts
   ``window_stride`` samples later (= window_size: disjoint batches; 1: sliding).
 - Stream hygiene (docs/robustness.md): a stamp <= 0 (``stamp_invalid``) or more
-  than ``max_stamp_lead_ns`` ahead of the newest stamp of every other stream
-  (``stamp_far_future``) is rejected; a twist faster than ``max_speed_mps``
-  (``twist_implausible_speed``) or changing faster than ``max_accel_mps2`` from
-  the previous twist of its segment (``twist_implausible_accel``) is rejected.
+  than ``max_stamp_lead_ns`` ahead of the median of the other streams' last
+  stamps (``stamp_far_future``, unless the stream's next stamp confirms it) is
+  rejected; a twist faster than ``max_speed_mps`` (``twist_implausible_speed``)
+  or changing faster than ``max_accel_mps2`` from the previous twist of its
+  segment (``twist_implausible_accel``) is rejected.
   A stamp more than ``max_twist_gap_ns`` *behind* its stream's last stamp that
-  agrees (within that gap) with the newest stamp of the other streams is a
+  agrees (within that gap) with the last stamp of another stream is a
   clock reset of that stream (its last stamp was the glitch): the stream's
   entries at or after it are discarded (``stamp_jump_back``) and it is
   accepted; otherwise (e.g. a looped bag) it is ``out_of_order_stamp``. A twist more than
@@ -456,13 +457,13 @@ class SampleAssembler:
         if stamp_ns <= 0:
             return self._reject(stream, "stamp_invalid", stamp_ns, f"{stream} stamp {stamp_ns} ns is not positive")
         others = [v for k, v in self._last_stamp.items() if k != stream and v is not None]
-        lead = stamp_ns - max(others) if others else 0
+        lead = stamp_ns - float(np.median(others)) if others else 0  # a glitched stream cannot set the clock
         if lead > cfg.max_stamp_lead_ns:
             cand = self._future_candidate.get(stream)
             self._future_candidate[stream] = stamp_ns
             if cand is None or not 0 < stamp_ns - cand <= cfg.max_twist_gap_ns:
                 return self._reject(stream, "stamp_far_future", stamp_ns,
-                                    f"{stream} stamp {lead / NS_PER_S:.6g} s ahead of every other stream")
+                                    f"{stream} stamp {lead / NS_PER_S:.6g} s ahead of the other streams")
         else:
             self._future_candidate.pop(stream, None)
         last = self._last_stamp[stream]
@@ -476,10 +477,10 @@ class SampleAssembler:
 
     def _is_reset(self, stamp_ns: int, last_ns: int, others: list[int]) -> bool:
         """A stamp behind its stream's last one is a clock reset of that stream when it jumped back more than
-        ``max_twist_gap_ns`` and agrees (within that gap) with the other streams' newest stamp, or no other
+        ``max_twist_gap_ns`` and agrees (within that gap) with the last stamp of another stream, or no other
         stream has one: the stream's last stamp was the glitch. A looped bag (every stream behind) is not."""
         gap = self.config.max_twist_gap_ns
-        return last_ns - stamp_ns > gap and (not others or abs(stamp_ns - max(others)) <= gap)
+        return last_ns - stamp_ns > gap and (not others or any(abs(stamp_ns - o) <= gap for o in others))
 
     def _commit_stamp(self, stream: str, stamp_ns: int) -> None:
         """Record the stream's new stamp; a stamp far behind the last one is a clock reset of that stream."""
