@@ -189,3 +189,17 @@ def test_a_range_waiting_for_its_twist_keeps_its_bearing_against_2500_newer_bear
         asm.add_bearing(stamps[0] + 1_000_000 * (j + 25), w.u[0])
     asm.add_twist2(stamps[0], sc.v2_mps[0])
     assert asm.accepted == 1 and asm.rejections == {}
+
+
+def test_two_streams_glitched_ahead_do_not_block_each_others_clock_reset():
+    # twist1 jumps a day ahead and its next stamp confirms the jump (accepted); then twist2 glitches a day ahead
+    sc, w, asm, stamps = _run(40)
+    for k in range(40):
+        if k == 12:
+            asm.add_twist1(stamps[11] + DAY_NS, sc.v1_mps[11])
+            asm.add_twist1(stamps[11] + DAY_NS + 100_000_000, sc.v1_mps[11])
+            asm.add_twist2(stamps[11] + DAY_NS + 150_000_000, sc.v2_mps[11])
+        _sample(asm, sc, w, stamps, k)
+    wins = _windows(asm)
+    assert asm.accepted == 40 and asm.rejections["stamp_far_future"] == 2
+    _assert_exact(wins, sc, stamps)
