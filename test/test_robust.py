@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros import fastlm
+from relloc_ros import kernels
 from relloc_ros.geometry import so3_log
 from relloc_ros.noise import NoiseModel
 from relloc_ros.pipeline import solve_window
@@ -92,13 +92,14 @@ def test_consistency_counts_only_weighted_bearings():
     assert c.dof == 25 + 50 - 6 and c5.dof == c.dof - 10 and c5.chi2 <= c.chi2 and c.passed
 
 
-@pytest.mark.skipif(not fastlm.AVAILABLE, reason="numba not installed")
-def test_robust_pass_numpy_and_compiled_agree(monkeypatch):
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
+def test_robust_pass_numpy_and_compiled_agree():
     w, _ = _window("s2", 5)
     bad = _nlos(w, [3, 11, 20], np.array([1.2, 2.6, 0.8]))
-    fast = solve_window("sdr_toa_aoa", bad, NOISE)
-    monkeypatch.setattr(fastlm, "AVAILABLE", False)
-    slow = solve_window("sdr_toa_aoa", bad, NOISE)
+    with kernels.use_backend("numba"):
+        fast = solve_window("sdr_toa_aoa", bad, NOISE)
+    with kernels.use_backend("numpy"):
+        slow = solve_window("sdr_toa_aoa", bad, NOISE)
     assert slow.range_outliers == fast.range_outliers and slow.status == fast.status
     np.testing.assert_allclose(slow.pose.t_m, fast.pose.t_m, atol=1e-6)  # same iteration, tolerance of the LM stop
     np.testing.assert_allclose(slow.pose.R, fast.pose.R, atol=1e-7)
