@@ -106,9 +106,9 @@ setup(
             "demo = relloc_ros.ros.demo:main",
             "record = relloc_ros.ros.bag:record_main",
             "replay = relloc_ros.ros.bag:replay_main",
-            "evaluate = relloc_ros.evaluate:main",
-            "experiments = relloc_ros.experiments:main",
-            "demo_cli = relloc_ros.demo_cli:main",
+            "evaluate = relloc_ros.experiments.evaluate:main",
+            "experiments = relloc_ros.experiments.figures:main",
+            "demo_cli = relloc_ros.experiments.demo_cli:main",
         ],
     },
 )

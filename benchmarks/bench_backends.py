@@ -25,10 +25,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from relloc_ros import kernels
-from relloc_ros.geometry import rotation_angle_rad, so3_log
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import BEARING_METHODS, PIPELINE_METHODS, solve_window
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.pipeline import BEARING_METHODS, PIPELINE_METHODS, solve_window
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 SCENARIOS = ("s1", "s2", "s3", "s4")
 LEVELS_DB = (-30.0, -20.0, -10.0)

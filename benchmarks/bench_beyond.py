@@ -20,14 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc_ros.crlb import crlb
-from relloc_ros.geometry import so3_log
-from relloc_ros.joint import JOINT_METHOD
-from relloc_ros.laplace import LAPLACE_K_OUTER, LAPLACE_RATIO
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import ros_covariance, solve_window
-from relloc_ros.scenario import Scenario, Window, make_scenario, simulate
-from relloc_ros.sdr import estimate
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.joint import JOINT_METHOD
+from relloc_ros.estimation.laplace import LAPLACE_K_OUTER, LAPLACE_RATIO
+from relloc_ros.estimation.pipeline import ros_covariance, solve_window
+from relloc_ros.estimation.sdr import estimate
+from relloc_ros.sim.scenario import Scenario, make_scenario, simulate
 
 N_SAMPLES = 25
 LEVEL_DB = -20.0

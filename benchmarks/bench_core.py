@@ -1,6 +1,6 @@
 """Latency of one estimate (N = 25) per method: ours vs a cvxpy rebuild-per-solve baseline.
 
-Ours: the dense interior-point SDP solver (``relloc_ros.ipm.DenseSdp``, all structure
+Ours: the dense interior-point SDP solver (``relloc_ros.solvers.ipm.DenseSdp``, all structure
 built once), data centred and scaled, TOA-AOA translation eliminated (10 x 10 SDP),
 Gauss-Newton polish. Also timed: the same with the cached Clarabel problem (only the
 cost vector changes; ``solver="clarabel"``), the previous design.
@@ -24,10 +24,11 @@ import time
 import cvxpy as cp
 import numpy as np
 
-from relloc_ros import sdr
-from relloc_ros.geometry import project_to_so3, rotation_angle_rad
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import project_to_so3, rotation_angle_rad
+from relloc_ros.core.types import Window
+from relloc_ros.estimation import sdr
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 
 def _cvxpy_sdp(D: np.ndarray, cons: list) -> np.ndarray:

@@ -24,9 +24,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from relloc_ros.experiments import DEFAULT_LEVELS_DB, DEFAULT_TRAJECTORIES, Settings, fig3  # noqa: E402
-from relloc_ros.montecarlo import Cell, MonteCarlo  # noqa: E402
-from relloc_ros.sdr import METHODS  # noqa: E402
+from relloc_ros.estimation.sdr import METHODS  # noqa: E402
+from relloc_ros.experiments.figures import DEFAULT_LEVELS_DB, DEFAULT_TRAJECTORIES, Settings, fig3  # noqa: E402
+from relloc_ros.experiments.montecarlo import Cell, MonteCarlo  # noqa: E402
 
 GOAL_S = 600.0
 

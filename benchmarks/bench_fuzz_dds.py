@@ -34,20 +34,13 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from relloc_ros.assembler import NS_PER_S  # noqa: E402
-from relloc_ros.geometry import rotation_angle_rad  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
-from relloc_ros.pipeline import solve_window  # noqa: E402
-from relloc_ros.ros.conversions import (  # noqa: E402
-    bearing_msg,
-    pose_from_msg,
-    qos_profile,
-    range_msg,
-    stamp_to_ns,
-    twist_msg,
-)
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.so3 import rotation_angle_rad  # noqa: E402
+from relloc_ros.core.types import NS_PER_S, Window  # noqa: E402
+from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
+from relloc_ros.ros.conversions import bearing_msg, pose_from_msg, qos_profile, range_msg, stamp_to_ns, twist_msg  # noqa: E402
 from relloc_ros.ros.estimator import EstimatorNode  # noqa: E402
-from relloc_ros.scenario import Window, make_scenario, simulate  # noqa: E402
+from relloc_ros.sim.scenario import make_scenario, simulate  # noqa: E402
 
 DAY_NS = 86_400 * NS_PER_S
 KINDS = ("nan", "inf", "huge", "negative", "outside_limits", "not_unit", "wrong_frame", "zero_stamp",

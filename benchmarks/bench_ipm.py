@@ -1,4 +1,4 @@
-"""Dense interior-point SDP (:class:`relloc_ros.ipm.DenseSdp`) vs the cached Clarabel problem.
+"""Dense interior-point SDP (:class:`relloc_ros.solvers.ipm.DenseSdp`) vs the cached Clarabel problem.
 
 For each structure (17 x 17 TOA, 10 x 10 TOA-AOA rotation SDP, tight constraints) and each
 tolerance, the same cost matrices go to both solvers:
@@ -8,7 +8,7 @@ tolerance, the same cost matrices go to both solvers:
 
 Clarabel runs as the package calls it in the polished pipeline (``precise=False``); DenseSdp
 with its defaults for TOA and ``start=1.0, step_fraction=0.98`` for TOA-AOA, once with its
-iterations in the compiled kernel (``relloc_ros.fastipm``, the default with numba) and once in
+iterations in the compiled kernel (``relloc_ros.kernels.ipm``, the default with numba) and once in
 the numpy loop (``compiled=False``, the path without numba). Times are wall
 times of the ``solve`` call; each solver makes ``--repeat`` passes over all windows, the best
 pass per window is kept (other load on the machine out), then median / p95 over the windows;
@@ -29,11 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc_ros import sdr
-from relloc_ros.ipm import DenseSdp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Window, make_scenario, simulate
-from relloc_ros.sdp import SdpSolution, SdpStructure
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Window
+from relloc_ros.estimation import sdr
+from relloc_ros.sim.scenario import make_scenario, simulate
+from relloc_ros.solvers.ipm import DenseSdp
+from relloc_ros.solvers.sdp import SdpSolution, SdpStructure
 
 TOLS = (1e-4, 1e-9)
 

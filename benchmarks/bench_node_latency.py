@@ -34,13 +34,12 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from relloc_ros import pipeline  # noqa: E402
-from relloc_ros.assembler import NS_PER_S  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.types import NS_PER_S, Window  # noqa: E402
+from relloc_ros.estimation import pipeline  # noqa: E402
 from relloc_ros.ros.conversions import bearing_msg, qos_profile, range_msg, stamp_to_ns, twist_msg  # noqa: E402
 from relloc_ros.ros.estimator import EstimatorNode  # noqa: E402
 from relloc_ros.ros.simulator import SimulatedRun  # noqa: E402
-from relloc_ros.scenario import Window  # noqa: E402
 
 
 def _pct(x: list[float]) -> tuple[float, float]:

@@ -3,7 +3,7 @@
     python benchmarks/bench_replay.py [--samples 1000] [--window 25] [--method sdr_toa_aoa]
 
 1. A synthetic contract bag of s4 (``--samples`` samples at 5 Hz: range, bearing,
-   two twists, ground truth) is written with :mod:`relloc_ros.bagio`.
+   two twists, ground truth) is written with :mod:`relloc_ros.io.bag_reader`.
 2. Baseline: reading the bag's raw messages (no DDS).
 3. ``replay --rate 0`` (a subprocess, the CLI) publishes the inputs to an
    estimator node (this process, its own thread, reliable keep_all QoS). Reported:
@@ -39,9 +39,13 @@ os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 
 import numpy as np  # noqa: E402
 
-from relloc_ros import bagio, evaluate, pipeline  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
-from relloc_ros.scenario import make_scenario, simulate  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.estimation import pipeline  # noqa: E402
+from relloc_ros.experiments import evaluate  # noqa: E402
+from relloc_ros.io.bag_reader import BagReader  # noqa: E402
+from relloc_ros.io.bag_writer import write_window_bag  # noqa: E402
+from relloc_ros.io.topics import stamp_ns_of  # noqa: E402
+from relloc_ros.sim.scenario import make_scenario, simulate  # noqa: E402
 
 INPUTS = ["range", "bearing", "uav1/twist", "uav2/twist"]
 
@@ -51,14 +55,14 @@ def make_bag(path: Path, samples: int, seed: int = 1) -> dict:
     sc = make_scenario("s4", n_samples=samples)  # circles: the geometry stays bounded over a long bag
     w = simulate(sc, NoiseModel.from_db(-20), np.random.default_rng(seed))
     cfg = {"p1_initial_m": sc.p1_m[0].tolist(), "p2_initial_m": sc.p2_m[0].tolist()}
-    bagio.write_window_bag(path, w, sc.v1_mps, sc.v2_mps, sc.pose, cfg)
+    write_window_bag(path, w, sc.v1_mps, sc.v2_mps, sc.pose, cfg)
     return cfg
 
 
 def bench_read(path: Path) -> tuple[int, float]:
     """Raw read of every message: (count, seconds)."""
     t0 = time.perf_counter()
-    with bagio.BagReader(path) as r:
+    with BagReader(path) as r:
         n = sum(1 for _ in r.raw_messages())
     return n, time.perf_counter() - t0
 
@@ -72,7 +76,7 @@ def bench_replay(path: Path, cfg: dict, window: int, method: str) -> dict:
 
     from relloc_ros.ros.estimator import EstimatorNode
 
-    with bagio.BagReader(path) as r:
+    with BagReader(path) as r:
         duration_s = r.duration_ns * 1e-9 + 0.2
         n_inputs = sum(c for t, c in r.counts.items() if t.lstrip("/") in INPUTS)
     n_windows = (n_inputs // 4) // window
@@ -152,11 +156,11 @@ def bench_evaluate(path: Path, window: int, method: str) -> tuple[int, float, fl
     t_eval = time.perf_counter() - t0
     s = ev.settings
     messages, _ = evaluate.load_messages(path, s)
-    from relloc_ros.assembler import SampleAssembler
+    from relloc_ros.io.assembler import SampleAssembler
 
     asm = SampleAssembler(s.assembler_config())
     for m in messages:  # the same windows, assembled outside the timing
-        h = bagio.stamp_ns_of(m.msg.header)
+        h = stamp_ns_of(m.msg.header)
         name = m.topic.lstrip("/")
         if name == "range":
             asm.add_range(h, m.msg.range, m.msg.min_range, m.msg.max_range)

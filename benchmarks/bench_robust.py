@@ -25,11 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relloc_ros.crlb import crlb
-from relloc_ros.geometry import so3_log
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 N = 25
 NOISE = NoiseModel.from_db(-20.0, eta=0.3)

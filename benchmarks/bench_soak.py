@@ -32,8 +32,8 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from relloc_ros.assembler import NS_PER_S  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.types import NS_PER_S  # noqa: E402
 from relloc_ros.ros.conversions import (  # noqa: E402
     bearing_msg,
     covariance_from_msg,

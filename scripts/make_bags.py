@@ -32,8 +32,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from relloc_ros import bagio  # noqa: E402
-from relloc_ros.scenario import DEFAULT_PHI_RAD, make_scenario  # noqa: E402
+from relloc_ros.io.bag_errors import BagError  # noqa: E402
+from relloc_ros.io.bag_reader import BagReader  # noqa: E402
+from relloc_ros.sim.scenario import DEFAULT_PHI_RAD, make_scenario  # noqa: E402
 
 TOPICS = ("range", "bearing", "uav1/twist", "uav2/twist", "ground_truth")
 SEEDS = {"s1": 11, "s2": 12, "s3": 13, "s4": 14}
@@ -109,7 +110,7 @@ def record_one(trajectory: str, out_dir: Path, timeout_s: float = 60.0) -> Path:
         rc = rec.wait(timeout=30)
     if rc != 0:
         raise RuntimeError(f"record for {trajectory} exited with {rc}")
-    with bagio.BagReader(bag) as r:
+    with BagReader(bag) as r:
         counts = r.counts
         r.verify()
     bad = {t: c for t, c in counts.items() if c != SAMPLES}
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     for trajectory in a.only:
         try:
             bag = record_one(trajectory, a.out)
-        except (RuntimeError, subprocess.TimeoutExpired, bagio.BagError) as err:
+        except (RuntimeError, subprocess.TimeoutExpired, BagError) as err:
             print(f"make_bags: error: {err}", file=sys.stderr)
             return 1
         size = sum(f.stat().st_size for f in bag.iterdir())

@@ -29,7 +29,7 @@ cd "$here"
 case "$job" in
   demo)
     if [ -f relloc_ros/ros/demo.py ]; then exec python -m relloc_ros.ros.demo "$@"; fi
-    exec python -m relloc_ros.demo_cli "$@" ;;
+    exec python -m relloc_ros.experiments.demo_cli "$@" ;;
   test)
     # the suite on both back ends: compiled kernels, then the numpy reference path
     ruff check relloc_ros test benchmarks scripts

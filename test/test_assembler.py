@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.assembler import NS_PER_S, AssemblerConfig, AssemblerError, SampleAssembler
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import make_scenario, simulate, validate_window
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import NS_PER_S, validate_window
+from relloc_ros.io.assembler import AssemblerConfig, AssemblerError, SampleAssembler
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 BASE_NS = 1_700_000_000 * NS_PER_S
 

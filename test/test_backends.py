@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from relloc_ros import kernels
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
-from relloc_ros.scenario import make_scenario, simulate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 needs_numba = pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
 

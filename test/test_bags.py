@@ -19,10 +19,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relloc_ros import bagio, evaluate, pipeline
-from relloc_ros.bagio import BagReader, BagTopicError, BagTypeError, BagWriter
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Window
+from relloc_ros.estimation import pipeline
+from relloc_ros.experiments import evaluate
+from relloc_ros.io.bag_errors import BagError, BagTopicError, BagTypeError
+from relloc_ros.io.bag_reader import BagReader, read_config
+from relloc_ros.io.bag_writer import BagWriter, range_msg, string_msg, twist_msg, write_window_bag
+from relloc_ros.io.topics import CONFIG_KEY, CONTRACT_TYPES, stamp_ns_of, typestore
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / "bags"
@@ -37,7 +42,7 @@ def _config(sc, **kw) -> dict:
 def _synthetic_bag(path: Path, name: str = "s2", seed: int = 1, storage: str = "mcap", **cfg) -> tuple:
     sc = make_scenario(name)
     w = simulate(sc, NoiseModel.from_db(-20), np.random.default_rng(seed))
-    bagio.write_window_bag(path, w, sc.v1_mps, sc.v2_mps, sc.pose, _config(sc, **cfg), storage=storage)
+    write_window_bag(path, w, sc.v1_mps, sc.v2_mps, sc.pose, _config(sc, **cfg), storage=storage)
     return sc, w
 
 
@@ -92,13 +97,13 @@ def _rows(ev) -> np.ndarray:
 def test_writer_reader_roundtrip_and_config(tmp_path):
     sc, w = _synthetic_bag(tmp_path / "b", method="sdr_toa_aoa")
     with BagReader(tmp_path / "b") as r:
-        assert r.topics == {t: bagio.CONTRACT_TYPES[t.lstrip("/")] for t in SAMPLE_TOPICS}
+        assert r.topics == {t: CONTRACT_TYPES[t.lstrip("/")] for t in SAMPLE_TOPICS}
         assert r.counts == dict.fromkeys(SAMPLE_TOPICS, 50) and r.message_count == 250
         assert r.duration_ns == int(round(sc.stamps_s[-1] * 1e9))
-        cfg = bagio.read_config(r)
+        cfg = read_config(r)
         assert cfg["method"] == "sdr_toa_aoa" and np.allclose(cfg["p1_initial_m"], sc.p1_m[0])
         ranges = [m.msg.range for m in r.messages(["/range"])]
-        stamps = [bagio.stamp_ns_of(m.msg.header) for m in r.messages(["/range"])]
+        stamps = [stamp_ns_of(m.msg.header) for m in r.messages(["/range"])]
         assert "float32 range" in r.msgdef("/range") and "MSG: std_msgs/Header" in r.msgdef("/range")
     np.testing.assert_allclose(ranges, w.d_m, rtol=1e-6)
     assert np.all(np.diff(stamps) == 200_000_000)
@@ -109,11 +114,11 @@ def test_writer_reader_roundtrip_and_config(tmp_path):
 
 def test_writer_refuses_existing_path_and_aborts_on_error(tmp_path):
     (tmp_path / "exists").mkdir()
-    with pytest.raises(bagio.BagError, match="exists already"):
+    with pytest.raises(BagError, match="exists already"):
         BagWriter(tmp_path / "exists")
     with pytest.raises(RuntimeError):
         with BagWriter(tmp_path / "partial") as w:
-            w.write("/range", 1, bagio.range_msg(1, 5.0))
+            w.write("/range", 1, range_msg(1, 5.0))
             raise RuntimeError("boom")
     assert not (tmp_path / "partial").exists()
     with pytest.raises(BagTypeError, match="unknown message type"):
@@ -124,7 +129,7 @@ def test_writer_refuses_existing_path_and_aborts_on_error(tmp_path):
 def test_header_stamp_from_cdr():
     from relloc_ros.ros.bag import header_stamp_ns
 
-    data = bagio.typestore().serialize_cdr(bagio.range_msg(1_234_567_891_000_000_123, 3.0), "sensor_msgs/msg/Range")
+    data = typestore().serialize_cdr(range_msg(1_234_567_891_000_000_123, 3.0), "sensor_msgs/msg/Range")
     assert header_stamp_ns(bytes(data)) == 1_234_567_891_000_000_123
     assert header_stamp_ns(b"\x00\x01") is None
 
@@ -138,7 +143,7 @@ def test_sample_bags_small_complete_and_configured(name):
     with BagReader(bag) as r:
         assert r.counts == dict.fromkeys(SAMPLE_TOPICS, 50)
         assert all(r.msgdef(t) for t in SAMPLE_TOPICS)
-        cfg = bagio.read_config(r)
+        cfg = read_config(r)
         truth = [m.msg for m in r.messages(["/ground_truth"])]
     sc = make_scenario(name)
     assert cfg["trajectory"] == name and cfg["noise_db"] == -20.0 and cfg["samples"] == 50
@@ -242,7 +247,7 @@ def test_sqlite3_bags_dir_and_bare_db3(tmp_path):
     bare = tmp_path / "bare.db3"
     shutil.copy(tmp_path / "q" / "q.db3", bare)  # no metadata.yaml: the configuration must come from flags
     with BagReader(tmp_path / "m") as r:
-        cfg = bagio.read_config(r)
+        cfg = read_config(r)
     ev = evaluate.evaluate_bag(bare, {"p1_initial_m": cfg["p1_initial_m"], "p2_initial_m": cfg["p2_initial_m"]})
     np.testing.assert_allclose(_rows(ev), ref, atol=1e-12)
 
@@ -256,7 +261,7 @@ def test_bag_from_another_writer_is_read_and_estimated(tmp_path, capsys):
 
     assert plan_replay(dst)[1] == 250
     with BagReader(BAGS / "s3") as r:
-        cfg = bagio.read_config(r)
+        cfg = read_config(r)
     ref = evaluate.evaluate_bag(BAGS / "s3")
     flags = ["--p1-initial-m", *map(str, cfg["p1_initial_m"]), "--p2-initial-m", *map(str, cfg["p2_initial_m"])]
     assert evaluate.main([str(dst), "--method", "sdr_toa_aoa", *flags, "--csv", str(tmp_path / "o.csv")]) == 0
@@ -304,19 +309,19 @@ def _no_metadata(tmp: Path) -> Path:
 
 
 def _missing_topics(tmp: Path) -> Path:
-    with BagWriter(tmp / "b", custom_data={bagio.CONFIG_KEY: json.dumps({"p1_initial_m": [0, 0, 0]})}) as w:
+    with BagWriter(tmp / "b", custom_data={CONFIG_KEY: json.dumps({"p1_initial_m": [0, 0, 0]})}) as w:
         for k in range(10):
-            w.write("/range", k, bagio.range_msg(k, 5.0 + k))
+            w.write("/range", k, range_msg(k, 5.0 + k))
     return tmp / "b"
 
 
 def _wrong_type(tmp: Path) -> Path:
     cfg = {"p1_initial_m": [0, 0, 0], "p2_initial_m": [0, 0, 0]}
-    with BagWriter(tmp / "b", custom_data={bagio.CONFIG_KEY: json.dumps(cfg)}) as w:
+    with BagWriter(tmp / "b", custom_data={CONFIG_KEY: json.dumps(cfg)}) as w:
         for k in range(10):
-            w.write("/range", k, bagio.string_msg("5.0"))
-            w.write("/uav1/twist", k, bagio.twist_msg(k, np.ones(3), "map"))
-            w.write("/uav2/twist", k, bagio.twist_msg(k, np.ones(3), "uav2"))
+            w.write("/range", k, string_msg("5.0"))
+            w.write("/uav1/twist", k, twist_msg(k, np.ones(3), "map"))
+            w.write("/uav2/twist", k, twist_msg(k, np.ones(3), "uav2"))
     return tmp / "b"
 
 
@@ -426,7 +431,7 @@ def test_record_subprocess_closes_bag_on_signal(signum, tmp_path, ros_context, s
     with BagReader(out) as r:
         assert r.counts["/range"] == n and r.counts["/uav1/twist"] == n
         assert [m.msg.range for m in r.messages(["/range"])] == [10.0 + k for k in range(n)]
-        assert bagio.read_config(r) == {"p1_initial_m": [1, 2, 3]}
+        assert read_config(r) == {"p1_initial_m": [1, 2, 3]}
         assert r.verify() == 2 * n
 
 
@@ -516,7 +521,7 @@ def test_simulator_record_replay_estimator_equals_live_run(tmp_path, ros_context
     ev = evaluate.evaluate_bag(bag, {"namespace": ns, "method": "sdr_toa_aoa"})
     live_rows = np.array([[*r.pose.phi_rad, *r.pose.t_m] for r in ev.rows])
     assert len(live) == 2 and all(r.confident for r in ev.rows)
-    assert [bagio.stamp_ns_of(m.header) for m in live] == [r.last_stamp_ns for r in ev.rows]
+    assert [stamp_ns_of(m.header) for m in live] == [r.last_stamp_ns for r in ev.rows]
 
     # replay (inputs only, as fast as possible) into a fresh estimator
     est2 = _estimator(ros_context, ns, cfg, "est2")
@@ -555,7 +560,7 @@ def test_replay_cli_foreign_bag_rate0_loop_into_estimator(tmp_path, ros_context,
     dst = tmp_path / "other.mcap"
     _write_with_mcap_ros2(BAGS / "s4", dst)
     with BagReader(BAGS / "s4") as r:
-        cfg = bagio.read_config(r)
+        cfg = read_config(r)
     ref = evaluate.evaluate_bag(BAGS / "s4")
     est = _estimator(ros_context, "/", cfg)
     got: list = []

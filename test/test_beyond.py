@@ -9,20 +9,34 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.ambiguity import (
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_exp, so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.ambiguity import (
     dual_certificate,
     mirror_poses,
     observability,
     rotation_constraint_matrices,
     toa_lifting_constraint_matrices,
 )
-from relloc_ros.crlb import crlb
-from relloc_ros.geometry import rotation_angle_rad, so3_exp, so3_log
-from relloc_ros.joint import JOINT_METHOD, fast_sdr, joint_cwls, lift
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import PIPELINE_METHODS, solve_window
-from relloc_ros.scenario import Window, make_scenario, simulate, true_ranges
-from relloc_ros.sdr import estimate
+from relloc_ros.estimation.joint import JOINT_METHOD, fast_sdr, joint_cwls, lift
+from relloc_ros.estimation.laplace import (
+    LAPLACE_ITER,
+    LAPLACE_K_OUTER,
+    LAPLACE_RATIO,
+    PROFILE_COV_GATE,
+    _profile_compiled,
+    _profile_numpy,
+    laplace_check,
+    profile_covariance,
+    sigma_points,
+)
+from relloc_ros.estimation.pipeline import PIPELINE_METHODS, solve_window
+from relloc_ros.estimation.sdr import estimate
+from relloc_ros.kernels.laplace import _jacobi_eigh
+from relloc_ros.kernels.lm import evaluate_full
+from relloc_ros.sim.scenario import make_scenario, simulate, true_ranges
 
 N = 25
 NOISE = NoiseModel.from_db(-20, eta=0.3)
@@ -61,7 +75,7 @@ def test_certificate_rejects_a_wrong_feasible_point() -> None:
     sc = make_scenario("s3", n_samples=N)
     w = simulate(sc, None)
     # noise-free joint cost: the truth has zero cost, a rotated pose does not
-    from relloc_ros.joint import _problem
+    from relloc_ros.estimation.joint import _problem
 
     prob = _problem(w, NOISE)
     mats = rotation_constraint_matrices(17, 16)[0] + toa_lifting_constraint_matrices()[0]
@@ -201,8 +215,8 @@ def test_unconverged_start_near_the_best_is_refined_to_its_minimum() -> None:
     It descends to the best minimum; the point itself stays valley evidence (0.19 rad away yet
     only 3.2 nats worse: > 6 nats of Gaussian excess), so the window is not published as confident.
     """
-    from relloc_ros.ambiguity import _refine_all, gaussian_excess_nats
-    from relloc_ros.refine import Likelihood
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.estimation.ambiguity import _refine_all, gaussian_excess_nats
 
     noise = NoiseModel.from_db(-20, eta=3.0)
     rng = np.random.default_rng(11)
@@ -220,7 +234,7 @@ def test_unconverged_start_near_the_best_is_refined_to_its_minimum() -> None:
 
 
 def test_diverse_grid_picks_are_apart() -> None:
-    from relloc_ros.ambiguity import _diverse, _rotation_grid
+    from relloc_ros.estimation.ambiguity import _diverse, _rotation_grid
 
     Rs = _rotation_grid(512)
     picked = _diverse(Rs, np.arange(512), 12, 0.5)
@@ -237,9 +251,10 @@ def test_diverse_grid_picks_are_apart() -> None:
 def test_long_valley_is_flagged_ambiguous() -> None:
     """s2 TOA-only: the ML minimum is 0.31 rad off (NEES ~400 under its CRLB) and unimodal, but a far start
     stops in a valley 2.4 nats above it, ~25 sigma away: the window must not be published as confident."""
-    from relloc_ros.ambiguity import gaussian_excess_nats
-    from relloc_ros.refine import Likelihood, refine_batch
-    from relloc_ros.scenario import Pose
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.core.types import Pose
+    from relloc_ros.estimation.ambiguity import gaussian_excess_nats
+    from relloc_ros.solvers.lm import refine_batch
 
     noise = NoiseModel.from_db(-20, eta=0.3)
     sc = make_scenario("s2", n_samples=N)
@@ -274,7 +289,7 @@ def test_observable_far_lever_arm_gets_a_finite_covariance() -> None:
 
 # ------------------------------------------------------- Laplace validity
 def _toa_lik(name: str, noise: NoiseModel, rng: np.random.Generator | None = None):
-    from relloc_ros.refine import Likelihood
+    from relloc_ros.core.likelihood import Likelihood
 
     sc = make_scenario(name, n_samples=N)
     w = _toa_only(simulate(sc, noise if rng is not None else None, rng))
@@ -284,8 +299,8 @@ def _toa_lik(name: str, noise: NoiseModel, rng: np.random.Generator | None = Non
 def test_laplace_check_sees_the_s2_valley_and_vanishes_at_low_noise() -> None:
     """s2 TOA-only, noise-free ranges, probed at the truth: at -20 dB the likelihood is a curved valley
     (a 3-sigma profile probe rises ~1 nat, not 4.5); at -60 dB the Gaussian is exact (Laplace's limit)."""
-    from relloc_ros.laplace import LAPLACE_RATIO, laplace_check, sigma_points
-    from relloc_ros.refine import refine_batch
+    from relloc_ros.estimation.laplace import LAPLACE_RATIO, laplace_check, sigma_points
+    from relloc_ros.solvers.lm import refine_batch
 
     sc, _, lik = _toa_lik("s2", NOISE)
     best = refine_batch(lik, [sc.pose], 0)[0]
@@ -310,7 +325,7 @@ def test_laplace_check_is_a_no_op_on_well_observed_noise_free_windows(name: str,
     w = simulate(sc, None)
     r = solve_window(method, _toa_only(w) if method == "sdr_toa" else w, NOISE)
     assert r.status == "ok" and 0.8 < r.laplace_ratio < 1.05  # s3 TOA-only in its canonical frames: 0.845
-    from relloc_ros.pipeline import ros_covariance
+    from relloc_ros.estimation.pipeline import ros_covariance
 
     assert np.allclose(r.cov_ros, ros_covariance(r.bound))
 
@@ -334,8 +349,9 @@ def test_confident_wrong_s2_mu2_window_is_flagged_by_the_laplace_check() -> None
 @pytest.mark.parametrize(("name", "mu", "bearings", "eta"), [("s3", 2.0, False, 0.3), ("s2", 0.0, False, 0.3),
                                                              ("s4", 0.0, True, 1.0), ("s2", 2.0, True, 3.0)])
 def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bearings: bool, eta: float) -> None:
-    from relloc_ros import fastlm, kernels, laplace
-    from relloc_ros.refine import Likelihood, refine_batch
+    from relloc_ros import kernels
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.solvers.lm import refine_batch
 
     if not kernels.NUMBA:
         pytest.skip("numba not installed or RELLOC_ROS_NO_NUMBA set")
@@ -347,16 +363,16 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
     n = lik.d.shape[0]
     u, bw = (lik.u, lik.bw) if bearings else (np.zeros((n, 3)), np.zeros(n))
     g, F = np.empty(6), np.empty((6, 6))
-    f = fastlm.evaluate_full(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
+    f = evaluate_full(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
                               noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
     f0, g0, F0 = lik.evaluate(best.R, best.t_m)
     assert abs(f - f0) < 1e-9 and np.allclose(g, g0, atol=1e-8) and np.allclose(F, F0, rtol=1e-10)
-    ev, V = laplace._jacobi_eigh(F0)
+    ev, V = _jacobi_eigh(F0)
     assert np.allclose(ev, np.linalg.eigvalsh(F0), rtol=1e-10, atol=1e-12 * ev[-1])
     assert np.allclose(V @ np.diag(ev) @ V.T, F0, atol=1e-12 * ev[-1]) and np.allclose(V.T @ V, np.eye(6), atol=1e-12)
-    for it in (0, 2, laplace.LAPLACE_ITER):
-        a = laplace._profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
-        b = laplace._profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
+    for it in (0, 2, LAPLACE_ITER):
+        a = _profile_compiled(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
+        b = _profile_numpy(lik, best, 3.0, it, 2.25)[2].reshape(6, 2)
         assert np.allclose(np.sort(a, 1), np.sort(b, 1), atol=1e-8)  # eigenvector signs may differ: +-k pairs
 
 
@@ -378,33 +394,33 @@ def test_outer_laplace_ring_flags_the_confident_wrong_long_run_window() -> None:
     """Long s3 run, window 7 (~90 m apart), draw 13: the ML estimate is the truth basin's minimum, no second
     minimum within 6 nats, the 3-sigma ring is Gaussian (ratio ~0.8), yet NEES 270 under the CRLB (the truth is
     6.5 nats up, the Gaussian says 135). The 4-sigma profile ring sees the valley (ratio ~0.14)."""
-    from relloc_ros import laplace
-    from relloc_ros.refine import Likelihood, refine_batch
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.solvers.lm import refine_batch
 
     sub, w = _long_s3_window(7, 13)
     r = solve_window("sdr_toa", w, NOISE)
     assert r.ambiguity_gap_nats > 6.0
-    assert r.laplace_ratio >= laplace.LAPLACE_RATIO > r.laplace_ratio_outer  # only the outer ring fails
+    assert r.laplace_ratio >= LAPLACE_RATIO > r.laplace_ratio_outer  # only the outer ring fails
     assert r.status == "ambiguous" and r.message.startswith("Laplace check failed: a 4-sigma profile probe")
     assert np.allclose(r.candidates[0].R, r.pose.R) and len(r.candidates) >= 2
     lik = Likelihood(w, NOISE, False)
     best = refine_batch(lik, [r.pose], 0)[0]
-    assert laplace.laplace_check(lik, best, k_outer=None).valid  # without the outer ring: `ok`, NEES 270
-    from relloc_ros.pipeline import ros_covariance
+    assert laplace_check(lik, best, k_outer=None).valid  # without the outer ring: `ok`, NEES 270
+    from relloc_ros.estimation.pipeline import ros_covariance
 
     e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
     assert e @ np.linalg.solve(ros_covariance(r.bound), e) > 100.0  # the CRLB it would have published
-    c = laplace.laplace_check(lik, best)
-    W, _, _ = laplace.sigma_points(best.fisher_left, laplace.LAPLACE_K_OUTER)
+    c = laplace_check(lik, best)
+    W, _, _ = sigma_points(best.fisher_left, LAPLACE_K_OUTER)
     for p in c.flat:  # real poses 4 sigma out along their probe axis, within 0.5 * 8 nats of the best
         a = np.linalg.solve(W, np.concatenate([so3_log(p.R @ best.R.T), p.t_m - best.t_m]))
-        assert np.any(np.isclose(np.abs(a), laplace.LAPLACE_K_OUTER, atol=1e-6))
-        assert p.nll - best.nll < laplace.LAPLACE_RATIO * 8.0
+        assert np.any(np.isclose(np.abs(a), LAPLACE_K_OUTER, atol=1e-6))
+        assert p.nll - best.nll < LAPLACE_RATIO * 8.0
 
 
 def test_outer_laplace_ring_keeps_a_well_posed_long_run_window_and_skips_bearings() -> None:
     """Window 1 (~38 m apart) of the same run: both rings Gaussian. With bearings the outer ring does not run."""
-    from relloc_ros.laplace import LAPLACE_RATIO
+    from relloc_ros.estimation.laplace import LAPLACE_RATIO
 
     _, w = _long_s3_window(1, 0)
     r = solve_window("sdr_toa", w, NOISE)
@@ -422,7 +438,7 @@ def test_mirror_of_the_best_minimum_is_searched() -> None:
 
     Which image the starts reach first depends on rounding (back end, CPU); the outcome must not:
     ``test_long_run_s4_toa_only_windows_are_never_confident`` fails without the mirror search."""
-    from relloc_ros import ambiguity
+    from relloc_ros.estimation import ambiguity
 
     _, wb = _long_window("s4", 0, 3, 600)
     w = Window(wb.p1_m, wb.p2_m, wb.d_m, None, wb.stamps_s)
@@ -454,20 +470,20 @@ def test_gaussian_window_publishes_exactly_the_crlb() -> None:
     """s3, N = 25, TOA-AOA (3-sigma ratio ~0.95, above the gate): the profile covariance does not run and
     ``cov_ros`` is the CRLB bit for bit. Called anyway, it stays within a few % of the CRLB (the profile is
     Gaussian: every 1-sigma equivalent point is ~ +-e_i in the whitened axes)."""
-    from relloc_ros import laplace
-    from relloc_ros.pipeline import ros_covariance
-    from relloc_ros.refine import Likelihood, refine_batch
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.estimation.pipeline import ros_covariance
+    from relloc_ros.solvers.lm import refine_batch
 
     sc = make_scenario("s3", n_samples=N)
     w = simulate(sc, NOISE, np.random.default_rng(5))
     r = solve_window("sdr_toa_aoa", w, NOISE)
-    assert r.status == "ok" and r.laplace_ratio >= laplace.PROFILE_COV_GATE
+    assert r.status == "ok" and r.laplace_ratio >= PROFILE_COV_GATE
     assert r.covariance_inflation == 1.0 and np.array_equal(r.cov_ros, ros_covariance(r.bound))
     lik = Likelihood(w, NOISE, True)
     best = refine_batch(lik, [r.pose], 0)[0]
-    C, f = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+    C, f = profile_covariance(lik, best, laplace_check(lik, best, k_outer=None))
     assert 1.0 <= f < 1.1
-    W, _, _ = laplace.sigma_points(best.fisher_left, 1.0)
+    W, _, _ = sigma_points(best.fisher_left, 1.0)
     assert np.all(np.linalg.eigvalsh(np.linalg.solve(W, np.linalg.solve(W, C).T)) >= 1.0 - 1e-9)  # C >= CRLB
 
 
@@ -476,8 +492,8 @@ def test_far_s2_banana_window_gets_the_profile_covariance(monkeypatch: pytest.Mo
     ML estimate is the truth basin's minimum, NEES 170 under the CRLB (the truth 12 CRLB sigmas out along the
     stiffest axis, 3.7 nats up: a curved valley). The profile covariance (ratio < 0.8) covers it: NEES ~15,
     never below the CRLB, status still `ok`."""
-    from relloc_ros import laplace, pipeline
-    from relloc_ros.pipeline import ros_covariance
+    from relloc_ros.estimation import pipeline
+    from relloc_ros.estimation.pipeline import ros_covariance
 
     sub, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
@@ -486,7 +502,7 @@ def test_far_s2_banana_window_gets_the_profile_covariance(monkeypatch: pytest.Mo
     assert _nees(r, sub.pose) < 25.0
     monkeypatch.setattr(pipeline, "LEVER_ROTATION_SD_RAD", 1.0)  # without that rule: `ok`, profile covariance
     r = solve_window("sdr_toa_aoa", w, NOISE)
-    assert r.status == "ok" and laplace.LAPLACE_RATIO <= r.laplace_ratio < laplace.PROFILE_COV_GATE
+    assert r.status == "ok" and LAPLACE_RATIO <= r.laplace_ratio < PROFILE_COV_GATE
     crlb_ros = ros_covariance(r.bound)
     e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
     nees_crlb, nees = e @ np.linalg.solve(crlb_ros, e), _nees(r, sub.pose)
@@ -499,15 +515,16 @@ def test_far_s2_banana_window_gets_the_profile_covariance(monkeypatch: pytest.Mo
 
 def test_profile_covariance_numpy_path_equals_the_compiled_one() -> None:
     """The same far s2 window: the numpy path gives the same profile covariance as the compiled one."""
-    from relloc_ros import kernels, laplace
-    from relloc_ros.refine import Likelihood, refine_batch
+    from relloc_ros import kernels
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.solvers.lm import refine_batch
 
     _, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
     lik = Likelihood(w, NOISE, True)
     best = refine_batch(lik, [r.pose], 0)[0]
     with kernels.use_backend("numba"):
-        C1, f1 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+        C1, f1 = profile_covariance(lik, best, laplace_check(lik, best, k_outer=None))
     with kernels.use_backend("numpy"):
-        C2, f2 = laplace.profile_covariance(lik, best, laplace.laplace_check(lik, best, k_outer=None))
+        C2, f2 = profile_covariance(lik, best, laplace_check(lik, best, k_outer=None))
     assert np.isclose(f1, f2, rtol=1e-6) and np.allclose(C1, C2, rtol=1e-6, atol=1e-12 * np.abs(C1).max())

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from relloc_ros.crlb import crlb, fisher_information, left_jacobian, measurement_jacobians
-from relloc_ros.geometry import so3_exp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Pose, make_scenario, true_bearings, true_ranges
+from relloc_ros.core.crlb import crlb, fisher_information, left_jacobian, measurement_jacobians
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_exp
+from relloc_ros.core.types import Pose
+from relloc_ros.sim.scenario import make_scenario, true_bearings, true_ranges
 
 NOISES = {"mu0": NoiseModel(0.01, 0.0, 1.0, 0.3), "mu2": NoiseModel(0.01, 2.0, 30.0, 0.3)}
 

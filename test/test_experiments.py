@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relloc_ros import experiments as ex
-from relloc_ros import montecarlo as mc
-from relloc_ros.experiments import FIG2_COLUMNS, FIG5_COLUMNS, SWEEP_COLUMNS, Settings, main, read_csv
+from relloc_ros.experiments import figures as ex
+from relloc_ros.experiments import montecarlo as mc
+from relloc_ros.experiments.figures import FIG2_COLUMNS, FIG5_COLUMNS, SWEEP_COLUMNS, Settings, main, read_csv
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 RUNS = 5

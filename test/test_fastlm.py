@@ -5,12 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros import fastlm, kernels, sdr
-from relloc_ros.ambiguity import _diverse, _rotation_grid, grid_starts_toa
-from relloc_ros.geometry import exp_left
-from relloc_ros.noise import NoiseModel
-from relloc_ros.refine import Likelihood, refine
-from relloc_ros.scenario import Pose, Window, make_scenario, simulate
+from relloc_ros import kernels
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import exp_left
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.estimation import sdr
+from relloc_ros.estimation.ambiguity import _diverse, _rotation_grid, grid_starts_toa
+from relloc_ros.kernels.lm import lm_toa_batch
+from relloc_ros.kernels.polish import polish_toa_gn
+from relloc_ros.sim.scenario import make_scenario, simulate
+from relloc_ros.solvers.lm import refine
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
 
@@ -28,7 +33,7 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
     starts = grid_starts_toa(lik, top=12)
     Rs = np.stack([p.R for p in starts])
     ts = np.stack([p.t_m for p in starts])
-    R, t, f, dec, acc, F = fastlm.lm_toa_batch(Rs, ts, lik.p1, lik.p2, lik.d, noise.kappa_m2, float(noise.mu),
+    R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, lik.p1, lik.p2, lik.d, noise.kappa_m2, float(noise.mu),
                                                noise.d_ref_m, 25, 1e-6)
     for i, p in enumerate(starts):
         one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
@@ -42,7 +47,7 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
 
 @pytest.mark.parametrize(("name", "mu", "eta"), [("s2", 0.0, 0.3), ("s3", 2.0, 0.3), ("s4", 0.0, 3.0)])
 def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu: float, eta: float) -> None:
-    """The bearing likelihood through fastlm.lm_batch / evaluate_full: refine's iterations, its minima and NLLs."""
+    """The bearing likelihood through lm_batch / evaluate_full: refine's iterations, its minima and NLLs."""
     noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=eta)
     sc = make_scenario(name, n_samples=25)
     w = simulate(sc, noise, np.random.default_rng(5))
@@ -60,7 +65,7 @@ def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu
 
 
 def fastlm_refine_batch(lik: Likelihood, starts: list[Pose]) -> list:
-    from relloc_ros.refine import _refine_batch_compiled
+    from relloc_ros.solvers.lm import _refine_batch_compiled
 
     Rs = np.stack([p.R for p in starts])
     ts = np.stack([p.t_m for p in starts])
@@ -68,7 +73,7 @@ def fastlm_refine_batch(lik: Likelihood, starts: list[Pose]) -> list:
 
 
 def rotation_gap(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    from relloc_ros.geometry import rotation_angle_rad
+    from relloc_ros.core.so3 import rotation_angle_rad
 
     return rotation_angle_rad(Ra, Rb)
 
@@ -77,7 +82,7 @@ def test_singular_start_is_rejected_not_raised() -> None:
     w, noise = _toa_window("s3", 0.0, 5)
     lik = Likelihood(w, noise, False)
     far = Pose(np.eye(3), np.full(3, 1e9))  # every range residual huge, Fisher information ~0
-    R, t, f, dec, acc, F = fastlm.lm_toa_batch(far.R[None], far.t_m[None], lik.p1, lik.p2, lik.d,
+    R, t, f, dec, acc, F = lm_toa_batch(far.R[None], far.t_m[None], lik.p1, lik.p2, lik.d,
                                                noise.kappa_m2, 0.0, noise.d_ref_m, 5, 1e-6)
     assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
 
@@ -146,7 +151,7 @@ def test_compiled_polish_hands_a_nonfinite_input_back() -> None:
     A, b, wts, R, t = _polish_problem(*_toa_window("s3", 0.0, 11))
     bad = b.copy()
     bad[3] = np.nan
-    _, _, ok = fastlm.polish_toa_gn(A, bad, np.sqrt(wts), R, t, 15)
+    _, _, ok = polish_toa_gn(A, bad, np.sqrt(wts), R, t, 15)
     assert not ok  # sdr.polish_toa then runs the numpy reference
 
 
@@ -178,8 +183,8 @@ def test_compiled_diverse_picks_equal_numpy() -> None:
 
 @pytest.mark.parametrize(("name", "eta"), [("s2", 0.3), ("s3", 1.0), ("s4", 3.0)])
 def test_compiled_cwls_polish_equals_numpy(name: str, eta: float) -> None:
-    """joint._polish through fastlm.polish_cwls: the joint 17 x 17 and the reduced 10 x 10 TOA-AOA problems."""
-    from relloc_ros import joint
+    """joint._polish through polish_cwls: the joint 17 x 17 and the reduced 10 x 10 TOA-AOA problems."""
+    from relloc_ros.estimation import joint
 
     noise = NoiseModel.from_db(-20, eta=eta)
     w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(8))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from relloc_ros.geometry import (
+from relloc_ros.core.so3 import (
     GeometryError,
     hat,
     hat_batch,

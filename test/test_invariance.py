@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.geometry import rotation_angle_rad, so3_exp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_exp
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 NOISE = NoiseModel.from_db(-20, eta=0.3)
 Q1 = so3_exp(np.array([0.7, -1.9, 0.4]))

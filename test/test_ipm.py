@@ -1,4 +1,4 @@
-"""The dense interior-point SDP solver (relloc_ros.ipm) against Clarabel on the real pose SDPs.
+"""The dense interior-point SDP solver (relloc_ros.solvers.ipm) against Clarabel on the real pose SDPs.
 
 Accuracy notes (measured, s3 windows at -20 dB): at the package's tolerance 1e-9 the optimal
 cost (~1e-5 of max|D| on TOA) is only known to ~1e-9 absolute, so Clarabel's own answers at 1e-9
@@ -15,12 +15,14 @@ from functools import cache
 import numpy as np
 import pytest
 
-from relloc_ros import kernels, sdr
-from relloc_ros.geometry import rotation_angle_rad
-from relloc_ros.ipm import ALMOST_TOL, DenseSdp, constraint_matrices, reduce_constraints
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Window, make_scenario, simulate
-from relloc_ros.sdp import SdpError
+from relloc_ros import kernels
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad
+from relloc_ros.core.types import Window
+from relloc_ros.estimation import sdr
+from relloc_ros.sim.scenario import make_scenario, simulate
+from relloc_ros.solvers.ipm import ALMOST_TOL, DenseSdp, constraint_matrices, reduce_constraints
+from relloc_ros.solvers.sdp import SdpError
 
 TOA_CONS = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
 AOA_CONS = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
@@ -246,7 +248,7 @@ def test_compiled_loop_matches_numpy_loop(kind: str) -> None:
 
 @pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed")
 def test_warm_up_compiles_the_kernel() -> None:
-    from relloc_ros import fastipm
+    from relloc_ros.kernels import ipm as fastipm
 
     fastipm.warm_up()  # what relloc_ros.kernels.warm_up calls
     assert fastipm.ipm_loop.signatures  # compiled (or loaded from the cache) for the solver's argument types

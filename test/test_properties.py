@@ -9,10 +9,11 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from relloc_ros.assembler import NS_PER_S, AssemblerConfig, SampleAssembler  # noqa: E402
-from relloc_ros.noise import NoiseModel  # noqa: E402
-from relloc_ros.pipeline import solve_window  # noqa: E402
-from relloc_ros.scenario import Window, make_scenario, simulate  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.core.types import NS_PER_S, Window  # noqa: E402
+from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
+from relloc_ros.io.assembler import AssemblerConfig, SampleAssembler  # noqa: E402
+from relloc_ros.sim.scenario import make_scenario, simulate  # noqa: E402
 
 BASE_NS = 1_750_000_000 * NS_PER_S
 N_SAMPLES = 30

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from relloc_ros.crlb import fisher_information
-from relloc_ros.geometry import rotation_angle_rad, so3_exp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.refine import Likelihood, RefineError, exp_left, exp_left_batch, hat_rows, refine, refine_batch
-from relloc_ros.scenario import Pose, Window, make_scenario, simulate
+from relloc_ros.core.crlb import fisher_information
+from relloc_ros.core.likelihood import Likelihood, RefineError
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import exp_left_batch, hat_rows, rotation_angle_rad, so3_exp
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.sim.scenario import make_scenario, simulate
+from relloc_ros.solvers.lm import exp_left, refine, refine_batch
 
 N = 25
 

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 from relloc_ros import kernels
-from relloc_ros.geometry import so3_log
-from relloc_ros.noise import NoiseModel
-from relloc_ros.pipeline import solve_window
-from relloc_ros.refine import Likelihood
-from relloc_ros.robust import consistency
-from relloc_ros.scenario import Window, make_scenario, simulate
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.pipeline import solve_window
+from relloc_ros.estimation.robust import consistency
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 NOISE = NoiseModel.from_db(-20, eta=0.3)
 

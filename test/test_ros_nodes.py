@@ -27,8 +27,9 @@ from rclpy.parameter import Parameter  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from relloc_ros import kernels, pipeline  # noqa: E402
-from relloc_ros.assembler import NS_PER_S  # noqa: E402
+from relloc_ros import kernels  # noqa: E402
+from relloc_ros.core.types import NS_PER_S  # noqa: E402
+from relloc_ros.estimation import pipeline  # noqa: E402
 from relloc_ros.ros.conversions import (  # noqa: E402
     bearing_msg,
     covariance_from_msg,
@@ -41,7 +42,7 @@ from relloc_ros.ros.conversions import (  # noqa: E402
 )
 from relloc_ros.ros.estimator import EstimatorNode  # noqa: E402
 from relloc_ros.ros.simulator import SimulatorNode  # noqa: E402
-from relloc_ros.scenario import make_scenario  # noqa: E402
+from relloc_ros.sim.scenario import make_scenario  # noqa: E402
 
 pytestmark = pytest.mark.ros
 GATE = chi2.ppf(0.999, 6)
@@ -485,10 +486,10 @@ def test_warnings_are_throttled_per_reason(ros_context):
 
 # ------------------------------------------------------------------------------------------------ simulator data
 def test_simulated_run_is_reproducible_and_loops_continuously():
-    from relloc_ros.assembler import AssemblerConfig, SampleAssembler
-    from relloc_ros.noise import NoiseModel
+    from relloc_ros.core.noise import NoiseModel
+    from relloc_ros.io.assembler import AssemblerConfig, SampleAssembler
     from relloc_ros.ros.simulator import SimulatedRun
-    from relloc_ros.scenario import simulate
+    from relloc_ros.sim.scenario import simulate
 
     noise = NoiseModel.from_db(-20.0, eta=0.3)
     run = SimulatedRun("s3", 20, 5.0, noise=noise, seed=11)

@@ -3,19 +3,10 @@
 import numpy as np
 import pytest
 
-from relloc_ros.crlb import crlb
-from relloc_ros.noise import NoiseModel, kappa_from_db
-from relloc_ros.scenario import (
-    TRAJECTORIES,
-    Window,
-    WindowError,
-    dead_reckon,
-    make_scenario,
-    simulate,
-    true_bearings,
-    true_ranges,
-    validate_window,
-)
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel, kappa_from_db
+from relloc_ros.core.types import Window, WindowError, validate_window
+from relloc_ros.sim.scenario import TRAJECTORIES, dead_reckon, make_scenario, simulate, true_bearings, true_ranges
 
 
 def test_noise_level_in_db():
@@ -71,7 +62,7 @@ def test_s4_mirror_pose_gives_identical_ranges():
     S_aff = sc.p2_m.mean(0) @ n2 * 2 * n2
     R_m = M @ sc.pose.R @ S
     t_m = M @ (sc.pose.R @ S_aff + sc.pose.t_m - c) + c
-    from relloc_ros.scenario import Pose
+    from relloc_ros.core.types import Pose
 
     mirror = Pose(R_m, t_m)
     assert np.linalg.det(R_m) == pytest.approx(1.0)

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from relloc_ros.crlb import crlb
-from relloc_ros.geometry import rotation_angle_rad, so3_exp
-from relloc_ros.noise import NoiseModel
-from relloc_ros.scenario import Window, make_scenario, simulate
-from relloc_ros.sdr import METHODS, estimate, sdr_toa, sdr_toa_aoa, sdr_toa_raw, toa_rows
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_exp
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.sdr import METHODS, estimate, sdr_toa, sdr_toa_aoa, sdr_toa_raw, toa_rows
+from relloc_ros.sim.scenario import make_scenario, simulate
 
 NOISE = NoiseModel.from_db(-20)
 N = 25
@@ -122,8 +123,8 @@ def test_aoa_without_bearings_and_unknown_names_are_refused():
 
 @pytest.mark.parametrize("method", METHODS)
 def test_dense_solver_failure_falls_back_to_clarabel(method, monkeypatch):
-    from relloc_ros.ipm import DenseSdp
-    from relloc_ros.sdp import SdpError, SdpStructure
+    from relloc_ros.solvers.ipm import DenseSdp
+    from relloc_ros.solvers.sdp import SdpError, SdpStructure
 
     noise = NoiseModel.from_db(-20, eta=0.3)
     w = simulate(make_scenario("s3", n_samples=25), noise, np.random.default_rng(5))

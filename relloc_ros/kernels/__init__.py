@@ -4,7 +4,7 @@
 this); ``python -m relloc_ros.kernels --status`` prints where the cache is and its state.
 """
 
-from .backend import (
+from relloc_ros.kernels.backend import (
     BACKENDS,
     STATES,
     backend,
@@ -18,7 +18,7 @@ from .backend import (
     wait_ready,
     warm_up,
 )
-from .cache import NUMBA, cache_dir, kernel
+from relloc_ros.kernels.cache import NUMBA, cache_dir, kernel
 
 __all__ = [
     "BACKENDS",

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from . import NUMBA, cache_dir, cache_is_warm, last_error, warm_up
+from relloc_ros.kernels import NUMBA, cache_dir, cache_is_warm, last_error, warm_up
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from .cache import NUMBA, cache_dir
+from relloc_ros.kernels.cache import NUMBA, cache_dir
 
 __all__ = [
     "BACKENDS",
@@ -138,11 +138,10 @@ def use_compiled() -> bool:
 
 def _compile_all() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem."""
-    from .. import fastipm, fastlm, laplace
+    from relloc_ros.kernels import grid, ipm, laplace, lm, polish
 
-    fastipm.warm_up()
-    fastlm.warm_up()
-    laplace.warm_up()
+    for module in (ipm, lm, polish, grid, laplace):
+        module.warm_up()
 
 
 def warm_up() -> str:

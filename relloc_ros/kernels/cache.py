@@ -33,8 +33,8 @@ DISABLE_ENV = "RELLOC_ROS_NO_NUMBA"
 CACHE_ENV = "RELLOC_ROS_CACHE_DIR"
 
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent
-#: Source files (relative to the package) whose functions are compiled kernels.
-KERNEL_FILES = ("fastlm.py", "fastipm.py", "laplace.py", "kernels/cache.py")
+#: The kernels package: every compiled kernel lives in one of its files.
+KERNEL_DIR = Path(__file__).resolve().parent
 
 
 def _numba_importable() -> bool:
@@ -53,11 +53,11 @@ NUMBA = _numba_importable()
 
 def kernel_sources() -> list[Path]:
     """The kernel source files of this installation."""
-    return [_PACKAGE_DIR / f for f in KERNEL_FILES]
+    return sorted(KERNEL_DIR.glob("*.py"))
 
 
 def _version() -> str:
-    from .. import __version__
+    from relloc_ros import __version__
 
     return __version__
 

@@ -37,8 +37,18 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from .. import bagio
-from ..bagio import CONFIG_KEY, CONFIG_TOPIC, CONTRACT_TYPES, REQUIRED_INPUTS, BagError, resolve_topic
+from relloc_ros.io.bag_errors import BagError
+from relloc_ros.io.bag_reader import BagReader
+from relloc_ros.io.bag_writer import BagWriter
+from relloc_ros.io.topics import (
+    CONFIG_KEY,
+    CONFIG_TOPIC,
+    CONTRACT_TYPES,
+    INPUT_TOPICS,
+    REQUIRED_INPUTS,
+    resolve_topic,
+    typestore,
+)
 
 __all__ = ["Recorder", "Replayer", "record_main", "replay_main", "main", "msg_class", "ReplayError"]
 
@@ -79,7 +89,7 @@ def _qos(reliability: str, depth: int, latched: bool = False) -> QoSProfile:
 
 # ------------------------------------------------------------------ record
 class Recorder(Node):
-    """Subscribe to topics (raw CDR) and write them into a :class:`~relloc_ros.bagio.BagWriter`.
+    """Subscribe to topics (raw CDR) and write them into a :class:`~relloc_ros.io.bag_writer.BagWriter`.
 
     Args:
         output: bag directory to create (must not exist).
@@ -120,7 +130,7 @@ class Recorder(Node):
         self._config_seen: str | None = None
         self.counts: dict[str, int] = {}
         self.last_msg_time = 0.0
-        self.writer = bagio.BagWriter(output, storage, {CONFIG_KEY: config} if config else None).open()
+        self.writer = BagWriter(output, storage, {CONFIG_KEY: config} if config else None).open()
         self._types: dict[str, str] = {}
         for name, msgtype in topics.items():
             full = self.resolve_topic_name(name)
@@ -134,7 +144,7 @@ class Recorder(Node):
         self.get_logger().info(f"recording {sorted(self._types)} into {self.writer.path}")
 
     def _callback(self, topic: str, is_config: bool) -> Any:
-        has_header = self._header_time and "header" in bagio.typestore().types[self._types[topic]].__dataclass_fields__
+        has_header = self._header_time and "header" in typestore().types[self._types[topic]].__dataclass_fields__
 
         def cb(data: bytes) -> None:
             stamp_ns = header_stamp_ns(data) if has_header else None
@@ -173,7 +183,7 @@ def header_stamp_ns(cdr: bytes) -> int | None:
 
 def _config_text(data: bytes, msgtype: str) -> str | None:
     try:
-        text = bagio.typestore().deserialize_cdr(data, msgtype).data
+        text = typestore().deserialize_cdr(data, msgtype).data
         _check_json_object(text)
         return text
     except Exception:  # a bad config message is recorded as is, but not promoted to custom_data
@@ -313,7 +323,7 @@ def plan_replay(
     Raises:
         BagError: the first problem found.
     """
-    with bagio.BagReader(path) as r:
+    with BagReader(path) as r:
         wanted = None if topics is None else [resolve_topic(t, namespace) for t in topics]
         req = list(require) if require is not None else (list(topics) if topics is not None else list(REQUIRED_INPUTS))
         r.check_topics(req, namespace)
@@ -363,7 +373,7 @@ class Replayer(Node):
         if n <= 0:
             return
         if topics is None:
-            inputs = {resolve_topic(x, self.get_namespace()) for x in bagio.INPUT_TOPICS}
+            inputs = {resolve_topic(x, self.get_namespace()) for x in INPUT_TOPICS}
             topics = [t for t in self.pubs if t in inputs] or list(self.pubs)
         deadline = time.monotonic() + timeout_s
         while True:
@@ -389,7 +399,7 @@ class Replayer(Node):
         return self.published
 
     def _play_once(self, should_stop: Any) -> bool:
-        with bagio.BagReader(self.path) as r:
+        with BagReader(self.path) as r:
             t_wall0 = time.monotonic()
             t_bag0: int | None = None
             for m in r.raw_messages(list(self.topics)):

@@ -31,9 +31,8 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Range
 
-from ..assembler import NS_PER_S
-from ..geometry import matrix_from_quat, project_to_so3, quat_from_matrix, so3_log
-from ..scenario import Pose
+from relloc_ros.core.so3 import matrix_from_quat, project_to_so3, quat_from_matrix, so3_log
+from relloc_ros.core.types import NS_PER_S, Pose
 
 __all__ = [
     "ConversionError",
@@ -93,7 +92,7 @@ def array_to_vector3(a: Sequence[float] | np.ndarray) -> Vector3:
 
 
 def pose_to_msg(pose: Pose) -> PoseMsg:
-    """:class:`~relloc_ros.scenario.Pose` -> ``geometry_msgs/Pose`` (position = t, orientation = R)."""
+    """:class:`~relloc_ros.core.types.Pose` -> ``geometry_msgs/Pose`` (position = t, orientation = R)."""
     q = quat_from_matrix(pose.R)
     t = np.asarray(pose.t_m, dtype=float)
     return PoseMsg(
@@ -103,7 +102,7 @@ def pose_to_msg(pose: Pose) -> PoseMsg:
 
 
 def pose_from_msg(msg: PoseMsg) -> Pose:
-    """``geometry_msgs/Pose`` -> :class:`~relloc_ros.scenario.Pose` (the quaternion is normalised)."""
+    """``geometry_msgs/Pose`` -> :class:`~relloc_ros.core.types.Pose` (the quaternion is normalised)."""
     q = np.array([msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w], dtype=float)
     n = float(np.linalg.norm(q))
     if not np.isfinite(n) or n < 1e-9:

@@ -52,8 +52,8 @@ def _fmt(v: np.ndarray, digits: int = 4) -> str:
 
 def _print_pose(k: int, msg, truth_msg) -> None:
     """Estimate, truth, error (with its chi-square against the covariance) and the covariance's std."""
-    from ..geometry import rotation_angle_rad
-    from .conversions import covariance_from_msg, pose_error_ros, pose_from_msg, stamp_to_ns
+    from relloc_ros.core.so3 import rotation_angle_rad
+    from relloc_ros.ros.conversions import covariance_from_msg, pose_error_ros, pose_from_msg, stamp_to_ns
 
     est_pose, true_pose = pose_from_msg(msg.pose.pose), pose_from_msg(truth_msg.pose)
     cov = covariance_from_msg(msg.pose.covariance)
@@ -79,10 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from .. import pipeline
-    from .conversions import stamp_to_ns
-    from .estimator import EstimatorNode
-    from .simulator import SimulatorNode
+    from relloc_ros.estimation import pipeline
+    from relloc_ros.ros.conversions import stamp_to_ns
+    from relloc_ros.ros.estimator import EstimatorNode
+    from relloc_ros.ros.simulator import SimulatorNode
 
     rclpy.init(args=None)
     nodes: list = []

@@ -8,7 +8,7 @@ local -> global, stamp of the window's last sample, covariance = CRLB at the
 estimate in ROS order with the rotation perturbation on the left about the
 global axes) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray).
 
-Threads: the subscriptions only feed the :class:`~relloc_ros.assembler.SampleAssembler`
+Threads: the subscriptions only feed the :class:`~relloc_ros.io.assembler.SampleAssembler`
 (cheap); complete windows go into a bounded queue (``queue_size``) served by one
 worker thread that solves and publishes. When the queue is full the OLDEST
 pending window is dropped (the newest data is the most useful for a live pose)
@@ -34,10 +34,11 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, Vector3St
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from .. import kernels, pipeline
-from ..assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
-from ..noise import NoiseModel
-from .conversions import (
+from relloc_ros import kernels
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.estimation import pipeline
+from relloc_ros.io.assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
+from relloc_ros.ros.conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
     ParamSpec,
@@ -67,8 +68,8 @@ def _frame(v: object) -> str | None:
 
 
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("method", "sdr_toa", "estimator, one of relloc_ros.pipeline.PIPELINE_METHODS: sdr_toa, sdr_toa_raw, "
-              "sdr_toa_aoa, joint_toa_aoa (these two need bearings: BEARING_METHODS)",
+    ParamSpec("method", "sdr_toa", "estimator, one of relloc_ros.estimation.pipeline.PIPELINE_METHODS: sdr_toa, "
+              "sdr_toa_raw, sdr_toa_aoa, joint_toa_aoa (these two need bearings: BEARING_METHODS)",
               one_of(lambda: pipeline.PIPELINE_METHODS)),
     ParamSpec("window_size", 25, "samples per window N (>= 6)", int_at_least(6)),
     ParamSpec("window_stride", 0, "samples between window starts: 0 = N (batches), 1 = sliding window", _window_stride),
@@ -107,7 +108,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               one_of(("tight", "paper")), read_only=False),
     ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer", is_bool, read_only=False),
     ParamSpec("robust", True, "residual chi-square test of each answer; when it fails, solve again without the "
-              "outliers (relloc_ros.robust; needs refine)", is_bool, read_only=False),
+              "outliers (relloc_ros.estimation.robust; needs refine)", is_bool, read_only=False),
     ParamSpec("outlier_sigma", 4.0, "a range or bearing this many standard deviations off is an outlier",
               in_range(2.0, 100.0), read_only=False),
     ParamSpec("qos_reliability", "best_effort",
@@ -154,7 +155,7 @@ class EstimatorNode(Node):
         assembler: the sample assembler (its ``rejections`` are the counted bad inputs).
         stats: counters shown in diagnostics.
         latencies_s: recent latencies, last sample's arrival -> pose published (s).
-        last_result: the last :class:`~relloc_ros.pipeline.WindowResult` (or None).
+        last_result: the last :class:`~relloc_ros.estimation.pipeline.WindowResult` (or None).
         reports: the last 1000 :class:`WindowReport` (one per solved or failed window), oldest first.
     """
 

@@ -8,7 +8,7 @@ stamp, ``base + n / rate_hz`` (``base`` = ``start_stamp_ns``, or the node clock
 at the first sample when 0). Twists follow ``p_{n+1} = p_n + v_n dt``, so the
 estimator's dead reckoning reproduces the tracks exactly.
 
-Reproducibility: the measurements are :func:`relloc_ros.scenario.simulate` of
+Reproducibility: the measurements are :func:`relloc_ros.sim.scenario.simulate` of
 the scenario with ``numpy.random.default_rng(seed)``; :class:`SimulatedRun`
 gives the same arrays without ROS (chunk 0 = the first ``samples`` samples;
 with ``loop`` the trajectory continues in chunks of ``samples`` with the same
@@ -26,10 +26,9 @@ from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
-from ..assembler import NS_PER_S
-from ..noise import NoiseModel
-from ..scenario import DEFAULT_PHI_RAD, TRAJECTORIES, Pose, make_scenario, simulate
-from .conversions import (
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import NS_PER_S, Pose
+from relloc_ros.ros.conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
     ParamSpec,
@@ -47,7 +46,8 @@ from .conversions import (
     twist_msg,
     vec3,
 )
-from .estimator import noise_from_params
+from relloc_ros.ros.estimator import noise_from_params
+from relloc_ros.sim.scenario import DEFAULT_PHI_RAD, TRAJECTORIES, make_scenario, simulate
 
 __all__ = ["SimulatorNode", "SimulatedRun", "SimChunk", "SIMULATOR_PARAMS", "main"]
 
@@ -57,7 +57,7 @@ def _frame(v: object) -> str | None:
 
 
 SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("trajectory", "s2", "trajectory s1..s4 (see relloc_ros.scenario.TRAJECTORIES)",
+    ParamSpec("trajectory", "s2", "trajectory s1..s4 (see relloc_ros.sim.scenario.TRAJECTORIES)",
               one_of(tuple(TRAJECTORIES))),
     ParamSpec("rate_hz", 5.0, "sample rate of the measurements (stamps n / rate_hz)", in_range(0.0, 1000.0, True)),
     ParamSpec("speedup", 1.0, "publish this many times faster than rate_hz (stamps unchanged)",

@@ -176,3 +176,16 @@ def rotation_angle_rad(r_a: np.ndarray, r_b: np.ndarray) -> float:
     sin = 0.5 * np.sqrt((m[2, 1] - m[1, 2]) ** 2 + (m[0, 2] - m[2, 0]) ** 2 + (m[1, 0] - m[0, 1]) ** 2)
     cos = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)
     return float(np.arctan2(sin, cos))
+
+
+hat_rows = hat_batch  # skew matrices of the rows of (N, 3): one implementation, in geometry
+
+def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
+    """Rodrigues ``exp([w_k]x)`` of the rows of (K, 3) -> (K, 3, 3), no validation."""
+    th = np.sqrt(np.einsum("ki,ki->k", w_rad, w_rad))
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    K = hat_batch(w_rad)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)

@@ -2,7 +2,7 @@
 
 NLOS ranges (a positive bias of metres on a UWB range) and wild bearings (a reflection, a wrong peak)
 are not Gaussian noise; the ML estimate bends to explain them and its CRLB then claims an accuracy it
-does not have. :func:`relloc_ros.pipeline.solve_window` therefore tests every refined answer:
+does not have. :func:`relloc_ros.estimation.pipeline.solve_window` therefore tests every refined answer:
 
 1. **Consistency test** (:func:`consistency`): at the ML estimate the squared normalised residuals, ranges
    ``(d - r)^2 / v(r)`` (1 dof each) and bearings ``angle^2 / s_q^2`` (2 dof each), sum to a chi-square
@@ -41,9 +41,10 @@ import numpy as np
 from scipy.special import log_ndtr
 from scipy.stats import chi2
 
-from .noise import NoiseModel
-from .refine import Likelihood, refine_batch
-from .scenario import Pose, Window
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.solvers.lm import refine_batch
 
 __all__ = [
     "CONSISTENCY_P",

@@ -69,8 +69,7 @@ are renormalised), ``bearing_wrong_frame`` (``expected_bearing_frame`` set and
 the frame differs), ``duplicate_stamp`` and ``out_of_order_stamp`` (per stream),
 ``range_without_twist``, ``missing_bearing``. Every rejection is also reported
 to the optional ``on_reject(Rejection)`` callback (the node logs it, throttled).
-Nothing that was good is dropped because something else was bad.
-"""
+Nothing that was good is dropped because something else was bad."""
 
 from __future__ import annotations
 
@@ -82,7 +81,7 @@ from typing import Any
 
 import numpy as np
 
-from .scenario import Window
+from relloc_ros.core.types import NS_PER_S, Window
 
 __all__ = [
     "config_from_params",
@@ -93,11 +92,11 @@ __all__ = [
     "StampedWindow",
     "REASONS",
     "STREAMS",
-    "NS_PER_S",
 ]
 
-NS_PER_S = 1_000_000_000
+
 STREAMS = ("range", "bearing", "twist1", "twist2")
+
 REASONS = (
     "nonfinite",
     "range_nonpositive",
@@ -115,10 +114,8 @@ REASONS = (
     "twist_implausible_accel",
 )
 
-
 class AssemblerError(ValueError):
     """An invalid assembler configuration (the message names the value)."""
-
 
 @dataclass(frozen=True)
 class AssemblerConfig:
@@ -189,7 +186,6 @@ class AssemblerConfig:
         """The effective stride (``window_size`` when ``window_stride`` is 0)."""
         return int(self.window_stride) or int(self.window_size)
 
-
 @dataclass(frozen=True)
 class Rejection:
     """One rejected input: which stream, why, its stamp and a human-readable detail."""
@@ -199,10 +195,9 @@ class Rejection:
     stamp_ns: int
     detail: str
 
-
 @dataclass(frozen=True)
 class StampedWindow(Window):
-    """A :class:`~relloc_ros.scenario.Window` that also keeps the exact integer stamps (ns)."""
+    """A :class:`~relloc_ros.core.types.Window` that also keeps the exact integer stamps (ns)."""
 
     stamps_ns: np.ndarray | None = None
 
@@ -210,7 +205,6 @@ class StampedWindow(Window):
     def last_stamp_ns(self) -> int:
         """Stamp of the window's last sample (ns): the stamp of the published pose."""
         return int(self.stamps_ns[-1])
-
 
 @dataclass
 class _Track:
@@ -259,7 +253,6 @@ class _Track:
         if k > 0:
             del self.stamps[:k], self.p_m[:k], self.v_mps[:k], self.seg[:k]
 
-
 @dataclass
 class _Sample:
     stamp_ns: int
@@ -268,7 +261,6 @@ class _Sample:
     d_m: float
     u: np.ndarray | None
     seg: tuple[int, int, int] = (0, 0, 0)  # (UAV 1 segment, UAV 2 segment, range clock epoch)
-
 
 def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
     """Index of the stamp nearest ``stamp_ns`` within ``tol_ns``, or None."""
@@ -280,7 +272,6 @@ def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
                 best = j
     return best
 
-
 def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     """``x`` as a float (3,) array, or None when it is not 3 finite numbers."""
     try:
@@ -290,7 +281,6 @@ def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         return None
     return a
-
 
 class SampleAssembler:
     """Match, check, dead-reckon and window the four input streams (see the module docstring).
@@ -597,7 +587,6 @@ class SampleAssembler:
         if k > 0:
             del self._bearing_stamps[:k], self._bearings[:k]
 
-
 def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> AssemblerConfig:
     """The assembler configuration from the estimator node's parameter names (seconds, metres).
 
@@ -617,7 +606,6 @@ def config_from_params(params: Mapping[str, Any], need_bearing: bool) -> Assembl
         **_hygiene_from_params(params),
     )
 
-
 #: Stream-hygiene parameters of the estimator node (name, AssemblerConfig field, scale to the field's unit).
 HYGIENE_PARAMS = (
     ("max_speed_mps", "max_speed_mps", 1.0),
@@ -625,7 +613,6 @@ HYGIENE_PARAMS = (
     ("max_twist_gap_s", "max_twist_gap_ns", NS_PER_S),
     ("max_stamp_lead_s", "max_stamp_lead_ns", NS_PER_S),
 )
-
 
 def _hygiene_from_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """The hygiene fields present in ``params`` (absent ones keep the AssemblerConfig defaults)."""

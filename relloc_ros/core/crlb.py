@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import hat, hat_batch
-from .noise import NoiseModel
-from .scenario import Pose
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import hat, hat_batch
+from relloc_ros.core.types import Pose
 
 __all__ = ["Crlb", "crlb", "fisher_information", "left_jacobian", "measurement_jacobians"]
 

@@ -1,9 +1,9 @@
-"""Compiled (numba) twin of the iteration loop of :class:`relloc_ros.ipm.DenseSdp`.
+"""Compiled (numba) twin of the iteration loop of :class:`relloc_ros.solvers.ipm.DenseSdp`.
 
 The numpy loop spends much of an iteration of the 17 x 17 TOA SDP in call overhead (~25
 small numpy / LAPACK calls). This kernel runs the same iteration in one compiled function:
 the same HKM predictor-corrector, centering rule, stopping test, refinement and stall
-handling (see the :mod:`relloc_ros.ipm` docstring), the same Schur complement products
+handling (see the :mod:`relloc_ros.solvers.ipm` docstring), the same Schur complement products
 (BLAS) and the same step-length eigenvalue (LAPACK ``dsyevr`` for the smallest eigenvalue
 only, to the same absolute tolerance, called by symbol so that the kernel can be cached).
 Its own small Cholesky / triangular routines differ from LAPACK's in rounding only, so the
@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fastlm import cho_solve, cholesky
-from .kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.linalg import cho_solve, cholesky
 
 if NUMBA:  # pragma: no branch
     import llvmlite.binding
@@ -217,6 +217,13 @@ def warm_up() -> None:
     """Compile (or load from the cache) the kernel on a tiny SDP; a no-op without numba."""
     if not NUMBA:
         return
-    from .ipm import DenseSdp  # here: ipm imports this module
+    from scipy.linalg import lapack
 
-    DenseSdp(2, [({(0, 0): 1.0, (1, 1): 1.0}, 1.0)], compiled=True).solve(np.diag([1.0, 2.0]))
+    n = 2
+    Q = (np.eye(n) / np.sqrt(2.0))[None]  # one orthonormalised constraint: trace(X) = 1
+    A = np.ascontiguousarray(Q.reshape(1, n * n))
+    lwork, liwork, _ = lapack.dsyevr_lwork(n)
+    # the argument types of solvers.ipm.DenseSdp._ipm_compiled
+    ipm_loop(np.diag([1.0, 0.5]), A, np.ascontiguousarray(A.T), np.ascontiguousarray(Q.reshape(n, n)),
+             np.ascontiguousarray(Q.transpose(1, 0, 2).reshape(n, n)), np.array([1.0 / np.sqrt(2.0)]), 1e-9, 0.5,
+             0.95, 60, 0.1, 0.03, 0.5, 1e12, 1e3, 0.01, 5, 0.0047, int(lwork), int(liwork))

@@ -21,8 +21,7 @@ Gaussian would mislead the estimate; they carry little information anyway.
 The minimiser is found by Levenberg-Marquardt with the Fisher information as
 the (expected) Hessian (Fisher scoring), on the left perturbation
 ``R <- exp([dtheta]x) R``, ``t <- t + dt``: every step is accepted only if it
-lowers the exact NLL, so the iteration cannot diverge.
-"""
+lowers the exact NLL, so the iteration cannot diverge."""
 
 from __future__ import annotations
 
@@ -30,59 +29,26 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import fastlm, kernels
-from .geometry import exp_left, hat_batch, project_to_so3, project_to_so3_batch
-from .noise import NoiseModel
-from .scenario import Pose, Window
+from relloc_ros import kernels
+from relloc_ros.core.likelihood import Likelihood, RefineError
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import exp_left, exp_left_batch, project_to_so3, project_to_so3_batch
+from relloc_ros.core.types import Pose, Window
+from relloc_ros.kernels.lm import lm_batch, lm_toa_batch
 
 __all__ = [
-    "RefineError",
     "Refined",
-    "Likelihood",
     "refine",
     "refine_batch",
-    "hat_rows",
-    "exp_left",
-    "exp_left_batch",
-    "BEARING_STD_LIMIT_RAD",
 ]
 
-#: Bearings whose std (rad, at the measured range) exceeds this are left out of the likelihood: the
-#: tangent-plane Gaussian of ``u = exp([dq]x) u0`` no longer describes them (the noise wraps round the sphere).
-BEARING_STD_LIMIT_RAD = 0.5
+
 #: LM stops when the Newton decrement ``g^T F^-1 g`` falls below this (nats): the remaining step is
 #: then ~1e-3 standard deviations (measured: NLL within 1e-9 nats of the 1e-10 setting, one LM
 #: iteration less, 0.2 ms less per window).
 DECREMENT_TOL = 1e-6
+
 MAX_ITER = 40
-
-
-class RefineError(ValueError):
-    """Invalid input to the refinement (window without bearings, bad start pose...)."""
-
-
-hat_rows = hat_batch  # skew matrices of the rows of (N, 3): one implementation, in geometry
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (M, 3) arrays (faster than ``np.cross`` for small M)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
-    """Rodrigues ``exp([w_k]x)`` of the rows of (K, 3) -> (K, 3, 3), no validation."""
-    th = np.sqrt(np.einsum("ki,ki->k", w_rad, w_rad))
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    K = hat_batch(w_rad)
-    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
 
 @dataclass(frozen=True)
 class Refined:
@@ -110,137 +76,6 @@ class Refined:
     def pose(self) -> Pose:
         """The answer as a :class:`Pose`."""
         return Pose(self.R, self.t_m)
-
-
-class Likelihood:
-    """The exact NLL of a window, its gradient and Fisher information.
-
-    Args:
-        w: the measurement window (``u`` is used when ``with_bearings``).
-        noise: the noise model.
-        with_bearings: include the bearings (TOA-AOA); ``False`` is TOA only.
-
-    Raises:
-        RefineError: bearings requested but the window has none, or ``eta == 0`` with bearings.
-    """
-
-    def __init__(self, w: Window, noise: NoiseModel, with_bearings: bool) -> None:
-        if with_bearings and w.u is None:
-            raise RefineError("with_bearings=True but the window has no bearings (u is None)")
-        if with_bearings and noise.eta <= 0:
-            raise RefineError(f"bearing likelihood needs eta > 0, got eta = {noise.eta}")
-        self.p1 = np.asarray(w.p1_m, float)
-        self.p2 = np.asarray(w.p2_m, float)
-        self.d = np.asarray(w.d_m, float)
-        self.u = np.asarray(w.u, float) if with_bearings else None
-        self.noise = noise
-        self.with_bearings = with_bearings
-        self.eta2 = noise.eta**2
-        # bearings too noisy for the tangent-plane Gaussian are left out (weight 0)
-        self.bw = (noise.bearing_std_rad(self.d) <= BEARING_STD_LIMIT_RAD).astype(float) if with_bearings else None
-        self._tiles: dict[tuple[int, int], np.ndarray] = {}
-
-    # ------------------------------------------------------------ pieces
-    def _var(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        nz = self.noise
-        v = nz.kappa_m2 * (r / nz.d_ref_m) ** nz.mu if nz.mu else np.full_like(r, nz.kappa_m2)
-        rel = nz.mu / r  # v' / v
-        return v, rel
-
-    def nll(self, R: np.ndarray, t: np.ndarray) -> float:
-        """Negative log-likelihood at ``(R, t)`` (constants dropped)."""
-        return float(self.nll_batch(R[None], t[None])[0])
-
-    def _rows(self, Rs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``R p2_n`` and ``g_n = R p2_n + t - p1_n`` for K poses, stacked (K N, 3), and ``|g_n|`` (K N,)."""
-        Rp2 = (self.p2 @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3)
-        g = (Rp2.reshape(Rs.shape[0], -1, 3) + (ts[:, None, :] - self.p1)).reshape(-1, 3)
-        return Rp2, g, np.sqrt(np.einsum("ni,ni->n", g, g))
-
-    def _tile(self, a: np.ndarray, k: int) -> np.ndarray:
-        """``a`` repeated for ``k`` stacked poses (cached per array and ``k``)."""
-        if k == 1:
-            return a
-        key = (id(a), k)
-        out = self._tiles.get(key)
-        if out is None:
-            out = self._tiles[key] = np.tile(a, k)
-        return out
-
-    def nll_batch(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
-        """NLL at ``K`` poses: ``Rs`` (K, 3, 3), ``ts`` (K, 3) in m -> (K,)."""
-        k = Rs.shape[0]
-        _, g, r = self._rows(Rs, ts)
-        v, _ = self._var(r)
-        e = self._tile(self.d, k) - r
-        per = 0.5 * (e * e / v + np.log(v))
-        if self.with_bearings:
-            c = _cross(g / r[:, None], (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3))
-            vq = self.eta2 * v
-            per += self._tile(self.bw, k) * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq))
-        return per.reshape(k, -1).sum(1)
-
-    def residuals(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Squared normalised residuals at ``(R, t)``: ranges ``(d - r)^2 / v(r)`` (N,), chi-square 1 dof each,
-        and bearings ``angle(u0, u)^2 / s_q^2`` (N,), chi-square 2 dof each (0 where ``bw`` is 0; None without
-        bearings). The bearing residual is the angle, not its sine: a bearing pointing backwards is far off."""
-        _, g, r = self._rows(R[None], t[None])
-        v, _ = self._var(r)
-        z2 = (self.d - r) ** 2 / v
-        if not self.with_bearings:
-            return z2, None
-        ug = self.u @ R.T
-        gh = g / r[:, None]
-        ang = np.arctan2(np.linalg.norm(_cross(gh, ug), axis=1), np.einsum("ni,ni->n", gh, ug))
-        return z2, np.where(self.bw > 0, ang * ang / (self.eta2 * v), 0.0)
-
-    def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """NLL, its gradient (6,) and the Fisher information (6, 6) over ``(dtheta left, t)``."""
-        f, g, F = self.evaluate_batch(R[None], t[None])
-        return float(f[0]), g[0], F[0]
-
-    def evaluate_batch(self, Rs: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`evaluate` at ``K`` poses: NLL (K,), gradients (K, 6), Fisher informations (K, 6, 6).
-
-        The K windows' samples are stacked (K N rows) and summed per pose.
-        """
-        k = Rs.shape[0]
-        Rp2, g, r = self._rows(Rs, ts)
-        gh = g / r[:, None]
-        v, rel = self._var(r)
-        m = r.shape[0]
-        Jd = np.empty((m, 6))
-        Jd[:, :3] = _cross(Rp2, gh)  # gh^T (-[Rp2]x) = (Rp2 x gh)^T
-        Jd[:, 3:] = gh
-        e = self._tile(self.d, k) - r
-        per = 0.5 * (e * e / v + np.log(v))
-        dnll_dr = -e / v - 0.5 * e * e / v * rel + 0.5 * rel
-        wd = 1.0 / v + 0.5 * rel * rel
-        if self.with_bearings:
-            # bearing residual in global axes: c = gh x (R u) = R (u0 x u); |c| is the same
-            ug = (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3)
-            c = _cross(gh, ug)
-            vq = self.eta2 * v
-            cc = np.einsum("ni,ni->n", c, c)
-            bw = self._tile(self.bw, k)
-            per += bw * (0.5 * cc / vq + np.log(vq))
-            dnll_dr = dnll_dr + bw * (1.0 - 0.5 * cc / vq) * rel
-            wd = wd + bw * rel * rel
-        grad = (Jd * dnll_dr[:, None]).reshape(k, -1, 6).sum(1)
-        Jk = Jd.reshape(k, -1, 6)
-        F = np.transpose((Jd * wd[:, None]).reshape(k, -1, 6), (0, 2, 1)) @ Jk
-        if self.with_bearings:
-            # R du0 = J dparam with J = [[gh]x - P_g [Rp2]x / r, P_g / r], P_g = I - gh gh^T
-            J = np.empty((m, 3, 6))
-            ri = (1.0 / r)[:, None, None]
-            J[:, :, :3] = hat_rows(gh) - (hat_rows(Rp2) - gh[:, :, None] * _cross(gh, Rp2)[:, None, :]) * ri
-            J[:, :, 3:] = (np.eye(3)[None] - gh[:, :, None] * gh[:, None, :]) * ri
-            # d(|c|^2 / 2) = -(R (c_local x u))^T R du0 = -(c x ug)^T J
-            grad -= np.einsum("ni,nik->nk", _cross(c, ug) * (bw / vq)[:, None], J).reshape(k, -1, 6).sum(1)
-            Js = (J * np.sqrt(bw / vq)[:, None, None]).reshape(k, -1, 6)
-            F += np.transpose(Js, (0, 2, 1)) @ Js  # J already lies in the tangent plane of gh: P J = J
-        return per.reshape(k, -1).sum(1), grad, 0.5 * (F + np.transpose(F, (0, 2, 1)))
-
 
 def refine(
     w: Window,
@@ -298,7 +133,6 @@ def refine(
                 break
     return Refined(R, t, f, accepted, dec < DECREMENT_TOL, dec, F)
 
-
 def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched ``A_k x_k = b_k``; rows whose matrix is singular get ``inf``."""
     try:
@@ -312,27 +146,25 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
                 pass
         return out
 
-
 def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
-    """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.fastlm.lm_batch`.
+    """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.kernels.lm.lm_batch`.
 
     TOA-only likelihoods use its ranges-only evaluation (bit for bit the kernel of session 2),
-    likelihoods with bearings :func:`relloc_ros.fastlm.evaluate_full`.
+    likelihoods with bearings :func:`relloc_ros.kernels.lm.evaluate_full`.
     """
     nz = lik.noise
     c = np.ascontiguousarray
     if lik.with_bearings:
         u, bw, eta2 = c(lik.u), c(lik.bw, dtype=float), float(lik.eta2)
-        R, t, f, dec, acc, F = fastlm.lm_batch(
+        R, t, f, dec, acc, F = lm_batch(
             c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), u, bw, float(nz.kappa_m2), float(nz.mu),
             float(nz.d_ref_m), eta2, True, True, int(max_iter), DECREMENT_TOL)
     else:
-        R, t, f, dec, acc, F = fastlm.lm_toa_batch(
+        R, t, f, dec, acc, F = lm_toa_batch(
             c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), float(nz.kappa_m2), float(nz.mu),
             float(nz.d_ref_m), int(max_iter), DECREMENT_TOL)
     return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
             for i in range(R.shape[0])]
-
 
 def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
     """:func:`refine` from several starts at once, vectorised over the starts.
@@ -344,7 +176,7 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     (masks keep finished ones unchanged), so the cost is that of the slowest start.
 
     With numba installed every likelihood runs through the compiled twin
-    :func:`relloc_ros.fastlm.lm_batch` (same iteration; TOA-only ~9x faster).
+    :func:`relloc_ros.kernels.lm.lm_batch` (same iteration; TOA-only ~9x faster).
 
     Kept identical to :func:`refine` on purpose: which minimum a far start reaches depends
     on the optimiser, and the ambiguity threshold was calibrated with this one (a variant

@@ -6,11 +6,11 @@ import argparse
 
 import numpy as np
 
-from .crlb import crlb
-from .geometry import rotation_angle_rad
-from .noise import NoiseModel
-from .scenario import TRAJECTORIES, make_scenario, simulate
-from .sdr import METHODS, estimate
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad
+from relloc_ros.estimation.sdr import METHODS, estimate
+from relloc_ros.sim.scenario import TRAJECTORIES, make_scenario, simulate
 
 
 def _fmt(v: np.ndarray) -> str:
@@ -42,7 +42,7 @@ def run(trajectory: str, level_db: float, eta: float, n: int, seed: int) -> None
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: ``python -m relloc_ros.demo_cli [--trajectory s2] ...``."""
+    """Entry point: ``python -m relloc_ros.experiments.demo_cli [--trajectory s2] ...``."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--trajectory", default="s2", choices=sorted(TRAJECTORIES))
     ap.add_argument("--noise-db", type=float, default=-20.0)

@@ -30,8 +30,7 @@ bearings it flags far s3 windows whose NEES is in the target; data in docs/beyon
 Compiled (numba) for every likelihood when :func:`relloc_ros.kernels.use_compiled`
 (s3, N = 25, inside the pipeline: ~50 us for ranges, ~56 us with bearings; 34 us warm);
 otherwise the same iteration vectorised over the probes with
-:meth:`relloc_ros.refine.Likelihood.evaluate_batch`.
-"""
+:meth:`relloc_ros.core.likelihood.Likelihood.evaluate_batch`."""
 
 from __future__ import annotations
 
@@ -39,43 +38,60 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
-from .fastlm import cho_solve, cholesky, evaluate_full
-from .geometry import so3_log_batch
-from .kernels.cache import NUMBA, kernel
-from .refine import Likelihood, Refined, exp_left_batch, hat_rows
+from relloc_ros import kernels
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.so3 import exp_left_batch, hat_rows, so3_log_batch
+from relloc_ros.kernels.laplace import _profile_kernel
+from relloc_ros.solvers.lm import Refined
 
-__all__ = ["LAPLACE_K", "LAPLACE_K_OUTER", "LAPLACE_RATIO", "LAPLACE_ITER", "PROFILE_COV_GATE", "LaplaceCheck",
-           "laplace_check", "profile_covariance", "sigma_points", "warm_up"]
+__all__ = [
+    "LAPLACE_K",
+    "LAPLACE_K_OUTER",
+    "LAPLACE_RATIO",
+    "LAPLACE_ITER",
+    "PROFILE_COV_GATE",
+    "LaplaceCheck",
+    "laplace_check",
+    "profile_covariance",
+    "sigma_points",
+]
+
 
 #: Probe distance in standard deviations: the quadratic model predicts ``k^2 / 2 = 4.5`` nats there.
 LAPLACE_K = 3.0
+
 #: Probe distance of the second (outer) ring, run when the first passes: the model predicts 8 nats there.
 #: The first ring misses banana-shaped likelihoods whose 3-sigma profile is Gaussian and whose profile
 #: then collapses (long s3 runs, N = 50 windows 80-170 m apart: 3-sigma ratio 0.66-0.80, 4-sigma
 #: ratio 0.07-0.27, NEES 10-270); 4 is the largest k at which no window of the bench cells fails
 #: (at 5: 4 of the s3 mu = 2 TOA-only windows; docs/beyond.md).
 LAPLACE_K_OUTER = 4.0
+
 #: Smallest admitted profile rise over the prediction ``k^2 / 2``, both rings (see docs/beyond.md for the data).
 LAPLACE_RATIO = 0.5
+
 #: Trial steps (NLL evaluations) per profile probe: the smallest count after which the bench cells' flags
 #: no longer change (2 / 3 / 4 / 6 / 30: 20 / 136 / 139 / 140 / 140 of 141 windows to flag; docs/beyond.md).
 LAPLACE_ITER = 6
+
 #: A probe stops when its Newton decrement (nats) in the free coordinates falls below this.
 _DEC_TOL = 0.05
+
 #: Initial Levenberg-Marquardt damping: half the Gauss-Newton step (in whitened coordinates the quadratic
 #: model's own scale is one standard deviation; undamped steps into a curved valley overshoot and are rejected).
 _LAM0 = 1.0
+
 #: The profile-likelihood covariance (:func:`profile_covariance`) replaces the CRLB of an ``ok`` window whose
 #: 3-sigma ratio is below this (the profile clearly flatter than the Gaussian). Every bench cell with
 #: bearings has ratio >= 0.94 and TOA-only s3 >= 0.85, so 0.8 leaves them (and their cost) untouched; the
 #: long-run windows below it are the banana ones (s2, s3 windows 10-14; data in docs/beyond.md).
 PROFILE_COV_GATE = 0.8
+
 #: Smallest profile rise (nats) a probe point is credited with in :func:`profile_covariance` (its 1-sigma
 #: equivalent point is at most ``|delta| / sqrt(2 * 0.5)``, i.e. no closer to the best than the probe itself).
 _RISE_FLOOR = 0.5
-_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)  # the kernel's bearing arrays of a TOA-only likelihood (never read)
 
+_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)  # the kernel's bearing arrays of a TOA-only likelihood (never read)
 
 @dataclass(frozen=True)
 class LaplaceCheck:
@@ -106,7 +122,6 @@ class LaplaceCheck:
         """The NLL follows its quadratic model at the probes (no flat direction)."""
         return not self.flat
 
-
 def sigma_points(fisher_left: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Whitening ``W`` (6, 6), start coordinates ``A0`` (12, 6) and held axis (12,) of the probes.
 
@@ -120,7 +135,6 @@ def sigma_points(fisher_left: np.ndarray, k: float) -> tuple[np.ndarray, np.ndar
     A0 = np.zeros((12, 6))
     A0[np.arange(12), axis] = np.tile([k, -k], 6)
     return W, A0, axis
-
 
 def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: float = LAPLACE_RATIO,
                   max_iter: int = LAPLACE_ITER, k_outer: float | None = LAPLACE_K_OUTER) -> LaplaceCheck:
@@ -151,7 +165,6 @@ def laplace_check(lik: Likelihood, best: Refined, k: float = LAPLACE_K, ratio: f
     return LaplaceCheck(low / (0.5 * k * k), rises, flat, low_o / (0.5 * k_outer * k_outer),
                         float(k_outer) if flat else float("nan"),
                         ring if flat else (*ring, (float(k_outer), Ro, to, rises_o)))
-
 
 def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_outer: float = LAPLACE_K_OUTER,
                        max_iter: int = LAPLACE_ITER) -> tuple[np.ndarray, float]:
@@ -190,7 +203,6 @@ def profile_covariance(lik: Likelihood, best: Refined, check: LaplaceCheck, k_ou
     C = (WU * lam) @ WU.T
     return 0.5 * (C + C.T), float(lam.max())
 
-
 def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarray, stop: float) -> tuple[Refined, ...]:
     """The probe points with a rise below ``stop`` (nats), flattest first, with their NLL and Fisher information."""
     flat = np.flatnonzero(rises < stop)
@@ -200,7 +212,6 @@ def _flat_points(lik: Likelihood, R: np.ndarray, t: np.ndarray, rises: np.ndarra
     f, _, F = lik.evaluate_batch(R[flat], t[flat])
     return tuple(Refined(R[i], t[i], float(fi), 0, False, float("nan"), Fi)
                  for i, fi, Fi in zip(flat, f, F, strict=True))
-
 
 # ------------------------------------------------------------------ numpy
 def _left_jacobian_batch(w: np.ndarray) -> np.ndarray:
@@ -212,7 +223,6 @@ def _left_jacobian_batch(w: np.ndarray) -> np.ndarray:
     b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
     K = hat_rows(w)
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
 
 def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray,
                     axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -235,11 +245,9 @@ def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray,
     Ha[rows, axis, axis] = 1.0
     return ga, Ha
 
-
 def _poses(best: Refined, W: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     delta = A @ W.T
     return exp_left_batch(delta[:, :3]) @ best.R, best.t_m + delta[:, 3:]
-
 
 def _profile_numpy(lik: Likelihood, best: Refined, k: float, max_iter: int,
                    stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -268,7 +276,6 @@ def _profile_numpy(lik: Likelihood, best: Refined, k: float, max_iter: int,
         lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(active, lam * 10.0, lam))
     return R, t, f
 
-
 # --------------------------------------------------------------- compiled
 def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
                       stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -279,172 +286,3 @@ def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
         best.R, best.t_m, float(best.nll), best.fisher_left, float(k), lik.p1, lik.p2, lik.d, u, bw,
         float(nz.kappa_m2), float(nz.mu), float(nz.d_ref_m), float(lik.eta2), bool(lik.with_bearings),
         int(max_iter), float(stop), _DEC_TOL, _LAM0)
-
-
-@kernel
-def _jacobi_eigh(S):  # pragma: no cover - compiled
-    """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric 6 x 6 ``S`` by cyclic Jacobi rotations.
-
-    No LAPACK call: in the pipeline ``np.linalg.eigh`` runs cold (after the SDP and the search)
-    and made the whole check 61-77 us instead of 50 us (4.6 us warm for this one, 3.6 for eigh).
-    """
-    A = S.copy()
-    V = np.eye(6)
-    for _ in range(30):
-        off = 0.0
-        for p in range(6):
-            for q in range(p + 1, 6):
-                off += A[p, q] * A[p, q]
-        scale = 0.0
-        for p in range(6):
-            scale += A[p, p] * A[p, p]
-        if off <= 1e-30 * scale:
-            break
-        for p in range(5):
-            for q in range(p + 1, 6):
-                apq = A[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
-                tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
-                c = 1.0 / np.sqrt(tt * tt + 1.0)
-                sn = tt * c
-                for m in range(6):  # A <- A G (columns p, q)
-                    amp, amq = A[m, p], A[m, q]
-                    A[m, p], A[m, q] = c * amp - sn * amq, sn * amp + c * amq
-                for m in range(6):  # A <- G^T A (rows p, q)
-                    apm, aqm = A[p, m], A[q, m]
-                    A[p, m], A[q, m] = c * apm - sn * aqm, sn * apm + c * aqm
-                for m in range(6):
-                    vmp, vmq = V[m, p], V[m, q]
-                    V[m, p], V[m, q] = c * vmp - sn * vmq, sn * vmp + c * vmq
-    ev = np.empty(6)
-    for i in range(6):
-        ev[i] = A[i, i]
-    order = np.argsort(ev)
-    return ev[order], V[:, order]
-
-
-@kernel
-def _pose_at(R_b, t_b, W, a, R, t, Jl):  # pragma: no cover - compiled
-    """Pose at whitened coordinates ``a`` into ``R``, ``t``; the left Jacobian of its rotation offset into ``Jl``."""
-    w = np.zeros(6)
-    for i in range(6):
-        for j in range(6):
-            w[i] += W[i, j] * a[j]
-    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    if th < 1e-6:
-        ca, cb, cc = 1.0, 0.5, 1.0 / 6.0
-    else:
-        ca, cb, cc = np.sin(th) / th, (1.0 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
-    K = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
-    E = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            k2 = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j]
-            one = 1.0 if i == j else 0.0
-            E[i, j] = one + ca * K[i][j] + cb * k2  # Rodrigues exp([w]x)
-            Jl[i, j] = one + cb * K[i][j] + cc * k2  # left Jacobian of SO(3)
-    for i in range(3):
-        t[i] = t_b[i] + w[3 + i]
-        for j in range(3):
-            R[i, j] = E[i, 0] * R_b[0, j] + E[i, 1] * R_b[1, j] + E[i, 2] * R_b[2, j]
-
-
-@kernel
-def _chol_solve(A, b, x):  # pragma: no cover - compiled
-    """``x = A^-1 b`` for a symmetric positive definite 6 x 6 ``A`` (:func:`relloc_ros.fastlm.cholesky`); False
-    when not definite."""
-    L, ok = cholesky(A)
-    if not ok:
-        return False
-    x[:] = cho_solve(L, b)
-    return True
-
-
-@kernel
-def _whitened(W, Jl, g, F, j, B, FB, ga, Ha):  # pragma: no cover - compiled
-    """Gradient ``ga`` and Gauss-Newton Hessian ``Ha`` in the whitened coordinates, axis ``j`` held (inert)."""
-    for r in range(6):
-        for c in range(6):
-            B[r, c] = (Jl[r, 0] * W[0, c] + Jl[r, 1] * W[1, c] + Jl[r, 2] * W[2, c]) if r < 3 else W[r, c]
-    for r in range(6):
-        for c in range(6):
-            s = 0.0
-            for m in range(6):
-                s += F[r, m] * B[m, c]
-            FB[r, c] = s
-    for r in range(6):
-        s = 0.0
-        for m in range(6):
-            s += B[m, r] * g[m]
-        ga[r] = s
-        for c in range(r + 1):
-            s = 0.0
-            for m in range(6):
-                s += B[m, r] * FB[m, c]
-            Ha[r, c] = s
-            Ha[c, r] = s
-    ga[j] = 0.0
-    for m in range(6):
-        Ha[j, m] = 0.0
-        Ha[m, j] = 0.0
-    Ha[j, j] = 1.0
-
-
-@kernel
-def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings,
-                    max_iter, stop, dec_tol, lam0):  # pragma: no cover - compiled
-    """Every profile probe in turn: the probes of :func:`sigma_points`, the iteration of :func:`_profile_numpy`.
-
-    Work arrays are allocated once per call (the probes run ~30 small iterations in all).
-    """
-    phi, V = _jacobi_eigh(0.5 * (fisher + fisher.T))
-    W = np.empty((6, 6))
-    for j in range(6):
-        W[:, j] = V[:, 5 - j] / np.sqrt(phi[5 - j])
-    R_out, t_out, f_out = np.empty((12, 3, 3)), np.empty((12, 3)), np.empty(12)
-    R, R_new, t, t_new = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3)
-    Jl, Jl_new, Jb = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 6))
-    g, g_new, F, F_new = np.empty(6), np.empty(6), np.empty((6, 6)), np.empty((6, 6))
-    B, FB, Ha, Ad = np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
-    ga, x, a, a_new = np.empty(6), np.empty(6), np.empty(6), np.empty(6)
-    for s in range(12):
-        a[:] = 0.0
-        a[s // 2] = k if s % 2 == 0 else -k
-        _pose_at(R_b, t_b, W, a, R, t, Jl)
-        f = evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
-        lam = lam0
-        for _ in range(max_iter):
-            if f - f_b < stop:
-                break
-            _whitened(W, Jl, g, F, s // 2, B, FB, ga, Ha)
-            if not _chol_solve(Ha, ga, x) or ga @ x < dec_tol:
-                break
-            Ad[:] = Ha
-            for m in range(6):
-                Ad[m, m] += lam * Ha[m, m]
-            if not _chol_solve(Ad, ga, x):
-                break
-            for m in range(6):
-                a_new[m] = a[m] - x[m]
-            _pose_at(R_b, t_b, W, a_new, R_new, t_new, Jl_new)
-            f_new = evaluate_full(R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g_new, F_new, Jb)
-            if f_new < f:
-                f = f_new
-                a, a_new, R, R_new, t, t_new = a_new, a, R_new, R, t_new, t
-                Jl, Jl_new, g, g_new, F, F_new = Jl_new, Jl, g_new, g, F_new, F
-                lam = max(lam * 0.1, 1e-9)
-            else:
-                lam *= 10.0
-        R_out[s], t_out[s], f_out[s] = R, t, f
-    return R_out, t_out, f_out
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) the probe kernel on a tiny problem; a no-op without numba."""
-    if not NUMBA:
-        return
-    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    _profile_kernel(np.eye(3), np.ones(3), 0.0, np.eye(6), float(LAPLACE_K), p, p, np.full(4, 2.0), p, np.ones(4),
-                    0.01, 0.0, 1.0, 0.09, True, 1, 0.0, _DEC_TOL, _LAM0)

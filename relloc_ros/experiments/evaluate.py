@@ -1,10 +1,10 @@
 """Offline evaluation: run the estimator core on a recorded bag, without DDS.
 
-``python -m relloc_ros.evaluate bags/s2`` (or ``ros2 run relloc_ros evaluate``)
+``python -m relloc_ros.experiments.evaluate bags/s2`` (or ``ros2 run relloc_ros evaluate``)
 reads the bag, feeds its ``range``, ``bearing``, ``uav1/twist`` and
 ``uav2/twist`` messages in log-time order to the same
-:class:`~relloc_ros.assembler.SampleAssembler` as the estimator node, solves each
-window with :func:`relloc_ros.pipeline.solve_window` like the node does, and
+:class:`~relloc_ros.io.assembler.SampleAssembler` as the estimator node, solves each
+window with :func:`relloc_ros.estimation.pipeline.solve_window` like the node does, and
 prints one line per window; where the bag has ``ground_truth``, the rotation and
 translation errors against the truth pose nearest in stamp to the window's last
 sample. ``--csv FILE`` writes the same rows.
@@ -38,12 +38,14 @@ from typing import Any
 
 import numpy as np
 
-from . import bagio, pipeline
-from .assembler import NS_PER_S, AssemblerConfig, AssemblerError, SampleAssembler, StampedWindow, config_from_params
-from .bagio import BagError, resolve_topic, stamp_ns_of
-from .geometry import matrix_from_quat, project_to_so3, rotation_angle_rad
-from .noise import NoiseModel
-from .scenario import Pose
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import matrix_from_quat, project_to_so3, rotation_angle_rad
+from relloc_ros.core.types import NS_PER_S, Pose
+from relloc_ros.estimation import pipeline
+from relloc_ros.io.assembler import AssemblerConfig, AssemblerError, SampleAssembler, StampedWindow, config_from_params
+from relloc_ros.io.bag_errors import BagError
+from relloc_ros.io.bag_reader import BagMessage, BagReader, read_config
+from relloc_ros.io.topics import CONFIG_KEY, CONFIG_TOPIC, INPUT_TOPICS, REQUIRED_INPUTS, resolve_topic, stamp_ns_of
 
 __all__ = ["EvalSettings", "WindowRow", "Evaluation", "EvaluateError", "evaluate_bag", "settings_from", "main"]
 
@@ -138,7 +140,7 @@ def settings_from(config: dict[str, Any], overrides: dict[str, Any], where: str 
         if name not in merged:
             flag = "--" + name.replace("_", "-")
             raise EvaluateError(
-                f"{where} carries no {name} (custom_data[{bagio.CONFIG_KEY!r}] or {bagio.CONFIG_TOPIC!r}); "
+                f"{where} carries no {name} (custom_data[{CONFIG_KEY!r}] or {CONFIG_TOPIC!r}); "
                 f"pass {flag} X Y Z"
             )
         merged[name] = _vec3(name, merged[name])
@@ -220,22 +222,22 @@ def _nearest(stamps: np.ndarray, stamp_ns: int) -> int:
     return min(cands, key=lambda j: abs(int(stamps[j]) - stamp_ns))
 
 
-def load_messages(path: str | Path, s: EvalSettings) -> tuple[list[bagio.BagMessage], dict[str, Any]]:
+def load_messages(path: str | Path, s: EvalSettings) -> tuple[list[BagMessage], dict[str, Any]]:
     """Read and decode every input and ground-truth message of the bag, and its run configuration.
 
     Raises:
         BagError: unreadable / corrupt bag, missing input topic, wrong type.
     """
     ns = s.namespace
-    with bagio.BagReader(path) as r:
-        required = list(bagio.REQUIRED_INPUTS) + (["bearing"] if s.need_bearing else [])
+    with BagReader(path) as r:
+        required = list(REQUIRED_INPUTS) + (["bearing"] if s.need_bearing else [])
         r.check_topics(required, ns)
-        wanted = [resolve_topic(t, ns) for t in (*bagio.INPUT_TOPICS, "ground_truth")]
+        wanted = [resolve_topic(t, ns) for t in (*INPUT_TOPICS, "ground_truth")]
         present = [t for t in wanted if t in r.topics]
-        return list(r.messages(present)), bagio.read_config(r, ns)
+        return list(r.messages(present)), read_config(r, ns)
 
 
-def evaluate_messages(messages: Sequence[bagio.BagMessage], s: EvalSettings) -> Evaluation:
+def evaluate_messages(messages: Sequence[BagMessage], s: EvalSettings) -> Evaluation:
     """Feed the messages to the assembler and solve every window (the estimator node's path, without DDS)."""
     ns = s.namespace
     t_range, t_bear, t_tw1, t_tw2, t_gt = (
@@ -308,9 +310,9 @@ def evaluate_bag(path: str | Path, overrides: dict[str, Any] | None = None) -> E
     """
     overrides = dict(overrides or {})
     ns = overrides.get("namespace") or "/"
-    with bagio.BagReader(path) as r:
-        r.check_topics(bagio.REQUIRED_INPUTS, ns)
-        config = bagio.read_config(r, ns)
+    with BagReader(path) as r:
+        r.check_topics(REQUIRED_INPUTS, ns)
+        config = read_config(r, ns)
     s = settings_from(config, overrides, where=f"bag {str(path)!r}")
     messages, _ = load_messages(path, s)
     return evaluate_messages(messages, s)
@@ -424,8 +426,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     overrides = {k: getattr(a, k, None) for k in keys}
     try:
         if a.ros_params:
-            with bagio.BagReader(a.bag) as r:
-                config = bagio.read_config(r, a.namespace)
+            with BagReader(a.bag) as r:
+                config = read_config(r, a.namespace)
             print(ros_params(settings_from(config, overrides, where=f"bag {str(a.bag)!r}")))
             return 0
         ev = evaluate_bag(a.bag, overrides)

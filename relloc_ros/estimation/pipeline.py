@@ -7,17 +7,17 @@ Steps of :func:`solve_window` (``refine=True``, the default):
 
 1. the method's convex answer (kept in ``sdr``): for ``sdr_toa``/``sdr_toa_raw`` the
    paper's SDP; for ``sdr_toa_aoa`` the paper's CWLS, first by the fast certified path
-   (:func:`relloc_ros.joint.fast_sdr`), the SDP only when the certificate fails;
-   for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.joint.joint_cwls`);
-2. maximum-likelihood refinement (:mod:`relloc_ros.refine`) from that answer;
+   (:func:`relloc_ros.estimation.joint.fast_sdr`), the SDP only when the certificate fails;
+   for ``joint_toa_aoa`` the joint CWLS (:func:`relloc_ros.estimation.joint.joint_cwls`);
+2. maximum-likelihood refinement (:mod:`relloc_ros.solvers.lm`) from that answer;
    unless a method with bearings got a certified convex answer, also from extra
    starts (rotation-grid starts; joint: also the linear AOA start) and from the
    mirror images of the first two starts in the tracks' planes, all refined in one batch;
 3. status: ``unobservable`` (length-scaled Fisher information rank < 6 or
    condition > ``COND_LIMIT``), ``ambiguous`` (a second distinct minimum within
    ``AMBIGUITY_NATS`` of the best, or valley evidence: a distinct point that close in NLL but
-   far outside the best minimum's covariance, see :func:`relloc_ros.ambiguity.search_candidates`),
-   else the Laplace check (:func:`relloc_ros.laplace.laplace_check`): the NLL is profile-probed
+   far outside the best minimum's covariance, see :func:`relloc_ros.estimation.ambiguity.search_candidates`),
+   else the Laplace check (:func:`relloc_ros.estimation.laplace.laplace_check`): the NLL is profile-probed
    at the 12 ``LAPLACE_K = 3`` sigma points of the CRLB along its eigenvectors, where the
    quadratic model predicts 4.5 nats, and for range-only likelihoods (TOA-only methods, or the
    bearings all gated out), if they pass, at the 12 ``LAPLACE_K_OUTER = 4`` sigma points (8 nats
@@ -39,7 +39,7 @@ Covariance convention (ROS ``PoseWithCovariance``): row-major 6 x 6 over
 left, ``R = exp([dtheta]x) R_hat``, so ``dtheta`` is about the axes of the
 global frame (``frame_id``). ``ok``: the CRLB at the estimate, or, when the 3-sigma Laplace ratio is
 below ``PROFILE_COV_GATE = 0.8`` (the profile clearly flatter than the Gaussian), the profile-likelihood
-covariance (:func:`relloc_ros.laplace.profile_covariance`: never smaller than the CRLB, larger along the
+covariance (:func:`relloc_ros.estimation.laplace.profile_covariance`: never smaller than the CRLB, larger along the
 curved flat valley; ``covariance_inflation`` is its largest variance factor). ``ambiguous``: the
 covariance of the mixture of the candidates (weights ``exp(-NLL)``) about the
 best one (after a failed Laplace check: of the best minimum and the flat probe
@@ -55,7 +55,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .ambiguity import (
+from relloc_ros.core.crlb import Crlb, left_jacobian
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import hat, so3_log
+from relloc_ros.core.types import Pose, Window, validate_window
+from relloc_ros.estimation.ambiguity import (
     AMBIGUITY_NATS,
     Candidates,
     Certificate,
@@ -65,7 +70,7 @@ from .ambiguity import (
     observability,
     search_candidates,
 )
-from .canonical import (
+from relloc_ros.estimation.canonical import (
     Frames,
     frames_of,
     left_cov_back,
@@ -76,15 +81,26 @@ from .canonical import (
     ros_cov_back_unscented,
     to_canonical,
 )
-from .crlb import Crlb, left_jacobian
-from .geometry import hat, so3_log
-from .joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
-from .laplace import LAPLACE_K, LAPLACE_K_OUTER, PROFILE_COV_GATE, LaplaceCheck, laplace_check, profile_covariance
-from .noise import NoiseModel
-from .refine import Likelihood, Refined
-from .robust import CLEANED_P, INCONSISTENT_P, OUTLIER_SIGMA, Consistency, OutlierFit, consistency, remove_outliers
-from .scenario import Pose, Window, validate_window
-from .sdr import METHODS, Estimate, estimate
+from relloc_ros.estimation.joint import JOINT_METHOD, fast_sdr, joint_cwls, linear_aoa_start
+from relloc_ros.estimation.laplace import (
+    LAPLACE_K,
+    LAPLACE_K_OUTER,
+    PROFILE_COV_GATE,
+    LaplaceCheck,
+    laplace_check,
+    profile_covariance,
+)
+from relloc_ros.estimation.robust import (
+    CLEANED_P,
+    INCONSISTENT_P,
+    OUTLIER_SIGMA,
+    Consistency,
+    OutlierFit,
+    consistency,
+    remove_outliers,
+)
+from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
+from relloc_ros.solvers.lm import Refined
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
@@ -124,15 +140,15 @@ class WindowResult:
         ambiguity_gap_nats: NLL of the second-best distinct minimum minus the best (inf if none).
         observability: rank / condition of the length-scaled Fisher information.
         laplace_ratio: smallest profile NLL rise at the 3-sigma probes over the Gaussian's 4.5 nats
-            (:func:`relloc_ros.laplace.laplace_check`; nan when the check did not run).
+            (:func:`relloc_ros.estimation.laplace.laplace_check`; nan when the check did not run).
         laplace_ratio_outer: the same at the 4-sigma probes over 8 nats (nan when that ring did not run:
             the check did not run or its 3-sigma ring failed).
         covariance_inflation: largest variance factor of the published covariance over the CRLB (``ok``
             only: 1 when ``cov_ros`` is the CRLB, > 1 when it is the profile-likelihood covariance of a window
-            whose 3-sigma ratio is below :data:`relloc_ros.laplace.PROFILE_COV_GATE`; nan for other statuses).
+            whose 3-sigma ratio is below :data:`relloc_ros.estimation.laplace.PROFILE_COV_GATE`; nan otherwise).
         consistency_chi2, consistency_dof: the residual chi-square of the answer and its dof
-            (:func:`relloc_ros.robust.consistency`; nan / 0 when not tested).
-        outliers_removed: ranges plus bearings left out by the robust pass (:mod:`relloc_ros.robust`).
+            (:func:`relloc_ros.estimation.robust.consistency`; nan / 0 when not tested).
+        outliers_removed: ranges plus bearings left out by the robust pass (:mod:`relloc_ros.estimation.robust`).
         range_outliers, bearing_outliers: their sample indices in the window (a range outlier leaves out its
             sample, bearing included; ``bearing_outliers`` lists samples that lost only their bearing).
         outlier_stamps_ns: stamps of the samples with an outlier (from ``stamps_ns``, else ``stamps_s``).
@@ -184,7 +200,7 @@ def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) ->
     """The :class:`Crlb` from the left-perturbation Fisher information at ``pose``.
 
     Whether the bound is finite is decided by ``observable`` (the length-scaled rank and
-    condition of :func:`relloc_ros.ambiguity.observability`), not by the raw matrix: in
+    condition of :func:`relloc_ros.estimation.ambiguity.observability`), not by the raw matrix: in
     metres and radians a far-away lever arm gives condition numbers above 1e10 for
     well-observed poses (s3, N = 50, windows late in the run), and a raw rank test made
     their status ``ok`` with an infinite covariance. ``rank`` / ``cond`` report the raw
@@ -386,7 +402,7 @@ def solve_window(
             the fast certified path is used with "tight" only).
         refine: run the ML refinement and the ambiguity search (the raw answer stays in ``sdr``).
         robust: test the refined answer's residuals and, when they are too large, solve again without the
-            outliers (:mod:`relloc_ros.robust`; needs ``refine``).
+            outliers (:mod:`relloc_ros.estimation.robust`; needs ``refine``).
         outlier_sigma: a sample this many standard deviations off is an outlier (the robust pass only).
 
     Raises:

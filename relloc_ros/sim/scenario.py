@@ -6,8 +6,7 @@ Frames: UAV 1's frame is the global frame (``p1_m``); UAV 2's positions
 UAV 2 expressed in UAV 2's local axes: ``u = R^T (R p2 + t - p1) / d``.
 
 Trajectories are flown at 5 Hz in a 100 m cube with speed <= 10 m/s. UAV 2's
-local frame is obtained from its global track through the truth pose.
-"""
+local frame is obtained from its global track through the truth pose."""
 
 from __future__ import annotations
 
@@ -16,13 +15,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .geometry import so3_exp, so3_log
-from .noise import NoiseModel
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Pose, Window
 
 __all__ = [
-    "WindowError",
-    "Pose",
-    "Window",
     "Scenario",
     "TRAJECTORIES",
     "DEFAULT_PHI_RAD",
@@ -32,83 +28,20 @@ __all__ = [
     "true_ranges",
     "true_bearings",
     "simulate",
-    "validate_window",
     "dead_reckon",
 ]
 
+
 RATE_HZ = 5.0
+
 DT_S = 1.0 / RATE_HZ
+
 DEFAULT_PHI_RAD = np.array([0.1, 0.2, 0.3])
+
 #: Default translation: None = UAV 2's global start, so its local track starts at
 #: its origin like an odometry frame (s1 (10, 55, 50), s2 (56.20, 16.99, 61.80),
 #: s3 (60.13, 56.09, 31.26), s4 (55.40, 58.41, 55) m).
 DEFAULT_T_M = None
-UNIT_TOL = 1e-6
-
-
-class WindowError(ValueError):
-    """A measurement window that cannot be estimated from (shape, NaN, range <= 0...)."""
-
-
-@dataclass(frozen=True)
-class Pose:
-    """Transform UAV 2 local -> global: ``p_global = R_m @ p_local + t_m``."""
-
-    R: np.ndarray
-    t_m: np.ndarray
-
-    @classmethod
-    def from_phi(cls, phi_rad: np.ndarray, t_m: np.ndarray) -> Pose:
-        """Pose from a rotation vector (rad) and a translation (m)."""
-        return cls(so3_exp(np.asarray(phi_rad, float)), np.asarray(t_m, float).copy())
-
-    @property
-    def phi_rad(self) -> np.ndarray:
-        """Rotation vector (rad) of ``R``."""
-        return so3_log(self.R)
-
-    def apply(self, p_local_m: np.ndarray) -> np.ndarray:
-        """Map local points ``(..., 3)`` to the global frame."""
-        return np.asarray(p_local_m) @ self.R.T + self.t_m
-
-    def inverse_apply(self, p_global_m: np.ndarray) -> np.ndarray:
-        """Map global points ``(..., 3)`` to UAV 2's local frame."""
-        return (np.asarray(p_global_m) - self.t_m) @ self.R
-
-
-@dataclass(frozen=True)
-class Window:
-    """N synchronous samples.
-
-    Attributes:
-        p1_m: (N, 3) UAV 1 positions, global frame (m).
-        p2_m: (N, 3) UAV 2 positions, UAV 2 local frame (m).
-        d_m: (N,) measured ranges (m).
-        u: (N, 3) measured unit bearings in UAV 2's local axes, or None (TOA only).
-        stamps_s: (N,) sample times (s), strictly increasing.
-    """
-
-    p1_m: np.ndarray
-    p2_m: np.ndarray
-    d_m: np.ndarray
-    u: np.ndarray | None = None
-    stamps_s: np.ndarray | None = None
-
-    @property
-    def n(self) -> int:
-        """Number of samples."""
-        return int(self.d_m.shape[0])
-
-    def head(self, n: int) -> Window:
-        """The first ``n`` samples."""
-        return Window(
-            self.p1_m[:n],
-            self.p2_m[:n],
-            self.d_m[:n],
-            None if self.u is None else self.u[:n],
-            None if self.stamps_s is None else self.stamps_s[:n],
-        )
-
 
 @dataclass(frozen=True)
 class Scenario:
@@ -142,18 +75,15 @@ class Scenario:
         sl = slice(start, stop)
         return replace(self, p1_m=self.p1_m[sl], p2_m=self.p2_m[sl], stamps_s=self.stamps_s[sl])
 
-
 def _velocities(p_m: np.ndarray, stamps_s: np.ndarray) -> np.ndarray:
     v = np.diff(p_m, axis=0) / np.diff(stamps_s)[:, None]
     return np.vstack([v, v[-1:]])
-
 
 def dead_reckon(p0_m: np.ndarray, v_mps: np.ndarray, stamps_s: np.ndarray) -> np.ndarray:
     """Positions ``p_{n+1} = p_n + v_n (s_{n+1} - s_n)`` from ``p0_m``; (N, 3)."""
     dt = np.diff(np.asarray(stamps_s, float))
     steps = np.asarray(v_mps, float)[:-1] * dt[:, None]
     return np.vstack([p0_m, p0_m + np.cumsum(steps, axis=0)])
-
 
 # ---------------------------------------------------------------- trajectories
 # Each function maps times (s) to (UAV 1 global, UAV 2 global) tracks (m).
@@ -163,14 +93,12 @@ def dead_reckon(p0_m: np.ndarray, v_mps: np.ndarray, stamps_s: np.ndarray) -> np
 def _weave(ts: np.ndarray, amp_m: tuple, omega_radps: tuple, phase_rad: tuple) -> np.ndarray:
     return np.stack([a * np.sin(w * ts + p) for a, w, p in zip(amp_m, omega_radps, phase_rad, strict=True)], 1)
 
-
 def _s1(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Parallel straight tracks, same velocity, same altitude: degenerate by nature."""
     v = np.array([8.0, 2.0, 0.0])
     p1 = np.array([10.0, 30.0, 50.0]) + ts[:, None] * v
     p2 = np.array([10.0, 55.0, 50.0]) + ts[:, None] * v
     return p1, p2
-
 
 def _s2(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Intersecting paths: UAV 1 flies east, UAV 2 north, crossing in plan view 15 m apart in height."""
@@ -179,7 +107,6 @@ def _s2(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p1 = p1 + _weave(ts, (2.0, 2.5, 3.0), (1.9, 1.3, 1.6), (0.0, 1.0, 2.0))
     p2 = p2 + _weave(ts, (2.5, 2.0, 3.0), (1.4, 2.1, 1.1), (0.5, 1.5, 2.5))
     return p1, p2
-
 
 def _s3(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Climbing spirals: two helices about axes 27 m apart, different radii, turn and climb rates."""
@@ -190,14 +117,12 @@ def _s3(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
     return p1, p2
 
-
 def _s4(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Circles in opposite directions about one vertical axis, in planes 10 m apart (TOA-only mirror)."""
     w1, w2 = 0.6, -0.8
     p1 = np.stack([50 + 15 * np.cos(w1 * ts), 50 + 15 * np.sin(w1 * ts), np.full_like(ts, 45.0)], 1)
     p2 = np.stack([50 + 10 * np.cos(w2 * ts + 1.0), 50 + 10 * np.sin(w2 * ts + 1.0), np.full_like(ts, 55.0)], 1)
     return p1, p2
-
 
 TRAJECTORIES: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]] = {
     "s1": _s1,
@@ -210,7 +135,6 @@ _DEGENERATE = {
     "s1": "unobservable: constant relative position, constant ranges (singular Fisher information)",
     "s4": "TOA-only mirror ambiguity: each track is planar; the pose reflected in UAV 1's plane gives the same ranges",
 }
-
 
 def make_scenario(
     name: str = "s2",
@@ -238,18 +162,15 @@ def make_scenario(
     fn = TRAJECTORIES[name]
     return Scenario(name, pose, p1, pose.inverse_apply(p2g), ts, (fn.__doc__ or "").strip(), _DEGENERATE.get(name, ""))
 
-
 # ------------------------------------------------------------- measurements
 def true_ranges(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray) -> np.ndarray:
     """Noise-free ranges ``|R p2 + t - p1|`` (m)."""
     return np.linalg.norm(pose.apply(p2_m) - p1_m, axis=1)
 
-
 def true_bearings(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray) -> np.ndarray:
     """Noise-free bearings ``R^T (R p2 + t - p1) / d`` in UAV 2's axes, (N, 3)."""
     rel = (pose.apply(p2_m) - p1_m) @ pose.R
     return rel / np.linalg.norm(rel, axis=1, keepdims=True)
-
 
 def _rotate_each(dq_rad: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Apply ``exp([dq_n]x)`` to ``u_n`` for each row (Rodrigues)."""
@@ -258,7 +179,6 @@ def _rotate_each(dq_rad: np.ndarray, u: np.ndarray) -> np.ndarray:
     cross = np.cross(axis, u)
     dot = np.sum(axis * u, axis=1, keepdims=True)
     return u * np.cos(ang) + cross * np.sin(ang) + axis * dot * (1 - np.cos(ang))
-
 
 def simulate(
     scenario: Scenario,
@@ -287,41 +207,3 @@ def simulate(
         dq = rng.standard_normal((n, 3)) * noise.bearing_std_rad(d0)[:, None]
         u = _rotate_each(dq, u0)
     return Window(p1.copy(), p2.copy(), d, u, scenario.stamps_s[:n].copy())
-
-
-def validate_window(w: Window, min_samples: int = 6, need_bearings: bool = False) -> None:
-    """Raise :class:`WindowError` naming the first problem of ``w``."""
-    d = np.asarray(w.d_m)
-    if d.ndim != 1:
-        raise WindowError(f"d_m must be 1-D, got shape {d.shape}")
-    n = d.shape[0]
-    if n < min_samples:
-        raise WindowError(f"too few samples: {n} < {min_samples}")
-    for name, arr in (("p1_m", w.p1_m), ("p2_m", w.p2_m)):
-        a = np.asarray(arr)
-        if a.shape != (n, 3):
-            raise WindowError(f"{name} must have shape ({n}, 3), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise WindowError(f"{name} contains NaN or inf")
-    if not np.all(np.isfinite(d)):
-        raise WindowError("d_m contains NaN or inf")
-    if np.any(d <= 0):
-        raise WindowError(f"ranges must be > 0 m; got min {d.min():.6g} m")
-    if need_bearings and w.u is None:
-        raise WindowError("this method needs bearings u, got None")
-    if w.u is not None:
-        u = np.asarray(w.u)
-        if u.shape != (n, 3):
-            raise WindowError(f"u must have shape ({n}, 3), got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            raise WindowError("u contains NaN or inf")
-        err = np.abs(np.linalg.norm(u, axis=1) - 1.0)
-        if np.any(err > 1e-3):
-            raise WindowError(f"bearings must be unit vectors; worst | |u| - 1 | = {err.max():.3g}")
-    if w.stamps_s is not None:
-        s = np.asarray(w.stamps_s)
-        if s.shape != (n,) or not np.all(np.isfinite(s)):
-            raise WindowError(f"stamps_s must be {n} finite values")
-        if np.any(np.diff(s) <= 0):
-            raise WindowError("stamps_s must be strictly increasing (duplicate or out-of-order stamp)")
-

@@ -30,13 +30,21 @@ from pathlib import Path
 
 import numpy as np
 
-from .crlb import crlb
-from .geometry import hat
-from .montecarlo import Cell, CellResult, MonteCarlo, MonteCarloError, available_methods, check_methods, uses_bearings
-from .noise import NoiseModel
-from .scenario import TRAJECTORIES, make_scenario
-from .sdr import METHODS as SDR_METHODS
-from .sdr import SOLVERS
+from relloc_ros.core.crlb import crlb
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import hat
+from relloc_ros.estimation.sdr import METHODS as SDR_METHODS
+from relloc_ros.estimation.sdr import SOLVERS
+from relloc_ros.experiments.montecarlo import (
+    Cell,
+    CellResult,
+    MonteCarlo,
+    MonteCarloError,
+    available_methods,
+    check_methods,
+    uses_bearings,
+)
+from relloc_ros.sim.scenario import TRAJECTORIES, make_scenario
 
 __all__ = [
     "ExperimentError",

@@ -1,7 +1,7 @@
 """Joint TOA+AOA: squared-range rows beside the angular part of the AOA rows, each noise counted once.
 
 Lifted ``y = [vec R; t; s = R^T t; tau = |t|^2; 1]`` (17, the TOA lifting of
-``relloc_ros.sdr``). Per sample:
+``relloc_ros.estimation.sdr``). Per sample:
 
 * the squared-range row of SDR-TOA, ``a_n^T y = d_n^2 - |p1_n|^2 - |p2_n|^2``,
   residual ``-2 d_n dd_n`` (variance ``4 d^2 s_d^2``): it carries the range noise;
@@ -13,7 +13,7 @@ Lifted ``y = [vec R; t; s = R^T t; tau = |t|^2; 1]`` (17, the TOA lifting of
 The constrained weighted least squares (CWLS) is solved by a fast certifiable
 path: a linear start (unconstrained least squares of the AOA rows, projected
 onto SO(3)), Gauss-Newton on the CWLS cost over SO(3) x R^3, and the Lagrangian
-dual certificate (:func:`relloc_ros.ambiguity.dual_certificate`); only when the
+dual certificate (:func:`relloc_ros.estimation.ambiguity.dual_certificate`); only when the
 certificate fails is the 17 x 17 SDP solved (``sdr.toa_structure``). Weights
 use the measured ranges (one pass); bearings noisier than
 ``refine.BEARING_STD_LIMIT_RAD`` are left out, as in the likelihood. The result then goes to the ML refinement.
@@ -27,19 +27,19 @@ from functools import cache
 
 import numpy as np
 
-from . import fastlm, kernels
-from .ambiguity import (
+from relloc_ros import kernels
+from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import hat_batch, hat_rows, project_to_so3, so3_log
+from relloc_ros.core.types import Window, validate_window
+from relloc_ros.estimation.ambiguity import (
     Certificate,
     certify,
     rotation_constraint_matrices,
     stack_constraints,
     toa_lifting_constraint_matrices,
 )
-from .geometry import hat_batch, project_to_so3, so3_log
-from .noise import NoiseModel
-from .refine import BEARING_STD_LIMIT_RAD, exp_left, hat_rows
-from .scenario import Window, validate_window
-from .sdr import (
+from relloc_ros.estimation.sdr import (
     Estimate,
     ScaledWindow,
     aoa_rows,
@@ -52,6 +52,8 @@ from .sdr import (
     toa_structure,
     toa_weights,
 )
+from relloc_ros.kernels.polish import polish_cwls
+from relloc_ros.solvers.lm import exp_left
 
 __all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "FastSdr", "fast_sdr", "JOINT_METHOD"]
 
@@ -138,7 +140,7 @@ def _angular_rows(p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def _problem(w: Window, noise: NoiseModel) -> _Problem:
-    """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.sdr.scale_window`."""
+    """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.estimation.sdr.scale_window`."""
     sc = scale_window(w)
     p1, p2, d, L_m = sc.p1, sc.p2, sc.d, sc.length_m
     u = np.asarray(w.u, float)
@@ -207,13 +209,13 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
 
     Stops when the step is below 1e-10 (rad / scaled length): the first-order
     conditions then hold to the precision the certificate needs. Sizes 17 and 10 run the
-    compiled twin :func:`relloc_ros.fastlm.polish_cwls` when numba is installed (equal to
+    compiled twin :func:`relloc_ros.kernels.polish.polish_cwls` when numba is installed (equal to
     rounding: ~1e-8 in the pose; 0.14 vs 2.6 ms for size 17, 35 vs 350 us for size 10, means
     over s2-s4 windows), else :func:`_polish_numpy`.
     """
     if prob.size in (17, 10) and kernels.use_compiled():
         c = np.ascontiguousarray
-        R_c, t_c, cost = fastlm.polish_cwls(c(prob.D, dtype=float), c(R, dtype=float), c(t, dtype=float),
+        R_c, t_c, cost = polish_cwls(c(prob.D, dtype=float), c(R, dtype=float), c(t, dtype=float),
                                             prob.size, iters)
         return R_c, t_c, float(cost)
     return _polish_numpy(prob, R, t, iters)

@@ -26,12 +26,13 @@ from functools import cache
 
 import numpy as np
 
-from . import fastlm, kernels
-from .geometry import exp_left, hat_batch, project_to_so3, so3_log
-from .ipm import DenseSdp
-from .noise import NoiseModel
-from .scenario import Window, validate_window
-from .sdp import Monomials, SdpError, SdpSolution, SdpStructure
+from relloc_ros import kernels
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import exp_left, hat_batch, project_to_so3, so3_log
+from relloc_ros.core.types import Window, validate_window
+from relloc_ros.kernels.polish import polish_toa_gn
+from relloc_ros.solvers.ipm import DenseSdp
+from relloc_ros.solvers.sdp import Monomials, SdpError, SdpSolution, SdpStructure
 
 __all__ = [
     "Estimate",
@@ -173,8 +174,8 @@ def _check_solver(solver: str) -> None:
 def toa_structure(kind: str = "tight", solver: str = "dense") -> DenseSdp | SdpStructure:
     """The cached 17 x 17 TOA SDP for a constraint set.
 
-    ``solver="dense"``: :class:`relloc_ros.ipm.DenseSdp` (5-6x faster than Clarabel on this
-    problem, ``benchmarks/bench_ipm.py``); ``"clarabel"``: :class:`relloc_ros.sdp.SdpStructure`.
+    ``solver="dense"``: :class:`relloc_ros.solvers.ipm.DenseSdp` (5-6x faster than Clarabel on this
+    problem, ``benchmarks/bench_ipm.py``); ``"clarabel"``: :class:`relloc_ros.solvers.sdp.SdpStructure`.
     """
     _check_kind(kind)
     _check_solver(solver)
@@ -337,13 +338,13 @@ def polish_toa(
     """Local minimum of the CWLS cost ``sum w (a^T y(R, t) - b)^2`` near ``(R, t)`` (scaled units).
 
     ``A`` (N, 16), ``b`` (N,): the lifted rows of :func:`toa_rows`; ``weights`` (N,). Runs the
-    compiled twin :func:`relloc_ros.fastlm.polish_toa_gn` when numba is installed (same
+    compiled twin :func:`relloc_ros.kernels.polish.polish_toa_gn` when numba is installed (same
     iteration, equal to rounding; ~10x faster), else (or when it reports a non-finite input or
     a singular step) the numpy reference :func:`_polish_toa_numpy`.
     """
     sw = np.sqrt(weights)
     if kernels.use_compiled():
-        R_c, t_c, ok = fastlm.polish_toa_gn(
+        R_c, t_c, ok = polish_toa_gn(
             np.ascontiguousarray(A, float), np.ascontiguousarray(b, float), np.ascontiguousarray(sw, float),
             np.ascontiguousarray(R, float), np.ascontiguousarray(t, float), POLISH_ITER)
         if ok:
@@ -399,7 +400,7 @@ def solve_sdp(
     """Solve one SDP of ``structure_of(kind, solver)``; if the dense solver fails, solve it with Clarabel.
 
     ``structure_of`` is :func:`toa_structure` or :func:`aoa_structure`. The dense solver raises
-    :class:`relloc_ros.sdp.SdpError` when its iterates stall (degenerate windows); the answer then
+    :class:`relloc_ros.solvers.sdp.SdpError` when its iterates stall (degenerate windows); the answer then
     comes from Clarabel and its ``status`` says so (``"<status> (clarabel fallback)"``).
     """
     try:
@@ -522,7 +523,7 @@ def estimate(
 ) -> Estimate:
     """Dispatch by method name (one of :data:`METHODS`); see the functions for the options.
 
-    ``solver``: the SDP back end, "dense" (:class:`relloc_ros.ipm.DenseSdp`) or "clarabel".
+    ``solver``: the SDP back end, "dense" (:class:`relloc_ros.solvers.ipm.DenseSdp`) or "clarabel".
     """
     if method == "sdr_toa_raw":
         return sdr_toa_raw(w, constraints, cached, polish, solver)

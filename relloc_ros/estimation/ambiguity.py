@@ -10,7 +10,7 @@
   are the SDR / CWLS answer, the best points of a rotation grid (the
   translation solved linearly for each rotation), and the mirror images of
   the best pose in the planes fitted to the tracks (the s4 TOA mirror). Each
-  start is refined (:func:`relloc_ros.refine.refine`); when the second-best
+  start is refined (:func:`relloc_ros.solvers.lm.refine`); when the second-best
   distinct minimum is within :data:`AMBIGUITY_NATS` of the best NLL (a
   likelihood ratio below ``exp(AMBIGUITY_NATS)``) the window is ``ambiguous``.
 * Certificate: for a quadratic program ``min y^T D y`` s.t. ``y^T C_k y = c_k``
@@ -28,11 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import fastlm, kernels
-from .geometry import so3_log
-from .refine import Likelihood, Refined, refine, refine_batch
-from .scenario import Pose
-from .sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
+from relloc_ros import kernels
+from relloc_ros.core.likelihood import Likelihood
+from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.types import Pose
+from relloc_ros.estimation.sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
+from relloc_ros.kernels.grid import diverse_picks, grid_range_cost
+from relloc_ros.solvers.lm import Refined, refine, refine_batch
 
 __all__ = [
     "COND_LIMIT",
@@ -128,7 +130,7 @@ def _monomial_matrix(n: int, terms: dict[tuple[int, int], float]) -> np.ndarray:
 
 
 def rotation_constraint_matrices(n: int, one: int) -> tuple[list[np.ndarray], list[float]]:
-    """The tight rotation constraints of :mod:`relloc_ros.sdr` as symmetric ``n x n`` matrices and right sides."""
+    """The tight rotation constraints of :mod:`relloc_ros.estimation.sdr`: symmetric ``n x n`` matrices, right sides."""
     cons = rotation_constraints(one, "tight")
     return [_monomial_matrix(n, terms) for terms, _ in cons], [float(rhs) for _, rhs in cons]
 
@@ -278,7 +280,7 @@ def grid_starts_toa(lik: Likelihood, k: int = 512, top: int = 4) -> list[Pose]:
     p1, p2 = lik.p1 - c1, lik.p2 - c2  # centred; T = t + R c2 - c1 is then the unknown
     T, ts = _grid_translations(Rs, p1, p2, d, 1.0 / (4.0 * d**2 * var), c1, c2)
     if not lik.with_bearings and kernels.use_compiled():
-        cost = fastlm.grid_range_cost(Rs, T, p1, p2, d, np.ascontiguousarray(var))
+        cost = grid_range_cost(Rs, T, p1, p2, d, np.ascontiguousarray(var))
     else:
         cost = _grid_cost(lik, Rs, T, p1, p2, var)
     return [Pose(Rs[i], ts[i]) for i in _diverse(Rs, np.argsort(cost), top, 0.5)]
@@ -355,11 +357,11 @@ def _grid_normal_equations(
 def _diverse(Rs: np.ndarray, order: np.ndarray, top: int, min_angle_rad: float) -> list[int]:
     """Greedy pick along ``order`` of up to ``top`` rotations pairwise more than ``min_angle_rad`` apart.
 
-    Compiled (:func:`relloc_ros.fastlm.diverse_picks`, the same picks) when numba is installed.
+    Compiled (:func:`relloc_ros.kernels.grid.diverse_picks`, the same picks) when numba is installed.
     """
     cos_limit = 1.0 + 2.0 * np.cos(min_angle_rad)  # angle > limit  <=>  trace(Ra^T Rb) < 1 + 2 cos(limit)
     if kernels.use_compiled():
-        picks = fastlm.diverse_picks(np.ascontiguousarray(Rs, float), np.ascontiguousarray(order, np.int64), int(top),
+        picks = diverse_picks(np.ascontiguousarray(Rs, float), np.ascontiguousarray(order, np.int64), int(top),
                                      float(cos_limit))
         return [int(i) for i in picks]
     return _diverse_numpy(Rs, order, top, cos_limit)

@@ -1,6 +1,6 @@
 """A dense primal-dual interior-point solver for small SDPs ``min tr(D X) s.t. tr(C_k X) = c_k, X >= 0``.
 
-Alternative to :class:`relloc_ros.sdp.SdpStructure` (same ``solve`` interface) for the lifted
+Alternative to :class:`relloc_ros.solvers.sdp.SdpStructure` (same ``solve`` interface) for the lifted
 pose problems: ``n`` <= ~20 and a few dozen constraints, where Clarabel's sparse KKT system over
 the ``n (n + 1) / 2`` matrix entries costs more than the whole dense method.
 
@@ -26,7 +26,7 @@ all cases tried and 1e-11 in most. Below that, and on degenerate windows (s1, s4
 % of the cases (Clarabel: likewise), the iterates stall and the last positive definite iterate is
 returned as "AlmostSolved" if within :data:`ALMOST_TOL`.
 
-Speed: with numba the iterations run in the compiled twin :func:`relloc_ros.fastipm.ipm_loop`
+Speed: with numba the iterations run in the compiled twin :func:`relloc_ros.kernels.ipm.ipm_loop`
 (when :func:`relloc_ros.kernels.use_compiled` says so); the numpy loop below stays the reference
 and the path without numba.
 
@@ -40,8 +40,9 @@ import time
 import numpy as np
 from scipy.linalg import lapack
 
-from . import fastipm, kernels
-from .sdp import Monomials, SdpError, SdpSolution
+from relloc_ros import kernels
+from relloc_ros.kernels import ipm as ipm_kernel
+from relloc_ros.solvers.sdp import Monomials, SdpError, SdpSolution
 
 __all__ = ["DenseSdp", "constraint_matrices", "reduce_constraints", "MAX_ITER", "ALMOST_TOL"]
 
@@ -128,13 +129,13 @@ class DenseSdp:
 
     Args:
         n: matrix size.
-        constraints: equality constraints as :data:`relloc_ros.sdp.Monomials`.
+        constraints: equality constraints as :data:`relloc_ros.solvers.sdp.Monomials`.
         tol: default relative tolerance on primal infeasibility, dual infeasibility and gap.
         start: starting point ``X = Z = start * I``, ``y = 0`` (``D`` is scaled to max |D| = 1).
         step_fraction: fraction of the step to the PSD boundary.
             The defaults (0.5, 0.95) are the fastest on the 17 x 17 TOA SDP; the 10 x 10 TOA-AOA
             SDP needs fewer iterations with (1.0, 0.98).
-        compiled: True: the iterations in the numba kernel :func:`relloc_ros.fastipm.ipm_loop` (numba needed);
+        compiled: True: the iterations in the numba kernel :func:`relloc_ros.kernels.ipm.ipm_loop` (numba needed);
             False: the numpy loop; None (default): as :func:`relloc_ros.kernels.use_compiled` says at each solve.
 
     Attributes:
@@ -194,7 +195,7 @@ class DenseSdp:
         Args:
             D: ``n x n`` cost.
             cached: ignored (everything data-independent is built in ``__init__``, nothing
-                data-dependent is kept); accepted for :class:`relloc_ros.sdp.SdpStructure` compatibility.
+                data-dependent is kept); accepted for :class:`relloc_ros.solvers.sdp.SdpStructure` compatibility.
             tol: relative tolerance (default: the instance's) on primal infeasibility
                 ``|A(X) - b| / (1 + |b|)``, dual infeasibility ``|D - A^T y - Z|_F / (1 + |D|_F)``
                 and the gaps ``|tr(DX) - b^T y|`` and ``tr(XZ)`` over ``1 + |tr(DX)| + |b^T y|``,
@@ -202,13 +203,13 @@ class DenseSdp:
             precise: ignored (no iterative refinement here); accepted for compatibility.
 
         Returns:
-            :class:`relloc_ros.sdp.SdpSolution`: ``X`` (n x n); ``status`` "Solved" or
+            :class:`relloc_ros.solvers.sdp.SdpSolution`: ``X`` (n x n); ``status`` "Solved" or
             "AlmostSolved" (stalled within :data:`ALMOST_TOL`); ``solve_time_s`` the time of the
             iterations; ``iterations``; ``cost = tr(D X)`` in the caller's scale; ``dual_eq`` the
             multipliers ``lambda`` of the given constraints in the caller's scale with
             ``D - sum_k lambda_k C_k = Z >= 0`` and ``cost ~ sum_k lambda_k c_k`` (minimum norm
             when the constraints are dependent). Note the convention differs from
-            :class:`~relloc_ros.sdp.SdpStructure`, whose Clarabel ``dual_eq`` is
+            :class:`~relloc_ros.solvers.sdp.SdpStructure`, whose Clarabel ``dual_eq`` is
             ``-lambda / max|D|`` (up to the choice among dependent constraints).
 
         Raises:
@@ -248,14 +249,14 @@ class DenseSdp:
         )
 
     def _ipm_compiled(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
-        """:meth:`_ipm` through the compiled kernel :func:`relloc_ros.fastipm.ipm_loop` (same algorithm)."""
-        code, X, y, it, gX, gZ, gy, g_it = fastipm.ipm_loop(
+        """:meth:`_ipm` through the compiled kernel :func:`relloc_ros.kernels.ipm.ipm_loop` (same algorithm)."""
+        code, X, y, it, gX, gZ, gy, g_it = ipm_kernel.ipm_loop(
             np.ascontiguousarray(Dn), self._A, self._At, self._Q2, self._Qh, self._b, tol, self._start,
             self._fraction, MAX_ITER, SIGMA_START, SIGMA_MIN, SIGMA_MAX, DIVERGED, REFINE_GAP, REFINE_FRACTION,
             STUCK_ITERS, self._abstol, *self._lwork)
-        if code == fastipm.SOLVED:
+        if code == ipm_kernel.SOLVED:
             return X, y, it, "Solved"
-        return self._stalled(Dn, (gX, gZ, gy, g_it), tol, fastipm.REASONS[code])
+        return self._stalled(Dn, (gX, gZ, gy, g_it), tol, ipm_kernel.REASONS[code])
 
     def _ipm(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
         """Iterate from ``X = Z = start I``, ``y = 0``; returns ``(X, y, iterations, status)``.

@@ -1,6 +1,6 @@
 """The window's own frames: both tracks centred and turned to axes fixed by the tracks' shapes.
 
-:func:`relloc_ros.pipeline.solve_window` solves every window in these frames and maps the answer back,
+:func:`relloc_ros.estimation.pipeline.solve_window` solves every window in these frames and maps the answer back,
 so its result does not depend on where either odometry origin sits or how its axes are turned (moved by
 1e6 m or rotated: the same status, and the same pose expressed in the moved frames to ~1e-15 relative;
 docs/robustness.md).
@@ -24,13 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import hat, so3_log_batch
-from .scenario import Pose, Window
+from relloc_ros.core.so3 import hat, so3_log_batch
+from relloc_ros.core.types import Pose, Window
 
 
 def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
     """Rodrigues of the rows (K, 3) -> (K, 3, 3) (the refinement's batch exponential)."""
-    from .refine import exp_left_batch as batch
+    from relloc_ros.core.so3 import exp_left_batch as batch
 
     return batch(w_rad)
 
@@ -111,7 +111,7 @@ def ros_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
 
 
 def _jacobian_left(R: np.ndarray, f: Frames) -> np.ndarray:
-    """d(dtheta, t) / d(dtheta_c, t_c) (the left-perturbation order of :mod:`relloc_ros.crlb`)."""
+    """d(dtheta, t) / d(dtheta_c, t_c) (the left-perturbation order of :mod:`relloc_ros.core.crlb`)."""
     J = np.zeros((6, 6))
     J[:3, :3] = f.A1.T
     J[3:, :3] = hat(R @ f.m2_m) @ f.A1.T

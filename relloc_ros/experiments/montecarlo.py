@@ -12,7 +12,7 @@ the data-generating part of the cell (trajectory, noise level, mu, d_ref, N).
 Results therefore do not depend on the number of jobs, the chunking or the
 order of execution, and all methods of a noise setting see the same noisy
 windows (common random numbers). ``eta`` is left out of ``cell_id`` on purpose:
-the range draws come first in :func:`relloc_ros.scenario.simulate`, so TOA-only
+the range draws come first in :func:`relloc_ros.sim.scenario.simulate`, so TOA-only
 methods see identical ranges for every ``eta`` and a TOA cell is shared by all
 ``eta`` values (its cache key drops ``eta`` too).
 
@@ -48,11 +48,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import rotation_angle_rad, so3_log
-from .noise import NoiseModel
-from .scenario import Scenario, Window, make_scenario, simulate
-from .sdr import METHODS as SDR_METHODS
-from .sdr import SOLVERS, estimate
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import rotation_angle_rad, so3_log
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.sdr import METHODS as SDR_METHODS
+from relloc_ros.estimation.sdr import SOLVERS, estimate
+from relloc_ros.sim.scenario import Scenario, make_scenario, simulate
 
 __all__ = [
     "CODE_VERSION",
@@ -99,7 +100,7 @@ def _sdr_method(method: str, constraints: str, polish: bool, solver: str, w: Win
 
 
 def _pipeline_method(method: str, constraints: str, w: Window, noise: NoiseModel):
-    from .pipeline import solve_window
+    from relloc_ros.estimation.pipeline import solve_window
 
     r = solve_window(method, w, noise, constraints=constraints)
     return r.pose.R, r.pose.t_m
@@ -107,7 +108,7 @@ def _pipeline_method(method: str, constraints: str, w: Window, noise: NoiseModel
 
 def _pipeline_methods() -> tuple[str, ...]:
     try:
-        from .pipeline import PIPELINE_METHODS
+        from relloc_ros.estimation.pipeline import PIPELINE_METHODS
     except ImportError:  # pragma: no cover - the pipeline is part of the core
         return ()
     return tuple(m for m in PIPELINE_METHODS if m not in SDR_METHODS)
@@ -118,7 +119,7 @@ def method_registry(variant: str = "ours", solver: str = "dense") -> dict[str, M
 
     ``variant="ours"`` is the tight constraint set with Gauss-Newton polish;
     ``"paper"`` the paper's constraints without polish (extra pipeline methods get the paper's constraints).
-    ``solver``: the SDP back end of the SDR methods (:data:`relloc_ros.sdr.SOLVERS`: "dense", the
+    ``solver``: the SDP back end of the SDR methods (:data:`relloc_ros.estimation.sdr.SOLVERS`: "dense", the
     package's interior-point solver, or "clarabel", the reference); the pipeline methods use the default.
 
     Raises:

@@ -1,0 +1,1 @@
+"""Trajectories and the simulation of noisy measurement windows."""
