@@ -43,6 +43,7 @@ EXTRAS = {
     ],
     "test": [
         "pytest>=8,<10",
+        "hypothesis>=6.100,<7",
         "ruff>=0.17,<0.18",
         "colcon-core>=0.21,<0.22",
         "colcon-ros>=0.5,<0.6",

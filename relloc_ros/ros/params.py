@@ -53,8 +53,17 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               in_range(0.0, 10.0)),
     ParamSpec("match_timeout_s", 0.0, "if > 0: give up on a range's twists / bearing once a range this much newer "
               "(stamp time) arrived; 0 = off (safe for fast bag replay)", in_range(0.0, 3600.0)),
-    ParamSpec("max_waiting_ranges", 200, "ranges that may wait for their twists / bearing; beyond, the oldest is "
-              "decided with what has arrived", int_at_least(1)),
+    ParamSpec("max_waiting_ranges", 10_000, "ranges that may wait for their twists / bearing (a memory bound for a "
+              "silent stream); beyond, the oldest is decided with what has arrived", int_at_least(1)),
+    ParamSpec("max_speed_mps", 100.0, "a twist faster than this (m/s) is rejected as implausible",
+              in_range(0.0, lo_open=True)),
+    ParamSpec("max_accel_mps2", 100.0, "a twist whose velocity changes faster than this (m/s^2) from the previous "
+              "one is rejected as implausible", in_range(0.0, lo_open=True)),
+    ParamSpec("max_twist_gap_s", 1.0, "a twist gap beyond this (s) breaks the dead-reckoned track (no window spans "
+              "it); a stamp this far behind its stream's last one is a clock reset",
+              in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("max_stamp_lead_s", 300.0, "a stamp this far (s) ahead of every other stream is rejected unless the "
+              "next one of its stream confirms it", in_range(0.0, 1e9, lo_open=True)),
     ParamSpec("bearing_unit_tolerance", 1e-3, "max | |u| - 1 | of an accepted bearing",
               in_range(0.0, 0.5, lo_open=True)),
     ParamSpec("bearing_frame", "", "required bearing header.frame_id (UAV 2's frame); empty = any",
@@ -63,6 +72,10 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("constraints", "tight", "SDP constraint set: tight (redundant, default) or paper",
               one_of(("tight", "paper")), read_only=False),
     ParamSpec("refine", True, "maximum-likelihood refinement of the SDR answer", is_bool, read_only=False),
+    ParamSpec("robust", True, "residual chi-square test of each answer; when it fails, solve again without the "
+              "outliers (relloc_ros.estimation.robust; needs refine)", is_bool, read_only=False),
+    ParamSpec("outlier_sigma", 4.0, "a range or bearing this many standard deviations off is an outlier",
+              in_range(2.0, 100.0), read_only=False),
     ParamSpec("qos_reliability", "best_effort",
               "input QoS reliability: best_effort (default: receives from reliable and best-effort publishers), "
               "reliable (lossless replay of a bag at full speed, with keep_all or a deep history), best_available",
@@ -81,7 +94,7 @@ def diagnostic_level(status: str, message: str, new_rej: int, new_drop: int, new
     """ERROR: solver failure or exception; WARN: pose withheld, or new rejections / drops; else OK."""
     if status in ("error", "failed") or new_err:
         return DiagnosticStatus.ERROR, f"{status}: {message}"
-    if status in ("unobservable", "ambiguous"):
+    if status in ("unobservable", "ambiguous", "inconsistent"):
         return DiagnosticStatus.WARN, f"{status}: {message} (pose not published)"
     notes = []
     if new_rej:
