@@ -34,8 +34,18 @@
     # if > 0: give up on a range's twists / bearing once a range this much newer (stamp time) arrived; 0 = off (safe
     #   for fast bag replay)
     match_timeout_s: 0.0
-    # ranges that may wait for their twists / bearing; beyond, the oldest is decided with what has arrived
-    max_waiting_ranges: 200
+    # ranges that may wait for their twists / bearing (a memory bound for a silent stream); beyond, the oldest is
+    #   decided with what has arrived
+    max_waiting_ranges: 10000
+    # a twist faster than this (m/s) is rejected as implausible
+    max_speed_mps: 100.0
+    # a twist whose velocity changes faster than this (m/s^2) from the previous one is rejected as implausible
+    max_accel_mps2: 100.0
+    # a twist gap beyond this (s) breaks the dead-reckoned track (no window spans it); a stamp this far behind its
+    #   stream's last one is a clock reset
+    max_twist_gap_s: 1.0
+    # a stamp this far (s) ahead of every other stream is rejected unless the next one of its stream confirms it
+    max_stamp_lead_s: 300.0
     # max | |u| - 1 | of an accepted bearing
     bearing_unit_tolerance: 0.001
     # required bearing header.frame_id (UAV 2's frame); empty = any
@@ -46,6 +56,11 @@
     constraints: "tight"
     # maximum-likelihood refinement of the SDR answer [run time]
     refine: true
+    # residual chi-square test of each answer; when it fails, solve again without the outliers
+    #   (relloc_ros.estimation.robust; needs refine) [run time]
+    robust: true
+    # a range or bearing this many standard deviations off is an outlier [run time]
+    outlier_sigma: 4.0
     # input QoS reliability: best_effort (default: receives from reliable and best-effort publishers), reliable
     #   (lossless replay of a bag at full speed, with keep_all or a deep history), best_available
     qos_reliability: "best_effort"

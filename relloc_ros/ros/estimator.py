@@ -286,7 +286,7 @@ class EstimatorNode(Node):
             st = dict(self.stats)
             rej = dict(self.assembler.rejections)
             accepted, pending = self.assembler.accepted, self.assembler.pending
-            breaks = self.assembler.track_breaks
+            breaks = getattr(self.assembler, "track_breaks", 0)  # the twist track; odometry has no breaks
             n_rej = self.assembler.rejected_total
             new_rej = n_rej - self._reported["rejected"]
             new_drop = st["windows_dropped"] - self._reported["dropped"]

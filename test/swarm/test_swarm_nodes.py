@@ -153,9 +153,15 @@ def test_one_corrupt_uav_does_not_harm_the_other_pairs(rig, spin_until, ros_cont
     statuses = {s.name.rsplit(": ", 1)[1]: s for s in est.diagnostic_statuses()}
     tests = est.cycle_tests
     assert all(t.consistent for t in tests if 3 not in t.triangle)
+    # scaled ranges: the pairs of UAV 3 are withheld as inconsistent (their residuals cannot be explained) and the
+    # triangles through a published one fail. Known gap: a corrupt pair left with no published partner (no
+    # triangle, no reverse direction) has nothing to be checked against (docs/swarm.md)
     with_3 = [t for t in tests if 3 in t.triangle]
-    assert len(with_3) == 3 and not any(t.consistent for t in with_3)  # scaled ranges: confident, wrong poses
-    for key in (k for k in est.pairs if 3 in k and est.pairs[k].estimate is not None):
+    assert not any(t.consistent for t in with_3)
+    corrupt = [k for k in est.pairs if 3 in k]
+    withheld = [k for k in corrupt if est.pairs[k].stats["last_status"] in ("inconsistent", "ambiguous")]
+    assert len(withheld) >= len(corrupt) - 1, [(k, est.pairs[k].stats["last_status"]) for k in corrupt]
+    for key in (k for k in corrupt if est.pairs[k].estimate is not None and any(3 in t.triangle for t in tests)):
         rot, t = _error(sim, est, key)
         if rot > 1e-2 or t > 0.5:  # a confident wrong pose is flagged by the triangles it belongs to
             values = {kv.key: kv.value for kv in statuses[f"uav_{key[0]}/uav_{key[1]} relative pose"].values}

@@ -110,7 +110,7 @@ def test_inconsistent_windows_are_a_warning_in_diagnostics():
     pytest.importorskip("rclpy")
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from relloc_ros.ros.estimator import _level
+    from relloc_ros.ros.params import diagnostic_level
 
-    level, text = _level("inconsistent", "residual chi-square 900 above 90", 0, 0, 0)
+    level, text = diagnostic_level("inconsistent", "residual chi-square 900 above 90", 0, 0, 0)
     assert level == DiagnosticStatus.WARN and "pose not published" in text
