@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,13 +81,38 @@ class Window:
         )
 
 def validate_window(w: Window, min_samples: int = 6, need_bearings: bool = False) -> None:
-    """Raise :class:`WindowError` naming the first problem of ``w``."""
+    """Raise :class:`WindowError` naming the first problem of ``w``.
+
+    A window's values are checked once: the boundary that checks it (``solve_window``, the sample
+    assembler's caller) marks the immutable window as checked, and the stages below only check what
+    they need of it (the sample count, the presence of bearings). A window made from it (``head``,
+    ``dataclasses.replace``) is a new object and is checked again.
+    """
     d = np.asarray(w.d_m)
     if d.ndim != 1:
         raise WindowError(f"d_m must be 1-D, got shape {d.shape}")
     n = d.shape[0]
     if n < min_samples:
         raise WindowError(f"too few samples: {n} < {min_samples}")
+    if need_bearings and w.u is None:
+        raise WindowError("this method needs bearings u, got None")
+    if getattr(w, "_values_checked", False):
+        return
+    _check_values(w, d, n)
+    object.__setattr__(w, "_values_checked", True)  # frozen dataclass: a memo, not a field
+
+
+def rigidly_moved(w: Window, **changes: object) -> Window:
+    """``dataclasses.replace(w, **changes)`` for a re-expression of ``w``'s positions and bearings in other
+    frames (rotations and translations of finite values): a checked ``w`` gives a checked window."""
+    out = dataclasses.replace(w, **changes)
+    if getattr(w, "_values_checked", False):
+        object.__setattr__(out, "_values_checked", True)
+    return out
+
+
+def _check_values(w: Window, d: np.ndarray, n: int) -> None:
+    """The finite, shape, range, unit-bearing and stamp checks of :func:`validate_window`."""
     for name, arr in (("p1_m", w.p1_m), ("p2_m", w.p2_m)):
         a = np.asarray(arr)
         if a.shape != (n, 3):
@@ -97,8 +123,6 @@ def validate_window(w: Window, min_samples: int = 6, need_bearings: bool = False
         raise WindowError("d_m contains NaN or inf")
     if np.any(d <= 0):
         raise WindowError(f"ranges must be > 0 m; got min {d.min():.6g} m")
-    if need_bearings and w.u is None:
-        raise WindowError("this method needs bearings u, got None")
     if w.u is not None:
         u = np.asarray(w.u)
         if u.shape != (n, 3):

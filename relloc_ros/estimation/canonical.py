@@ -19,13 +19,12 @@ perturbation maps as ``dtheta = A1^T dtheta_c``, ``dt = A1^T dt_c + [R m2]x A1^T
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from relloc_ros.core.so3 import hat, so3_log_batch
-from relloc_ros.core.types import Pose, Window
+from relloc_ros.core.types import Pose, Window, rigidly_moved
 
 
 def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
@@ -82,8 +81,8 @@ def frames_of(w: Window) -> Frames:
 def to_canonical(w: Window, f: Frames) -> Window:
     """The window in the canonical frames (same type, stamps kept)."""
     u = None if w.u is None else np.asarray(w.u, float) @ f.A2.T
-    return dataclasses.replace(w, p1_m=(np.asarray(w.p1_m, float) - f.m1_m) @ f.A1.T,
-                               p2_m=(np.asarray(w.p2_m, float) - f.m2_m) @ f.A2.T, u=u)
+    return rigidly_moved(w, p1_m=(np.asarray(w.p1_m, float) - f.m1_m) @ f.A1.T,
+                         p2_m=(np.asarray(w.p2_m, float) - f.m2_m) @ f.A2.T, u=u)
 
 
 def pose_back(p: Pose, f: Frames) -> Pose:

@@ -751,9 +751,11 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     cov_ros = cov4_to_ros(cov[:4, :4])
     cov_left = _ros_to_left(cov_ros)
     bound = Crlb(np.linalg.inv(cov_left), cov_left, cov_left, 6 if status == "ok" else obs.rank, obs.cond)
-    return WindowResult(METHOD_4DOF, pose, cov_ros, bound, sdr, status, message, candidates,
-                        time.perf_counter() - t0, cert, "closed_form", True, float(f), gap_nats, obs, ratio,
-                        float("nan"), 1.0 if status == "ok" else float("nan"))
+    return WindowResult(
+        method=METHOD_4DOF, pose=pose, cov_ros=cov_ros, bound=bound, sdr=sdr, status=status, message=message,
+        candidates=candidates, solve_time_s=time.perf_counter() - t0, certificate=cert, path="closed_form",
+        refined=True, nll=float(f), ambiguity_gap_nats=gap_nats, observability=obs, laplace_ratio=ratio,
+        covariance_inflation=1.0 if status == "ok" else float("nan"))
 
 
 def _ros_to_left(cov_ros: np.ndarray) -> np.ndarray:

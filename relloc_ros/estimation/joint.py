@@ -352,7 +352,6 @@ class CertifiedSdr:
 
 def certified_sdr(
     method: str, w: Window, noise: NoiseModel, start: tuple[np.ndarray, np.ndarray] | None = None,
-    validated: bool = False,
 ) -> CertifiedSdr:
     """The paper's CWLS answer of ``method`` without an SDP, when a dual certificate proves it global.
 
@@ -360,12 +359,10 @@ def certified_sdr(
     is polished from the previous answer (first pass: ``start``, or for TOA-AOA the
     linear AOA start) and certified. A certified pass equals the SDR answer of a
     tight relaxation. Returns ``estimate=None`` as soon as one pass is not certified.
-    ``validated``: the caller has already run ``validate_window`` on ``w`` (skips it).
     """
     t0 = time.perf_counter()
     aoa = method == "sdr_toa_aoa"
-    if not validated:
-        validate_window(w, MIN_SAMPLES, need_bearings=aoa)
+    validate_window(w, MIN_SAMPLES, need_bearings=aoa)
     if start is None:
         if not aoa:
             raise ValueError("certified_sdr for TOA methods needs a start pose")

@@ -116,7 +116,7 @@ QUICK_BEARING_STD_RAD = 0.1
 _PERM = [3, 4, 5, 0, 1, 2]  # (dtheta, t) -> ROS (t, dtheta)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WindowResult:
     """The answer for one window.
 
@@ -370,7 +370,7 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     extra: list[Pose] = []
     fast = None
     if method == "sdr_toa_aoa" and constraints == "tight":
-        fast = certified_sdr(method, w, noise, validated=True)  # solve_window validated w
+        fast = certified_sdr(method, w, noise)
     elif method != "sdr_toa_aoa":
         # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
         # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP
@@ -561,6 +561,8 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     if cov is None:
         cov = ros_covariance(bound)
     chi2_fields = {} if check is None else {"consistency_chi2": check.chi2, "consistency_dof": check.dof}
-    return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation,
-                        **chi2_fields, **_outlier_fields(fit, stamps))
+    return WindowResult(
+        method=method, pose=pose, cov_ros=cov, bound=bound, sdr=e, status=status, message=message,
+        candidates=candidates, solve_time_s=time.perf_counter() - t0, certificate=cert, path=path, refined=refined,
+        nll=nll, ambiguity_gap_nats=gap, observability=obs, laplace_ratio=ratio, laplace_ratio_outer=ratio_outer,
+        covariance_inflation=inflation, **chi2_fields, **_outlier_fields(fit, stamps))
