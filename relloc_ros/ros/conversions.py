@@ -331,9 +331,10 @@ def param_values(node: Node, specs: Sequence[ParamSpec]) -> dict[str, object]:
 
 
 def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None],
-             args: list[str] | None = None) -> int:
+             args: list[str] | None = None, make_executor: Callable[[], object] | None = None) -> int:
     """The ``main`` of a node executable: init, build, spin, clean shutdown.
 
+    ``make_executor``: the executor to spin (default a SingleThreadedExecutor).
     Returns 0, or 2 with the reason on stderr when the node refuses its parameters.
     """
     import sys
@@ -346,7 +347,7 @@ def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, N
     node = None
     try:
         node = make_node()
-        executor = SingleThreadedExecutor()
+        executor = SingleThreadedExecutor() if make_executor is None else make_executor()
         executor.add_node(node)
         spin(executor, node)
     except (KeyboardInterrupt, ExternalShutdownException):

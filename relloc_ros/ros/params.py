@@ -21,7 +21,7 @@ from relloc_ros.ros.conversions import (
 )
 from relloc_ros.ros.realrobot import REALROBOT_PARAMS
 
-__all__ = ["ESTIMATOR_PARAMS", "diagnostic_level"]
+__all__ = ["ESTIMATOR_PARAMS", "SIMULATOR_PARAMS", "diagnostic_level"]
 
 
 def _window_stride(v: object) -> str | None:
@@ -88,6 +88,22 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("warn_throttle_s", 5.0, "min time between two warnings of the same rejection reason (s)",
               in_range(0.0, 3600.0), read_only=False),
 ) + REALROBOT_PARAMS  # motion_source, dof, the 4-DoF model and the fused track (relloc_ros/ros/realrobot.py)
+
+
+#: Timing and noise parameters shared by the simulators (single pair and swarm).
+SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("rate_hz", 5.0, "sample rate of the measurements (stamps n / rate_hz)", in_range(0.0, 1000.0, True)),
+    ParamSpec("speedup", 1.0, "publish this many times faster than rate_hz (stamps unchanged)",
+              in_range(0.0, 1000.0, True)),
+    ParamSpec("samples", 50, "samples per run (with loop: per chunk)", int_at_least(2)),
+    ParamSpec("loop", False, "continue the trajectory forever (True) or stop after `samples` (False)", is_bool),
+    ParamSpec("noise_db", -20.0, "range noise level L dB: kappa = 10^(L/10) m^2", in_range(-120.0, 40.0)),
+    ParamSpec("kappa_m2", 0.0, "range variance at d_ref (m^2); > 0 overrides noise_db", in_range(0.0)),
+    ParamSpec("mu", 0.0, "exponent of the range variance in distance", in_range(0.0, 10.0)),
+    ParamSpec("d_ref_m", 1.0, "reference distance of the noise model (m)", in_range(0.0, lo_open=True)),
+    ParamSpec("eta", 0.3, "bearing std / range std (rad per m)", in_range(0.0)),
+    ParamSpec("noise_free", False, "publish exact measurements", is_bool),
+)
 
 
 def diagnostic_level(status: str, message: str, new_rej: int, new_drop: int, new_err: int) -> tuple[bytes, str]:

@@ -47,6 +47,7 @@ from relloc_ros.ros.conversions import (
     twist_msg,
     vec3,
 )
+from relloc_ros.ros.params import SIMULATOR_PARAMS
 from relloc_ros.sim.scenario import DEFAULT_PHI_RAD, TRAJECTORIES, make_scenario, simulate
 
 __all__ = ["SimulatorNode", "SimulatedRun", "SimChunk", "SIMULATOR_PARAMS", "main"]
@@ -59,17 +60,7 @@ def _frame(v: object) -> str | None:
 SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("trajectory", "s2", "trajectory s1..s4 (see relloc_ros.sim.scenario.TRAJECTORIES)",
               one_of(tuple(TRAJECTORIES))),
-    ParamSpec("rate_hz", 5.0, "sample rate of the measurements (stamps n / rate_hz)", in_range(0.0, 1000.0, True)),
-    ParamSpec("speedup", 1.0, "publish this many times faster than rate_hz (stamps unchanged)",
-              in_range(0.0, 1000.0, True)),
-    ParamSpec("samples", 50, "samples per run (with loop: per chunk)", int_at_least(2)),
-    ParamSpec("loop", False, "continue the trajectory forever (True) or stop after `samples` (False)", is_bool),
-    ParamSpec("noise_db", -20.0, "range noise level L dB: kappa = 10^(L/10) m^2", in_range(-120.0, 40.0)),
-    ParamSpec("kappa_m2", 0.0, "range variance at d_ref (m^2); > 0 overrides noise_db", in_range(0.0)),
-    ParamSpec("mu", 0.0, "exponent of the range variance in distance", in_range(0.0, 10.0)),
-    ParamSpec("d_ref_m", 1.0, "reference distance of the noise model (m)", in_range(0.0, lo_open=True)),
-    ParamSpec("eta", 0.3, "bearing std / range std (rad per m)", in_range(0.0)),
-    ParamSpec("noise_free", False, "publish exact measurements", is_bool),
+    *SIMULATOR_PARAMS,
     ParamSpec("seed", 0, "seed of numpy.random.default_rng", int_at_least(0)),
     ParamSpec("phi_rad", [float(x) for x in DEFAULT_PHI_RAD], "truth rotation vector (rad)", vec3()),
     ParamSpec("t_m", [float("nan")] * 3, "truth translation (m); NaN = UAV 2's global start", vec3(allow_nan=True)),

@@ -56,6 +56,7 @@ from relloc_ros.ros.conversions import (
     pose_from_msg,
     pose_with_covariance_msg,
     qos_profile,
+    run_node,
     stamp_to_ns,
     vector3_to_array,
 )
@@ -547,6 +548,13 @@ def make_executor(kind: str, context=None):
     return SingleThreadedExecutor(context=context)
 
 
+def _spin_while_ok(executor, node) -> None:
+    import rclpy
+
+    while rclpy.ok():  # SIGINT shuts the context down (EventsExecutor.spin() does not return on it)
+        executor.spin_once(timeout_sec=0.1)
+
+
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros swarm_estimator --ros-args -p ego_id:=3 -p num_uavs:=6`` (or ``-p composed:=true``).
 
@@ -554,28 +562,8 @@ def main(args: list[str] | None = None) -> int:
     """
     import os
 
-    import rclpy
-    from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException
-
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SwarmEstimatorNode()
-        executor = make_executor(os.environ.get("RELLOC_ROS_EXECUTOR", "events"))
-        executor.add_node(node)
-        while rclpy.ok():  # SIGINT shuts the context down (EventsExecutor.spin() does not return on it)
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterException, ValueError) as exc:
-        print(f"swarm_estimator: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("swarm_estimator", SwarmEstimatorNode, _spin_while_ok, args,
+                    make_executor=lambda: make_executor(os.environ.get("RELLOC_ROS_EXECUTOR", "events")))
 
 
 if __name__ == "__main__":

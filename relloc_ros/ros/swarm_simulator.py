@@ -47,6 +47,7 @@ from relloc_ros.ros.conversions import (
     range_msg,
     twist_msg,
 )
+from relloc_ros.ros.params import SIMULATOR_PARAMS
 from relloc_ros.ros.swarm_estimator import TOPIC_PARAMS, _int_list
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import SwarmMeasurements, SwarmScenario, SwarmTopics, make_swarm, simulate_swarm
@@ -61,17 +62,7 @@ SWARM_SIMULATOR_PARAMS: tuple[ParamSpec, ...] = (
               lambda v: None if list(v) == [-1] or len(v) % 2 == 0 and not _int_list(v)
               else f"{list(v)!r} must be an even number of ids >= 0, or [-1]"),
     ParamSpec("max_range_m", 1000.0, "no range / bearing between UAVs farther apart (m)", in_range(0.0, lo_open=True)),
-    ParamSpec("rate_hz", 5.0, "sample rate (stamps n / rate_hz)", in_range(0.0, 1000.0, True)),
-    ParamSpec("speedup", 1.0, "publish this many times faster than rate_hz (stamps unchanged)",
-              in_range(0.0, 1000.0, True)),
-    ParamSpec("samples", 50, "samples per run (with loop: per chunk)", int_at_least(2)),
-    ParamSpec("loop", False, "continue forever (True) or stop after `samples` (False)", is_bool),
-    ParamSpec("noise_db", -20.0, "range noise level L dB", in_range(-120.0, 40.0)),
-    ParamSpec("kappa_m2", 0.0, "range variance at d_ref (m^2); > 0 overrides noise_db", in_range(0.0)),
-    ParamSpec("mu", 0.0, "exponent of the range variance in distance", in_range(0.0, 10.0)),
-    ParamSpec("d_ref_m", 1.0, "reference distance of the noise model (m)", in_range(0.0, lo_open=True)),
-    ParamSpec("eta", 0.3, "bearing std / range std (rad per m)", in_range(0.0)),
-    ParamSpec("noise_free", False, "publish exact measurements", is_bool),
+    *SIMULATOR_PARAMS,
     ParamSpec("with_bearings", True, "publish bearings", is_bool),
     ParamSpec("velocity_output", "twist", "twist (TwistStamped) or odom (nav_msgs/Odometry)",
               one_of(("twist", "odom"))),
