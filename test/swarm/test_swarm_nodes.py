@@ -71,7 +71,9 @@ def _error(sim: SwarmSimulatorNode, est: SwarmEstimatorNode, key) -> tuple[float
 @pytest.mark.parametrize("solver_processes", [0, 2])
 def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig, spin_until, solver_processes):
     make, executor = rig
-    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True, solver_processes=solver_processes)
+    # room for every window while worker processes start (this test is about the numbers, not the queue)
+    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True, solver_processes=solver_processes,
+                     queue_per_pair=4)
     got = {"pose": [], "diag": [], "markers": []}
     listener = make(Node, node_name="listener")
     listener.create_subscription(PoseWithCovarianceStamped, "uav_0/neighbours/uav_1/relative_pose",
