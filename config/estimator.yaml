@@ -84,6 +84,8 @@
     odom_heading_drift_rad_per_s: 0.007
     # odometry model: independent per-sample position std (m)
     odom_floor_std_m: 0.02
+    # odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance
+    odom_walk_std_m_per_sqrt_s: 0.02
     # 4-DoF: estimate and marginalise the odometry scale / drift errors (when the odometry messages carry no
     #   covariance)
     odom_model: true

@@ -53,6 +53,7 @@ from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose, Window, WindowError, validate_window
+from relloc_ros.estimation.dof4_walk import walk_covariance
 from relloc_ros.estimation.ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
 from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
@@ -658,6 +659,19 @@ def _profile_ratio(lik: Likelihood4, x: np.ndarray, f: float, cov: np.ndarray) -
     return float(min(rises) / pred)
 
 
+def _published_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps_s: np.ndarray,
+                          cfg: Dof4Config) -> np.ndarray:
+    """Pose block of the CRLB, widened by the odometry model's random walk when it has one (the sandwich of
+    :func:`relloc_ros.estimation.dof4_walk.walk_covariance`)."""
+    walk = cfg.odom_model.walk_std_m_per_sqrt_s if cfg.odom_model is not None else 0.0
+    if walk <= 0:
+        return np.linalg.inv(_marginal_information(F, cfg.n_pose))
+    _, J, gh = lik.residuals(x)
+    st = np.asarray(stamps_s, float)
+    tau = st - st[st.shape[0] // 2]
+    return walk_covariance(F, J, 1.0 / lik.v, gh, tau, walk)[:cfg.n_pose, :cfg.n_pose]
+
+
 def _marginal_information(F: np.ndarray, n_pose: int) -> np.ndarray:
     """Information of the pose parameters with the odometry parameters marginalised (Schur complement)."""
     if F.shape[0] == n_pose:
@@ -723,7 +737,7 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
                                          if cfg.tz_prior_m is None else ""))
         cov = np.linalg.inv(Fm + np.eye(npose) / UNINFORMATIVE_VAR)
     else:
-        cov = np.linalg.inv(Fm)
+        cov = _published_covariance(lik, x, F, w.stamps_s, cfg)
         if gap_nats < AMBIGUITY_NATS:
             status = "ambiguous"
             keep = [r for r in others if r[1] - f < AMBIGUITY_NATS]

@@ -66,15 +66,19 @@ class OdomErrorModel:
         floor_std_m: independent per-sample position std (m): jitter, quantisation, unmodelled slip.
         scale_mean: prior mean of the scale error (a known calibration: -0.09 when the odometry over-reads
             distances by 10 %, i.e. true = odometry / 1.1); 0 = unbiased odometry.
+        walk_std_m_per_sqrt_s: rate of the residual position error left after the scale / drift terms, a
+            horizontal random walk per UAV pinned at the window's anchor (m / sqrt(s)); it widens the
+            published covariance (:mod:`relloc_ros.estimation.dof4_walk`), not the estimate. 0 = none.
     """
 
     scale_error: float = 0.05
     heading_drift_rad_per_s: float = 0.0035
     floor_std_m: float = 0.02
     scale_mean: float = 0.0
+    walk_std_m_per_sqrt_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("scale_error", "heading_drift_rad_per_s", "floor_std_m"):
+        for name in ("scale_error", "heading_drift_rad_per_s", "floor_std_m", "walk_std_m_per_sqrt_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"OdomErrorModel.{name} must be finite and >= 0, got {v!r}")

@@ -3,7 +3,8 @@
 Each robot follows a unicycle path (speed ``speed_mps``, a smooth yaw rate) in a world frame ``W`` at height
 0. Its odometry integrates its true speed times ``1 + scale_error`` and its true yaw rate plus
 ``heading_drift_rad_per_s`` from the identity (REP-105 ``odom``: starts at the robot, z up), as a wheel or VIO
-odometry does. The truth to estimate is UAV 2's odometry frame in UAV 1's,
+odometry does; ``odom_walk_std_m_per_sqrt_s`` adds a horizontal random walk to each odometry position (slip
+and a wandering heading, which the per-window scale / drift model cannot remove). The truth to estimate is UAV 2's odometry frame in UAV 1's,
 ``odom1_T_odom2(t) = inv(W_T_odom1(t)) W_T_odom2(t)`` with ``W_T_odomX(t) = W_T_X(t) inv(odomX_T_X(t))``;
 it drifts with the odometry. Ranges are between the antennas (lever arms in each body frame) with
 Gaussian noise ``range_std_m`` and a constant ``bias_m``.
@@ -38,6 +39,7 @@ class GroundConfig:
     bias_m: float = 0.0
     lever1_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     lever2_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    odom_walk_std_m_per_sqrt_s: float = 0.0
     seed: int = 0
 
 
@@ -93,6 +95,9 @@ def ground_run(cfg: GroundConfig | None = None) -> GroundRun:
     for k, ((pw, yw), w) in enumerate(tracks):
         po, yo = _unicycle(np.zeros(2), 0.0, np.full(n, cfg.speed_mps * (1 + cfg.scale_error[k])),
                            w + cfg.heading_drift_rad_per_s[k], dt)
+        if cfg.odom_walk_std_m_per_sqrt_s > 0:
+            steps = cfg.odom_walk_std_m_per_sqrt_s * np.sqrt(dt) * rng.standard_normal((n, 2))
+            po = po + np.cumsum(steps, axis=0) - steps[0]
         world_p.append(np.column_stack([pw, np.zeros(n)]))
         world_yaw.append(yw)
         odom_p.append(np.column_stack([po, np.zeros(n)]))

@@ -1,0 +1,63 @@
+"""The odometry random walk in the 4-DoF covariance (relloc_ros.estimation.dof4_walk) on the synthetic ground run."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
+from relloc_ros.estimation.dof4_walk import walk_covariance, walk_kernel
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
+from relloc_ros.sim.ground import GroundConfig, feed, ground_run
+
+
+def test_walk_kernel_is_pinned_and_positive_semidefinite():
+    tau = np.linspace(-10.0, 10.0, 41)
+    K = walk_kernel(tau)
+    assert np.all(K[20] == 0.0) and np.all(K[:, 20] == 0.0)  # tau = 0 is the anchor
+    assert K[0, 0] == 10.0 and K[0, 40] == 0.0 and K[1, 3] == 8.5
+    assert np.linalg.eigvalsh(K).min() > -1e-9
+
+
+def test_walk_covariance_adds_the_sandwich_term():
+    rng = np.random.default_rng(1)
+    J = rng.standard_normal((30, 4))
+    w = np.full(30, 4.0)
+    F = (J * w[:, None]).T @ J
+    h = np.tile([1.0, 0.0, 0.0], (30, 1))
+    tau = np.linspace(-5, 5, 30)
+    np.testing.assert_allclose(walk_covariance(F, J, w, h, tau, 0.0), np.linalg.inv(F))
+    C = walk_covariance(F, J, w, h, tau, 0.05)
+    assert np.linalg.eigvalsh(C - np.linalg.inv(F)).min() > -1e-12
+    # sampled: residual errors drawn from the walk, the estimate's spread matches the added term
+    S = 2 * 0.05**2 * walk_kernel(tau)
+    L = np.linalg.cholesky(S + 1e-12 * np.eye(30))
+    dx = np.linalg.solve(F, (J * w[:, None]).T @ (L @ rng.standard_normal((30, 4000))))
+    np.testing.assert_allclose(np.cov(dx), C - np.linalg.inv(F), rtol=0.15, atol=1e-6)
+
+
+def _window_nees(model_walk: float, sim_walk: float, seeds=range(3)) -> tuple[np.ndarray, int]:
+    nees = []
+    model = OdomErrorModel(0.1, 0.007, 0.02, 0.0, model_walk)
+    for seed in seeds:
+        run = ground_run(GroundConfig(duration_s=100.0, seed=seed, odom_walk_std_m_per_sqrt_s=sim_walk))
+        for w in feed(run, OdomAssembler(OdomAssemblerConfig(window_size=200, window_stride=200))):
+            res = solve_window_4dof(w, NoiseModel(0.01), Dof4Config(tz_prior_m=0.0, odom_model=model))
+            if res.status != "ok":
+                continue
+            i = int(np.searchsorted(run.stamps_ns, w.stamps_ns[w.n // 2]))
+            sol = Solution4.of(res)
+            e = np.r_[(sol.yaw_rad - run.truth_yaw_rad[i] + np.pi) % (2 * np.pi) - np.pi,
+                      sol.t_m[:2] - run.truth_t_m[i, :2]]
+            nees.append(float(e @ np.linalg.solve(sol.cov[:3, :3], e)))
+    return np.array(nees), len(nees)
+
+
+def test_walk_model_keeps_the_window_nees_honest_on_wandering_odometry():
+    """Odometry with a 0.02 m/sqrt(s) random walk: without the walk term the windows are overconfident
+    (mean NEES(3) several times 3); with it the mean is near 3 and the windows are still published."""
+    honest, n1 = _window_nees(0.02, 0.02)
+    tight, n2 = _window_nees(0.0, 0.02)
+    assert n1 >= 10 and n1 == n2
+    assert 1.0 <= np.mean(honest) <= 6.0, honest
+    assert np.mean(tight) > 2.5 * np.mean(honest), (tight, honest)
