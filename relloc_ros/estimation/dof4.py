@@ -53,8 +53,8 @@ from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose, Window, WindowError, validate_window
-from relloc_ros.estimation.dof4_walk import walk_covariance
 from relloc_ros.estimation.ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
+from relloc_ros.estimation.dof4_walk import walk_covariance
 from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.io.odometry import OdomErrorModel

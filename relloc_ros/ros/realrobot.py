@@ -67,7 +67,8 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
               in_range(0.0)),
     ParamSpec("odom_floor_std_m", 0.02, "odometry model: independent per-sample position std (m)", in_range(0.0)),
     ParamSpec("odom_walk_std_m_per_sqrt_s", 0.02,
-              "odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance", in_range(0.0)),
+              "odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance",
+              in_range(0.0)),
     ParamSpec("odom_model", True, "4-DoF: estimate and marginalise the odometry scale / drift errors (when the "
               "odometry messages carry no covariance)", is_bool),
     ParamSpec("dof4_bearings", False, "4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/"

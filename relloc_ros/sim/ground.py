@@ -4,7 +4,8 @@ Each robot follows a unicycle path (speed ``speed_mps``, a smooth yaw rate) in a
 0. Its odometry integrates its true speed times ``1 + scale_error`` and its true yaw rate plus
 ``heading_drift_rad_per_s`` from the identity (REP-105 ``odom``: starts at the robot, z up), as a wheel or VIO
 odometry does; ``odom_walk_std_m_per_sqrt_s`` adds a horizontal random walk to each odometry position (slip
-and a wandering heading, which the per-window scale / drift model cannot remove). The truth to estimate is UAV 2's odometry frame in UAV 1's,
+and a wandering heading, which the per-window scale / drift model cannot remove).
+The truth to estimate is UAV 2's odometry frame in UAV 1's,
 ``odom1_T_odom2(t) = inv(W_T_odom1(t)) W_T_odom2(t)`` with ``W_T_odomX(t) = W_T_X(t) inv(odomX_T_X(t))``;
 it drifts with the odometry. Ranges are between the antennas (lever arms in each body frame) with
 Gaussian noise ``range_std_m`` and a constant ``bias_m``.
