@@ -33,10 +33,13 @@ from relloc_ros.experiments.evaluate_odom import (
 BAG = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "upf_rpe_exp1"
 if not BAG.exists():
     BAG = Path("/work/shared/realdata/upf_rpe_exp1")
+#: The run's robots (Turtlebot 4) top out at 0.31 m/s; odometry steps beyond 0.35 m/s are glitches.
+TB4_MAX_SPEED_MPS = 0.35
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = parser(default_bag=BAG)
+    ap.set_defaults(max_speed=TB4_MAX_SPEED_MPS)
     ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")
     a = ap.parse_args(argv)
     if not a.bag.exists():
@@ -56,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     s = summary(rows, fused)
     print(f"\nrun {a.bag.name}: {len(ws)} windows of {a.window_s:g} s (stride {a.stride_s:g} s), rejections "
           f"{asm.rejections or 'none'}; range std {a.range_std_m} m, odometry scale {model.scale_error}, heading "
-          f"drift {model.heading_drift_rad_per_s} rad/s, floor {model.floor_std_m} m, bias "
+          f"drift {model.heading_drift_rad_per_s} rad/s, floor {model.floor_std_m} m, walk "
+          f"{model.walk_std_m_per_sqrt_s} m/sqrt(s), top speed {model.max_speed_mps} m/s, bias "
           f"{'prior std ' + str(a.bias_prior_m) + ' m' if cfg.bias else 'off'}; track {a.yaw_rate} rad/sqrt(s), "
           f"{a.t_rate} m/sqrt(s)")
     print(f"all windows (published or not): yaw median {s['all_yaw_med_deg']:.2f} deg, horizontal median "

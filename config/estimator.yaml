@@ -86,6 +86,9 @@
     odom_floor_std_m: 0.02
     # odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance
     odom_walk_std_m_per_sqrt_s: 0.02
+    # odometry model: platform top speed (m/s); faster odometry steps are glitches that widen the covariance (0 = no
+    #   limit)
+    odom_max_speed_mps: 0.0
     # 4-DoF: estimate and marginalise the odometry scale / drift errors (when the odometry messages carry no
     #   covariance)
     odom_model: true

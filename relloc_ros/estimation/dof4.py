@@ -54,7 +54,7 @@ from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose, Window, WindowError, validate_window
 from relloc_ros.estimation.ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
-from relloc_ros.estimation.dof4_walk import walk_covariance
+from relloc_ros.estimation.dof4_walk import excess_steps_m, walk_covariance
 from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.io.odometry import OdomErrorModel
@@ -663,13 +663,14 @@ def _published_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps
                           cfg: Dof4Config) -> np.ndarray:
     """Pose block of the CRLB, widened by the odometry model's random walk when it has one (the sandwich of
     :func:`relloc_ros.estimation.dof4_walk.walk_covariance`)."""
-    walk = cfg.odom_model.walk_std_m_per_sqrt_s if cfg.odom_model is not None else 0.0
-    if walk <= 0:
+    m = cfg.odom_model
+    if m is None or (m.walk_std_m_per_sqrt_s <= 0 and m.max_speed_mps <= 0):
         return np.linalg.inv(_marginal_information(F, cfg.n_pose))
     _, J, gh = lik.residuals(x)
     st = np.asarray(stamps_s, float)
     tau = st - st[st.shape[0] // 2]
-    return walk_covariance(F, J, 1.0 / lik.v, gh, tau, walk)[:cfg.n_pose, :cfg.n_pose]
+    ex = (excess_steps_m(lik.q1, st, m.max_speed_mps), excess_steps_m(lik.q2, st, m.max_speed_mps))
+    return walk_covariance(F, J, 1.0 / lik.v, gh, tau, m.walk_std_m_per_sqrt_s, ex)[:cfg.n_pose, :cfg.n_pose]
 
 
 def _marginal_information(F: np.ndarray, n_pose: int) -> np.ndarray:

@@ -251,6 +251,7 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--heading-drift", type=float, default=0.007, help="odometry heading drift std (rad/s)")
     ap.add_argument("--floor-m", type=float, default=0.02, help="odometry per-sample std (m)")
     ap.add_argument("--walk", type=float, default=0.02, help="odometry residual random walk (m/sqrt(s))")
+    ap.add_argument("--max-speed", type=float, default=0.0, help="odometry: platform top speed (m/s), 0 = none")
     ap.add_argument("--scale-mean", type=float, default=0.0, help="odometry scale error prior mean")
     ap.add_argument("--no-bias", action="store_true", help="do not estimate a range bias")
     ap.add_argument("--bias-prior-m", type=float, default=0.2)
@@ -267,7 +268,7 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
 def settings(a: argparse.Namespace) -> tuple[int, int, NoiseModel, Dof4Config, OdomErrorModel]:
     """Window sizes, noise, 4-DoF config and odometry model from parsed options."""
     n, stride = int(round(a.window_s * a.rate_hz)), int(round(a.stride_s * a.rate_hz))
-    model = OdomErrorModel(a.scale_error, a.heading_drift, a.floor_m, a.scale_mean, a.walk)
+    model = OdomErrorModel(a.scale_error, a.heading_drift, a.floor_m, a.scale_mean, a.walk, a.max_speed)
     cfg = Dof4Config(bias=not a.no_bias, bias_prior_std_m=a.bias_prior_m,
                      tz_prior_m=None if np.isnan(a.tz_prior_m) else a.tz_prior_m, odom_model=model)
     return n, stride, NoiseModel(a.range_std_m**2), cfg, model

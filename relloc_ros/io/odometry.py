@@ -69,6 +69,8 @@ class OdomErrorModel:
         walk_std_m_per_sqrt_s: rate of the residual position error left after the scale / drift terms, a
             horizontal random walk per UAV pinned at the window's anchor (m / sqrt(s)); it widens the
             published covariance (:mod:`relloc_ros.estimation.dof4_walk`), not the estimate. 0 = none.
+        max_speed_mps: the platform's top speed (m/s); odometry steps beyond it are glitches whose excess
+            distance widens the covariance the same way. 0 = no limit.
     """
 
     scale_error: float = 0.05
@@ -76,9 +78,11 @@ class OdomErrorModel:
     floor_std_m: float = 0.02
     scale_mean: float = 0.0
     walk_std_m_per_sqrt_s: float = 0.0
+    max_speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("scale_error", "heading_drift_rad_per_s", "floor_std_m", "walk_std_m_per_sqrt_s"):
+        for name in ("scale_error", "heading_drift_rad_per_s", "floor_std_m", "walk_std_m_per_sqrt_s",
+                     "max_speed_mps"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"OdomErrorModel.{name} must be finite and >= 0, got {v!r}")

@@ -69,6 +69,8 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_walk_std_m_per_sqrt_s", 0.02,
               "odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance",
               in_range(0.0)),
+    ParamSpec("odom_max_speed_mps", 0.0, "odometry model: platform top speed (m/s); faster odometry steps are "
+              "glitches that widen the covariance (0 = no limit)", in_range(0.0)),
     ParamSpec("odom_model", True, "4-DoF: estimate and marginalise the odometry scale / drift errors (when the "
               "odometry messages carry no covariance)", is_bool),
     ParamSpec("dof4_bearings", False, "4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/"
@@ -92,7 +94,7 @@ def dof4_config_from_params(p: Mapping[str, object]) -> Dof4Config:
     bstd = float(p["bias_prior_std_m"])
     model = OdomErrorModel(float(p["odom_scale_error"]), float(p["odom_heading_drift_rad_per_s"]),
                            float(p["odom_floor_std_m"]), float(p["odom_scale_mean"]),
-                           float(p["odom_walk_std_m_per_sqrt_s"]))
+                           float(p["odom_walk_std_m_per_sqrt_s"]), float(p["odom_max_speed_mps"]))
     return Dof4Config(bias=bool(p["range_bias"]), bias_prior_std_m=bstd if bstd > 0 else None,
                       tz_prior_m=None if np.isnan(tz) else tz, tz_prior_std_m=float(p["tz_prior_std_m"]),
                       lever1_m=tuple(float(x) for x in p["lever1_m"]), lever2_m=tuple(float(x) for x in p["lever2_m"]),

@@ -6,7 +6,7 @@ import numpy as np
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
-from relloc_ros.estimation.dof4_walk import walk_covariance, walk_kernel
+from relloc_ros.estimation.dof4_walk import excess_steps_m, walk_covariance, walk_kernel
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
@@ -21,19 +21,30 @@ def test_walk_kernel_is_pinned_and_positive_semidefinite():
 
 def test_walk_covariance_adds_the_sandwich_term():
     rng = np.random.default_rng(1)
-    J = rng.standard_normal((30, 4))
-    w = np.full(30, 4.0)
+    J = rng.standard_normal((31, 4))
+    w = np.full(31, 4.0)
     F = (J * w[:, None]).T @ J
-    h = np.tile([1.0, 0.0, 0.0], (30, 1))
-    tau = np.linspace(-5, 5, 30)
+    h = np.tile([1.0, 0.0, 0.0], (31, 1))
+    tau = np.linspace(-5, 5, 31)
     np.testing.assert_allclose(walk_covariance(F, J, w, h, tau, 0.0), np.linalg.inv(F))
     C = walk_covariance(F, J, w, h, tau, 0.05)
     assert np.linalg.eigvalsh(C - np.linalg.inv(F)).min() > -1e-12
     # sampled: residual errors drawn from the walk, the estimate's spread matches the added term
     S = 2 * 0.05**2 * walk_kernel(tau)
-    L = np.linalg.cholesky(S + 1e-12 * np.eye(30))
-    dx = np.linalg.solve(F, (J * w[:, None]).T @ (L @ rng.standard_normal((30, 4000))))
+    L = np.linalg.cholesky(S + 1e-12 * np.eye(31))
+    dx = np.linalg.solve(F, (J * w[:, None]).T @ (L @ rng.standard_normal((31, 4000))))
     np.testing.assert_allclose(np.cov(dx), C - np.linalg.inv(F), rtol=0.15, atol=1e-6)
+
+
+def test_a_glitch_widens_the_covariance_of_the_samples_beyond_it():
+    t = np.arange(11) * 0.1
+    p = np.column_stack([0.2 * t, np.zeros(11), np.zeros(11)])
+    p[8:, 0] += 0.5  # a 0.5 m jump between samples 7 and 8
+    ex = excess_steps_m(p, t, 0.3)
+    np.testing.assert_allclose(ex, np.r_[np.zeros(7), 0.52 - 0.03, np.zeros(2)], atol=1e-12)
+    assert not np.any(excess_steps_m(p, t, 0.0))
+    K = walk_kernel(t - t[5], np.r_[np.zeros(7), ex[7] ** 2, np.zeros(2)])
+    assert K[9, 10] == ex[7] ** 2 and K[7, 9] == 0.0 and K[2, 3] == 0.0
 
 
 def _window_nees(model_walk: float, sim_walk: float, seeds=range(3)) -> tuple[np.ndarray, int]:
