@@ -8,7 +8,9 @@ keeps ``x = (yaw, tx, ty, tz)`` and its covariance ``P`` and, per window estimat
    UAV 2's drift ``dpsi2`` moves ``(yaw, t)`` by ``(1, -ez x (Rz p2))`` per radian, UAV 1's ``dpsi1`` by
    ``(-1, -ez x (t - p1))``; positions drift by ``t_rate_std_m`` (m / sqrt(s)) in each axis (scale errors):
    ``P += dt (q_psi (j1 j1^T + j2 j2^T) + q_t diag(0, 1, 1, 1))``, the mean unchanged. Far from its origin an
-   odometry frame's small heading drift is a large translation drift: the model says so;
+   odometry frame's small heading drift is a large translation drift: the model says so. Odometry glitches
+   (steps beyond the platform's top speed ``max_speed_mps``, seen by :meth:`FusedTrack.observe_odometry`)
+   move the transform by about their summed excess distance: its square is added to the tx, ty variances;
 2. gates: an innovation whose Mahalanobis norm exceeds the chi^2(4) 99.9 % point (18.5) is rejected and
    counted; after ``reset_after`` consecutive rejections the track restarts from the window (a jump the
    drift model cannot explain: a relocalised odometry, a wrong window);
@@ -30,6 +32,7 @@ import numpy as np
 from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose
 from relloc_ros.estimation.dof4 import ROLL_PITCH_VAR_RAD2, cov4_to_ros
+from relloc_ros.estimation.dof4_walk import excess_steps_m
 
 __all__ = ["TrackConfig", "FusedTrack", "peer_pose", "CHI2_4_999"]
 
@@ -50,6 +53,7 @@ class TrackConfig:
         information_scale: weight of a window's information (``stride / window`` for overlapping windows).
         gate_chi2: Mahalanobis gate of an innovation (4 DoF).
         reset_after: consecutive gated windows that restart the track.
+        max_speed_mps: the platforms' top speed (m/s); odometry steps beyond it are glitches (0 = no limit).
     """
 
     yaw_rate_std_rad: float = 0.015
@@ -57,9 +61,10 @@ class TrackConfig:
     information_scale: float = 1.0
     gate_chi2: float = CHI2_4_999
     reset_after: int = 3
+    max_speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("yaw_rate_std_rad", "t_rate_std_m", "information_scale", "gate_chi2"):
+        for name in ("yaw_rate_std_rad", "t_rate_std_m", "information_scale", "gate_chi2", "max_speed_mps"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackConfig.{name} must be finite and >= 0, got {v!r}")
@@ -87,6 +92,23 @@ class FusedTrack:
         self.updates = self.gated = self.resets = 0
         self._gated_run = 0
         self.p1_m, self.p2_m = np.zeros(3), np.zeros(3)
+        self.jump_var_m2 = 0.0
+        self._seen_ns: int | None = None
+
+    def observe_odometry(self, stamps_ns: np.ndarray, p1_m: np.ndarray, p2_m: np.ndarray) -> float:
+        """Both UAVs' odometry positions over a window (every window, published or not): per UAV the square of
+        the distance its steps since the last call travel beyond ``max_speed_mps`` (taken as one coherent jump)
+        is added to the translation variance of the next prediction. Returns the variance added (m^2)."""
+        st = np.asarray(stamps_ns, np.int64)
+        if self.config.max_speed_mps <= 0 or st.size < 2:
+            return 0.0
+        i0 = 0 if self._seen_ns is None else max(int(np.searchsorted(st, self._seen_ns)) - 1, 0)
+        self._seen_ns = int(st[-1]) if self._seen_ns is None else max(self._seen_ns, int(st[-1]))
+        ts = st[i0:] / 1e9
+        add = sum(float(np.sum(excess_steps_m(np.asarray(p, float)[i0:], ts, self.config.max_speed_mps))) ** 2
+                  for p in (p1_m, p2_m))
+        self.jump_var_m2 += add
+        return add
 
     def _q(self, dt_s: float) -> np.ndarray:
         c = self.config
@@ -96,7 +118,7 @@ class FusedTrack:
         b1 = self.x[1:] - self.p1_m
         j1 = np.array([-1.0, b1[1], -b1[0], 0.0])  # -ez x (t - p1)
         Q = c.yaw_rate_std_rad**2 * (np.outer(j1, j1) + np.outer(j2, j2)) + np.diag([0.0] + [c.t_rate_std_m**2] * 3)
-        return Q * max(dt_s, 0.0)
+        return Q * max(dt_s, 0.0) + np.diag([0.0, self.jump_var_m2, self.jump_var_m2, 0.0])
 
     def predicted(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance carried to ``stamp_ns`` by the drift model (no data)."""
@@ -141,18 +163,20 @@ class FusedTrack:
                 self.resets += 1
                 self._reset(stamp_ns, z, C / self.config.information_scale)
                 return True
-            self.P, self.stamp_ns = P, stamp_ns
+            self.P, self.stamp_ns, self.jump_var_m2 = P, stamp_ns, 0.0
             return False
         Pn = np.linalg.inv(np.linalg.inv(P) + Cinv)
         xn = x + Pn @ (Cinv @ e)
         xn[0] = _wrap(xn[0])
         self.x, self.P, self.stamp_ns = xn, 0.5 * (Pn + Pn.T), stamp_ns
+        self.jump_var_m2 = 0.0
         self.updates += 1
         self._gated_run = 0
         return True
 
     def _reset(self, stamp_ns: int, z: np.ndarray, C: np.ndarray) -> None:
         self.x, self.P, self.stamp_ns = z.copy(), C.copy(), stamp_ns
+        self.jump_var_m2 = 0.0
         self.updates += 1
         self._gated_run = 0
 

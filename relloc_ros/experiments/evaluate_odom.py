@@ -165,6 +165,7 @@ def evaluate_run(run: OdomRun, windows: Sequence[OdomWindow], noise: NoiseModel,
         ts = (mid - t0) / 1e9
         rows.append(_row(ts, res.status, sol.yaw_rad, sol.t_m, sol.cov, ty, tt, res.message))
         track.set_positions(w.p1_m[w.n // 2], w.p2_m[w.n // 2])
+        track.observe_odometry(w.stamps_ns, w.p1_m, w.p2_m)
         if res.status == "ok":
             track.update(mid, sol.yaw_rad, sol.t_m, sol.cov)
         if track.x is not None:
@@ -283,7 +284,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ws, asm = windows_of(run, n, stride)
         if not ws:
             raise ValueError(f"no complete window of {n} samples in the bag")
-        tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after)
+        tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after,
+                           max_speed_mps=a.max_speed)
         rows, fused, track = evaluate_run(run, ws, noise, cfg, tcfg)
     except (OSError, ValueError) as err:
         print(f"evaluate_odom: error: {err}", file=sys.stderr)

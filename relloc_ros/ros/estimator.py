@@ -302,7 +302,7 @@ class EstimatorNode(Node):
                 published = True
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")
-            self.real.after_window(res, w)
+        self.real.after_window(res, w)  # every window: the track watches the odometry, fuses the confident ones
         latency = time.perf_counter() - job.arrival_s
         with self._lock:
             self.last_result = res

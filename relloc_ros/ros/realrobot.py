@@ -106,7 +106,8 @@ def dof4_config_from_params(p: Mapping[str, object]) -> Dof4Config:
 def track_config_from_params(p: Mapping[str, object], window_size: int, stride: int) -> TrackConfig:
     """The fused track's options (overlapping windows count with ``stride / window_size`` of their information)."""
     return TrackConfig(float(p["track_yaw_rate_std_rad"]), float(p["track_t_rate_std_m"]),
-                       information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]))
+                       information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]),
+                       max_speed_mps=float(p["odom_max_speed_mps"]))
 
 
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -186,8 +187,14 @@ class RealRobotIO:
         return solve_window_4dof(w, noise, self.cfg4)
 
     def after_window(self, res: WindowResult, w) -> None:
-        """Fuse a confident 4-DoF window into the track and publish the fused transform."""
-        if self.track is None or not res.confident or not np.all(np.isfinite(res.cov_ros)):
+        """Every solved window: the track watches its odometry for glitches; a confident 4-DoF window is fused
+        and the fused transform published."""
+        if self.track is None:
+            return
+        if w.stamps_ns is not None:
+            with self.node._lock:
+                self.track.observe_odometry(w.stamps_ns, w.p1_m, w.p2_m)
+        if not res.confident or not np.all(np.isfinite(res.cov_ros)):
             return
         sol = Solution4.of(res)
         mid = int(w.stamps_ns[w.n // 2]) if w.stamps_ns is not None else 0

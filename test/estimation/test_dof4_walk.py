@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
-from relloc_ros.estimation.dof4_walk import excess_steps_m, walk_covariance, walk_kernel
+from relloc_ros.estimation.dof4_walk import excess_steps_m, glitch_step_var, walk_covariance, walk_kernel
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
@@ -72,3 +73,27 @@ def test_walk_model_keeps_the_window_nees_honest_on_wandering_odometry():
     assert n1 >= 10 and n1 == n2
     assert 1.0 <= np.mean(honest) <= 6.0, honest
     assert np.mean(tight) > 2.5 * np.mean(honest), (tight, honest)
+
+
+def test_a_run_of_fast_steps_counts_as_one_coherent_jump():
+    ex = np.array([0.0, 0.1, 0.2, 0.0, 0.0, 0.3, 0.1, 0.0])  # 8 steps, 9 samples, anchor 4
+    v = glitch_step_var(ex, 4)
+    np.testing.assert_allclose(v, [0.0, 0.0, 0.09, 0.0, 0.0, 0.16, 0.0, 0.0])
+    np.testing.assert_allclose(glitch_step_var(np.array([0.0, 0.2, 0.3, 0.0]), 2), [0.0, 0.04, 0.09, 0.0])
+
+
+def test_track_widens_its_translation_by_an_odometry_glitch():
+    from relloc_ros.estimation.track import FusedTrack, TrackConfig
+
+    tr = FusedTrack(TrackConfig(0.0, 0.0, max_speed_mps=0.3))
+    tr.update(0, 0.1, np.array([1.0, 2.0, 0.0]), np.diag([1e-4, 1e-2, 1e-2, 1e-2]))
+    st = (np.arange(11) * 1e8).astype(np.int64) + 10**9
+    p = np.column_stack([0.02 * np.arange(11), np.zeros(11), np.zeros(11)])
+    p2 = p.copy()
+    p2[6:, 0] += 0.6  # 0.6 m in 0.1 s on UAV 2: a glitch of 0.6 + 0.02 - 0.03 m
+    assert tr.observe_odometry(st, p, p2) == pytest.approx(0.59**2)
+    assert tr.observe_odometry(st, p, p2) == 0.0  # the same samples again: nothing new
+    P = tr.predicted(2 * 10**9)[1]
+    np.testing.assert_allclose(np.diag(P), [1e-4, 1e-2 + 0.59**2, 1e-2 + 0.59**2, 1e-2])
+    tr.update(2 * 10**9, 0.1, np.array([1.0, 2.0, 0.0]), np.diag([1e-4, 1e-2, 1e-2, 1e-2]))
+    assert tr.jump_var_m2 == 0.0
