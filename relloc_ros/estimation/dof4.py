@@ -78,6 +78,8 @@ YAW_STARTS = 24
 #: Stage 1 (every start, pose only): LM iterations and decrement tolerance (nats); its minima are refined again.
 STAGE1_ITER = 20
 STAGE1_TOL = 1e-4
+#: Besides the local minima of the yaw profile, its lowest starts refined in stage 1.
+PROFILE_BEST = 4
 #: Distinct pose-only minima refined again with the odometry parameters.
 STAGE2 = 4
 #: LM stops when the Newton decrement falls below this (nats).
@@ -433,31 +435,42 @@ def _linear_columns(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, cfg: Dof4Conf
     return np.column_stack(cols), np.column_stack([-2 * m, -2 * k]), h, names
 
 
+#: Angles of the hard-case fallback of :func:`_circle_min` (g orthogonal to an eigenvector of H).
+_CIRCLE_GRID = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+_CIRCLE_GRID_CS = np.column_stack([np.cos(_CIRCLE_GRID), np.sin(_CIRCLE_GRID)])
+
+
 def _circle_min(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Global minimiser of ``x^T H x - 2 g^T x`` on ``|x| = 1`` (2-D): the secular equation's quartic."""
     ev, V = np.linalg.eigh(0.5 * (H + H.T))
-    h1, h2 = ev
-    a1, a2 = V.T @ g
-    # a1^2 (h2 - l)^2 + a2^2 (h1 - l)^2 - (h1 - l)^2 (h2 - l)^2 = 0
-    p1 = np.array([1.0, -2 * h1, h1 * h1])
-    p2 = np.array([1.0, -2 * h2, h2 * h2])
-    poly = np.polysub(np.polyadd(float(a1 * a1) * p2, float(a2 * a2) * p1), np.polymul(p1, p2))
-    cands = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
-    for lam in np.roots(poly):
-        if abs(lam.imag) > 1e-9 * (1 + abs(lam.real)):
-            continue
-        y = np.array([a1 / (h1 - lam.real) if h1 != lam.real else 0.0, a2 / (h2 - lam.real) if h2 != lam.real else 0.0])
-        ny = np.linalg.norm(y)
-        if ny > 0 and np.isfinite(ny):
-            cands.append(V @ (y / ny))
-    ang = np.linspace(-np.pi, np.pi, 72, endpoint=False)  # the hard case (g orthogonal to an eigenvector)
-    X = np.vstack([np.array(cands), np.column_stack([np.cos(ang), np.sin(ang)])])
-    costs = np.einsum("ki,ij,kj->k", X, H, X) - 2 * X @ g
+    h1, h2 = float(ev[0]), float(ev[1])
+    a1 = float(V[0, 0] * g[0] + V[1, 0] * g[1])
+    a2 = float(V[0, 1] * g[0] + V[1, 1] * g[1])
+    A1, A2 = a1 * a1, a2 * a2
+    # a1^2 (h2 - l)^2 + a2^2 (h1 - l)^2 - (h1 - l)^2 (h2 - l)^2 = 0, expanded (leading coefficient -1)
+    c3 = 2.0 * (h1 + h2)
+    c2 = A1 + A2 - h1 * h1 - h2 * h2 - 4.0 * h1 * h2
+    c1 = -2.0 * (A1 * h2 + A2 * h1) + 2.0 * h1 * h2 * (h1 + h2)
+    c0 = A1 * h2 * h2 + A2 * h1 * h1 - h1 * h1 * h2 * h2
+    cands = [_CIRCLE_GRID_CS]
+    if np.isfinite(c0 + c1 + c2 + c3):
+        comp = np.array([[c3, c2, c1, c0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        for lam in np.linalg.eigvals(comp).tolist():  # the companion matrix of l^4 - c3 l^3 - c2 l^2 - c1 l - c0
+            lr = lam.real
+            if abs(lam.imag) > 1e-9 * (1 + abs(lr)):
+                continue
+            y1 = a1 / (h1 - lr) if h1 != lr else 0.0
+            y2 = a2 / (h2 - lr) if h2 != lr else 0.0
+            ny = np.hypot(y1, y2)
+            if ny > 0 and np.isfinite(ny):
+                cands.append((V @ np.array([y1 / ny, y2 / ny]))[None])
+    X = np.vstack(cands)
+    costs = ((X @ H) * X).sum(1) - 2 * X @ g
     return X[int(np.argmin(costs))]
 
 
-def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config
-                     ) -> tuple[np.ndarray, float]:
+def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config,
+                     length_m: float | None = None) -> tuple[np.ndarray, float]:
     """The relaxation's answer ``x = (yaw, t[, b])`` and its tightness ``| |(alpha, beta)| - |(tx, ty)| | / L``.
 
     Weighted by the squared ranges' variances ``4 d^2 v``; rank-deficient designs (e.g. tz free on a level
@@ -469,16 +482,17 @@ def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.n
     scale = np.linalg.norm(A, axis=0)
     scale[scale == 0] = 1.0
     An = A / scale
-    U, sv, _ = np.linalg.svd(An, full_matrices=False)
-    U = U[:, sv > 1e-10 * sv[0]]
+    U, sv, Vt = np.linalg.svd(An, full_matrices=False)
+    keep = sv > 1e-10 * sv[0]
+    U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
     M = B - U @ (U.T @ B)
     f = h - U @ (U.T @ h)
     cs = _circle_min(M.T @ M, M.T @ f)
-    z = np.linalg.lstsq(An, h - B @ cs, rcond=1e-10)[0] / scale
+    z = (Vt.T @ ((U.T @ (h - B @ cs)) / sv)) / scale  # the pseudo-inverse's least squares
     zz = dict(zip(names, z, strict=True))
     tz = zz.get("tz", cfg.tz_prior_m if cfg.tz_prior_m is not None else 0.0)
-    x = np.r_[np.arctan2(cs[1], cs[0]), zz["tx"], zz["ty"], tz, [zz["b"]] if cfg.bias else []]
-    L = max(length_scale_m(q1, q2, d), 1e-9)
+    x = np.array([np.arctan2(cs[1], cs[0]), zz["tx"], zz["ty"], tz] + ([zz["b"]] if cfg.bias else []), float)
+    L = max(length_scale_m(q1, q2, d) if length_m is None else length_m, 1e-9)
     gap = abs(np.hypot(zz["alpha"], zz["beta"]) - np.hypot(zz["tx"], zz["ty"])) / L
     return x, float(gap)
 
@@ -507,6 +521,29 @@ def _profile_starts(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.nd
     tz = z[:, 2] if cfg.tz_prior_m is None else np.full(k, cfg.tz_prior_m)
     cols = [yaws, z[:, 0], z[:, 1], tz] + ([z[:, -1]] if cfg.bias else [])
     return np.column_stack(cols)
+
+
+def profile_starts_nll(lik: Likelihood4, var_m2: np.ndarray, k: int = YAW_STARTS) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_profile_starts` (squared-range weights from ``var_m2``) and their pose-only NLLs under ``lik``
+    (compiled when the kernels are on)."""
+    if kernels.use_compiled() and np.array_equal(var_m2, lik.v):
+        a = lik.kernel_args()
+        tz = lik.cfg.tz_prior_m
+        yaws = np.linspace(-np.pi, np.pi, k, endpoint=False)
+        return fastdof4.profile_starts4(a[0], a[1], a[6], a[7], yaws, tz is None, 0.0 if tz is None else float(tz),
+                                        bool(lik.cfg.bias), a[10], a[11], a[12])
+    X = _profile_starts(lik.q1, lik.q2, lik.d, var_m2, lik.cfg, k)
+    return X, _evaluate_batch(lik, X)[0]
+
+
+def _profile_minima(fp: np.ndarray) -> np.ndarray:
+    """Rows worth refining among ``[closed form, profile starts round the circle]`` (``fp`` the profile starts'
+    NLLs): the closed form, every start whose NLL is no larger than both circular neighbours' (one per basin of the yaw
+    profile; a start in a basin's slope would descend into the same minimum) and the ``PROFILE_BEST`` lowest
+    (flat profiles of short windows hide basins between the grid points)."""
+    loc = (fp <= np.roll(fp, 1)) & (fp <= np.roll(fp, -1))
+    loc[np.argsort(fp, kind="stable")[:PROFILE_BEST]] = True
+    return np.concatenate(([0], 1 + np.flatnonzero(loc)))
 
 
 def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
@@ -703,21 +740,25 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     v = range_variances(w, noise, q1, q2, None, cfg)
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s)
     nu0 = lik.nuisance_start()
-    c1, c2 = lik.positions(np.r_[np.zeros(cfg.n_pose), nu0])
-    x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg)
-    starts = np.vstack([x_cf, _profile_starts(c1, c2, d, v, cfg)])
+    c1, c2 = lik.positions(np.concatenate((np.zeros(cfg.n_pose), nu0)))
+    x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg, L_m)
+    v0 = v
     v = range_variances(w, noise, q1, q2, x_cf, cfg)
-    # stage 1: every start refined at once on the pose-only likelihood (odometry at its prior mean)
+    # stage 1: the closed form and the profile's local minima refined at once on the pose-only likelihood
+    # (odometry at its prior mean)
     lik0 = Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None))
+    prof, f_prof = profile_starts_nll(lik0, v0)
+    starts = np.vstack([x_cf, prof])
+    starts = starts[_profile_minima(f_prof)]
     X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
     best1 = int(np.argmin(f1))
-    firsts = _distinct_minima(X1, f1, _evaluate_batch(lik0, X1[best1:best1 + 1])[2][0])
+    firsts = _distinct_minima(X1, f1, lm_4dof(lik0, X1[best1], max_iter=0)[2]) if len(f1) > 1 else [0]
     # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
-    found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
+    found = sorted((lm_4dof(lik, np.concatenate((X1[i], nu0))) for i in firsts[:STAGE2]), key=lambda r: r[1])
     x, f, F, _ = found[0]
     v2 = range_variances(w, noise, q1, q2, x, cfg)
-    if not np.allclose(v2, v):  # second pass: message covariances re-projected at the answer
+    if not np.array_equal(v2, v) and not np.allclose(v2, v):  # message covariances re-projected at the answer
         lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s, bear)
         x, f, F, _ = lm_4dof(lik, x)
         found = [(x, f, F, True)] + [(r[0], lik.evaluate(r[0])[0], r[2], r[3]) for r in found[1:]]

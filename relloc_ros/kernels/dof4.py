@@ -16,7 +16,7 @@ import numpy as np
 from relloc_ros.kernels.cache import NUMBA, kernel
 from relloc_ros.kernels.linalg import cho_solve, cholesky
 
-__all__ = ["lm4", "lm4_batch", "warm_up"]
+__all__ = ["lm4", "lm4_batch", "profile_starts4", "warm_up"]
 
 
 @kernel
@@ -145,6 +145,62 @@ def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo,
     return X, f
 
 
+@kernel
+def profile_starts4(q1, q2, d, wv, yaws, tz_free, tz0, bias, pidx, pmean, pinfo):  # pragma: no cover - compiled
+    """Starts at each yaw of ``yaws`` from the weighted squared-range least squares, and their pose-only NLLs.
+
+    The compiled twin of :func:`relloc_ros.estimation.dof4._profile_starts` followed by the NLL of
+    :func:`relloc_ros.estimation.dof4._evaluate_batch`: unknowns ``(tx, ty[, tz], tau[, b])``, weights
+    ``wv / (4 d^2)``, ridge 1e-9. Returns ``X`` (K, 4 or 5) and NLLs (K,).
+    """
+    K = yaws.shape[0]
+    n = d.shape[0]
+    m = 3 + (1 if tz_free else 0) + (1 if bias else 0)
+    p = 5 if bias else 4
+    X = np.empty((K, p))
+    f = np.empty(K)
+    z0 = np.zeros_like(q1)
+    row = np.zeros(m)
+    for k in range(K):
+        c, s = np.cos(yaws[k]), np.sin(yaws[k])
+        N = np.zeros((m, m))
+        rhs = np.zeros(m)
+        for i in range(n):
+            D0 = c * q2[i, 0] - s * q2[i, 1] - q1[i, 0]
+            D1 = s * q2[i, 0] + c * q2[i, 1] - q1[i, 1]
+            D2 = q2[i, 2] - q1[i, 2]
+            h = d[i] * d[i] - (D0 * D0 + D1 * D1 + D2 * D2)
+            j = 0
+            row[j] = 2 * D0
+            row[j + 1] = 2 * D1
+            j = 2
+            if tz_free:
+                row[j] = 2 * D2
+                j += 1
+            else:
+                h -= 2 * D2 * tz0 + tz0 * tz0
+            row[j] = 1.0
+            j += 1
+            if bias:
+                row[j] = 2 * d[i]
+            wt = wv[i] / (4 * d[i] * d[i])
+            for a in range(m):
+                rhs[a] += row[a] * wt * h
+                for b in range(m):
+                    N[a, b] += row[a] * wt * row[b]
+        for a in range(m):
+            N[a, a] += 1e-9
+        z = _spd_solve(N, rhs)
+        X[k, 0] = yaws[k]
+        X[k, 1] = z[0]
+        X[k, 2] = z[1]
+        X[k, 3] = z[2] if tz_free else tz0
+        if bias:
+            X[k, 4] = z[m - 1]
+        f[k] = _eval4(X[k].copy(), q1, q2, z0, z0, z0, z0, d, wv, bias, False, pidx, pmean, pinfo)[0]
+    return X, f
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernel on a tiny problem; a no-op without numba."""
     if not NUMBA:
@@ -156,3 +212,7 @@ def warm_up() -> None:
             np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), False, 2, 1e-9)
     lm4_batch(np.array([[0.1, 2.0, 1.0, 0.0]]), q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), False, False,
               np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), 2, 1e-9)
+    for tz_free, bias in ((False, False), (True, True), (False, True), (True, False)):
+        profile_starts4(q, q + np.array([3.0, 0.0, 0.0]), np.full(4, 3.0), np.ones(4), np.array([0.0, 1.0]), tz_free,
+                        0.0, bias,
+                        np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]))

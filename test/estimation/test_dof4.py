@@ -23,6 +23,7 @@ from relloc_ros.estimation.dof4 import (
     cov4_to_ros,
     fisher_4dof,
     lm_4dof,
+    profile_starts_nll,
     solve_window_4dof,
 )
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
@@ -135,6 +136,34 @@ def test_compiled_refinement_matches_numpy():
     assert r_fast.status == r_slow.status
     np.testing.assert_allclose(r_fast.pose.t_m, r_slow.pose.t_m, atol=1e-6)
     np.testing.assert_allclose(r_fast.cov_ros, r_slow.cov_ros, rtol=1e-5, atol=1e-12)
+
+
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
+@pytest.mark.parametrize("tz,bias", [(0.0, False), (None, True), (0.2, True), (None, False)])
+def test_compiled_profile_starts_match_numpy(tz, bias):
+    """The yaw-profile starts and their NLLs, compiled and numpy (tz fixed or free, with and without a bias)."""
+    rng = np.random.default_rng(7)
+    q1, q2 = rng.normal(size=(25, 3)), rng.normal(size=(25, 3)) + 3.0
+    d = np.linalg.norm(q2 - q1, axis=1) + 0.1
+    cfg = Dof4Config(tz_prior_m=tz, bias=bias, bias_prior_std_m=0.2 if bias else None)
+    lik = Likelihood4(q1, q2, d, np.full(25, 0.02), cfg)
+    with kernels.use_backend("numba"):
+        Xc, fc = profile_starts_nll(lik, lik.v)
+    with kernels.use_backend("numpy"):
+        Xn, fn = profile_starts_nll(lik, lik.v)
+    assert Xc.shape == (24, cfg.n_pose)
+    np.testing.assert_allclose(Xc, Xn, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fc, fn, rtol=1e-9, atol=1e-9)
+    assert np.all(np.diff(Xc[:, 0]) > 0)  # yaws round the circle
+
+
+def test_profile_minima_keep_the_closed_form_every_local_minimum_and_the_lowest():
+    from relloc_ros.estimation.dof4 import PROFILE_BEST, _profile_minima
+
+    f = np.array([5.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0, 3.0, 12.0, 13.0, 14.0, 15.0])  # minima at 1 and 7
+    rows = _profile_minima(f)
+    assert rows[0] == 0 and {2, 8} <= set(rows.tolist())  # rows are 1 + profile index
+    assert len(rows) == 1 + len({1, 7} | set(np.argsort(f)[:PROFILE_BEST].tolist()))
 
 
 def test_monte_carlo_rmse_at_the_crlb():
