@@ -5,7 +5,7 @@ run's windows cut to their first 25 samples when the run is there, else syntheti
 :mod:`relloc_ros.sim.ground`) with ``Dof4Config(tz_prior_m=0)`` and prints the median solve time of this tree and
 of ``relloc_ros/estimation/dof4.py`` at git revision ``REV`` (default ``main``; loaded from ``git show`` as a
 separate module on top of this tree's other modules), their ratio, and how many windows get the same status and
-yaw (1e-3 rad) from both. Without git or the revision only this tree's figure is printed. Target: <= 1 ms.
+yaw (1e-3 rad) from both (the published ones, ``ok`` in either, listed apart). Without git or the revision only this tree's figure is printed. Target: <= 1 ms.
 """
 
 from __future__ import annotations
@@ -96,10 +96,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"baseline {a.base!r} not available (no git or no such revision)")
         return 0
     t_old, r_old = time_solver(base, ws, noise, a.reps)
-    same = sum(x.status == y.status and abs(np.angle(np.exp(1j * (_yaw(x) - _yaw(y))))) < 1e-3
-               for x, y in zip(r_new, r_old, strict=True))
-    print(f"baseline {a.base}: median {1e3 * t_old:.3f} ms; speed-up {t_old / t_new:.2f}x; "
-          f"same status and yaw on {same}/{len(ws)} windows")
+    pairs = list(zip(r_new, r_old, strict=True))
+    same_status = sum(x.status == y.status for x, y in pairs)
+    ok = [(x, y) for x, y in pairs if x.status == "ok" or y.status == "ok"]
+    same_ok = sum(x.status == y.status and abs(np.angle(np.exp(1j * (_yaw(x) - _yaw(y))))) < 1e-3 for x, y in ok)
+    withheld = sum(x.status != "ok" and y.status != "ok" for x, y in pairs)
+    print(f"baseline {a.base}: median {1e3 * t_old:.3f} ms; speed-up {t_old / t_new:.2f}x; same status on "
+          f"{same_status}/{len(ws)} windows; published by either: {len(ok)}, same status and yaw (1e-3 rad) on "
+          f"{same_ok}; withheld by both: {withheld}")
     return 0
 
 

@@ -37,6 +37,53 @@ if not BAG.exists():
 TB4_MAX_SPEED_MPS = 0.35
 
 
+def heading_offsets_deg(track: list, min_speed_mps: float = 0.12, max_rate_rad_s: float = 0.2) -> float:
+    """Median angle (deg) between a pose track's direction of travel and its yaw, over forward, straight motion.
+
+    A differential-drive robot moves along its heading: a mocap body frame turned from the robot's axes shows up
+    as a constant offset here (and goes straight into the computed truth's yaw).
+    """
+    from relloc_ros.core.so3 import matrix_from_quat, yaw_of
+
+    s = np.array([x[0] for x in track]) / 1e9
+    p = np.array([x[1][:2] for x in track])
+    yaw = np.unwrap([yaw_of(matrix_from_quat(x[2])) for x in track])
+    k = 5
+    v = (p[2 * k:] - p[:-2 * k]) / (s[2 * k:] - s[:-2 * k])[:, None]
+    rate = (yaw[2 * k:] - yaw[:-2 * k]) / (s[2 * k:] - s[:-2 * k])
+    off = np.angle(np.exp(1j * (np.arctan2(v[:, 1], v[:, 0]) - yaw[k:-k])))
+    m = (np.hypot(v[:, 0], v[:, 1]) > min_speed_mps) & (np.abs(rate) < max_rate_rad_s) & (np.abs(off) < np.pi / 2)
+    return float(np.degrees(np.median(off[m])))
+
+
+def limits(run, rows: list) -> None:
+    """What bounds the fused track: the truth's mocap heading calibration and the windows' shared bias."""
+    off = {n: heading_offsets_deg(getattr(run, n)) for n in ("truth1", "truth2", "odom1", "odom2")}
+    cal = -(off["truth2"] - off["odom2"]) + (off["truth1"] - off["odom1"])
+    print(f"direction of travel - yaw (median, deg): mocap UAV 1 {off['truth1']:.2f}, UAV 2 {off['truth2']:.2f}; "
+          f"odometry UAV 1 {off['odom1']:.2f}, UAV 2 {off['odom2']:.2f}: the truth's yaw carries about {cal:+.1f} deg "
+          f"of mocap calibration")
+    pub = [r for r in rows if r.status == "ok"]
+    if not pub:
+        return
+    ey = np.degrees([np.angle(np.exp(1j * (r.yaw_rad - r.truth_yaw_rad))) for r in pub])
+    ex = np.array([r.t_m[:2] - r.truth_t_m[:2] for r in pub])
+    print(f"published windows' signed mean error: yaw {np.mean(ey):+.2f} deg, x {ex[:, 0].mean():+.3f} m, "
+          f"y {ex[:, 1].mean():+.3f} m (a bias the fusion cannot average out)")
+    ok = np.array([r.status == "ok" for r in rows])
+    for k in (1, 2):
+        ys, hs = [], []
+        for i, r in enumerate(rows):
+            sel = [rows[j] for j in range(max(0, i - k), min(len(rows), i + k + 1)) if ok[j]]
+            if r.t_s < 30 or not sel:
+                continue
+            yw = np.angle(np.mean(np.exp(1j * np.array([q.yaw_rad for q in sel]))))
+            ys.append(abs(np.degrees(np.angle(np.exp(1j * (yw - r.truth_yaw_rad))))))
+            hs.append(float(np.hypot(*(np.mean([q.t_m[:2] for q in sel], 0) - r.truth_t_m[:2]))))
+        print(f"after 30 s, the mean of the published windows within +-{k} windows (non-causal, a smoother's best "
+              f"case): yaw median {np.median(ys):.2f} deg, horizontal median {np.median(hs):.3f} m")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = parser(default_bag=BAG)
     ap.set_defaults(max_speed=TB4_MAX_SPEED_MPS)
@@ -74,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
           f"updates {track.updates}, gated {track.gated}, resets {track.resets}")
     if a.plot is not None:
         plot(rows, fused, a.plot)
+    limits(run, rows)
     if a.fast:
         return 0
     statuses: dict[str, int] = {}
