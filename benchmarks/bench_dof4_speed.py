@@ -5,7 +5,8 @@ run's windows cut to their first 25 samples when the run is there, else syntheti
 :mod:`relloc_ros.sim.ground`) with ``Dof4Config(tz_prior_m=0)`` and prints the median solve time of this tree and
 of ``relloc_ros/estimation/dof4.py`` at git revision ``REV`` (default ``main``; loaded from ``git show`` as a
 separate module on top of this tree's other modules), their ratio, and how many windows get the same status and
-yaw (1e-3 rad) from both (the published ones, ``ok`` in either, listed apart). Without git or the revision only this tree's figure is printed. Target: <= 1 ms.
+yaw (1e-3 rad) from both (the published ones, ``ok`` in either, listed apart). Without git or the revision
+only this tree's figure is printed. Target: <= 1 ms.
 """
 
 from __future__ import annotations
