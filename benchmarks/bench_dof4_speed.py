@@ -27,7 +27,9 @@ from relloc_ros.estimation import dof4
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-BAG = Path("/work/shared/realdata/upf_rpe_exp1")
+BAG = ROOT.parent / "shared" / "realdata" / "upf_rpe_exp1"
+if not BAG.exists():
+    BAG = Path("/work/shared/realdata/upf_rpe_exp1")
 
 
 def baseline_module(rev: str):

@@ -97,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ws, asm = windows_of(run, n, stride)
     rows, fused, track = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
                                                                        information_scale=min(1.0, stride / n),
-                                                                       max_speed_mps=a.max_speed))
+                                                                       max_speed_mps=a.max_speed,
+                                                                       odom_walk_std_m_per_sqrt_s=a.walk))
     if not a.quiet:
         print(f"{'win':>3} {'t_s':>6} {'status':>12} {'yaw_err_deg':>11} {'h_err_m':>8} {'nees4':>7} "
               f"{'sd_yaw_deg':>10} {'sd_h_m':>7}  message")

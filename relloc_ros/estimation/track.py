@@ -7,7 +7,8 @@ keeps ``x = (yaw, tx, ty, tz)`` and its covariance ``P`` and, per window estimat
    rad / sqrt(s)) about the UAV's *current* position, which turns the transform about that point:
    UAV 2's drift ``dpsi2`` moves ``(yaw, t)`` by ``(1, -ez x (Rz p2))`` per radian, UAV 1's ``dpsi1`` by
    ``(-1, -ez x (t - p1))``; positions drift by ``t_rate_std_m`` (m / sqrt(s)) in each axis (scale errors):
-   ``P += dt (q_psi (j1 j1^T + j2 j2^T) + q_t diag(0, 1, 1, 1))``, the mean unchanged. Far from its origin an
+   ``P += dt (q_psi (j1 j1^T + j2 j2^T) + q_t diag(0, 1, 1, 1))`` with ``q_t = t_rate^2 + 2 walk^2`` (the
+   odometry position walk of both UAVs), the mean unchanged. Far from its origin an
    odometry frame's small heading drift is a large translation drift: the model says so. Odometry glitches
    (steps beyond the platform's top speed ``max_speed_mps``, seen by :meth:`FusedTrack.observe_odometry`)
    move the transform by about their summed excess distance: its square is added to the tx, ty variances;
@@ -54,6 +55,9 @@ class TrackConfig:
         gate_chi2: Mahalanobis gate of an innovation (4 DoF).
         reset_after: consecutive gated windows that restart the track.
         max_speed_mps: the platforms' top speed (m/s); odometry steps beyond it are glitches (0 = no limit).
+        odom_walk_std_m_per_sqrt_s: each UAV's odometry position random walk (the window model's,
+            :class:`relloc_ros.io.odometry.OdomErrorModel`); both UAVs' walks move ``t``, so ``2 walk^2`` is added to
+            ``t_rate_std_m^2``.
     """
 
     yaw_rate_std_rad: float = 0.015
@@ -62,9 +66,11 @@ class TrackConfig:
     gate_chi2: float = CHI2_4_999
     reset_after: int = 3
     max_speed_mps: float = 0.0
+    odom_walk_std_m_per_sqrt_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("yaw_rate_std_rad", "t_rate_std_m", "information_scale", "gate_chi2", "max_speed_mps"):
+        for name in ("yaw_rate_std_rad", "t_rate_std_m", "information_scale", "gate_chi2", "max_speed_mps",
+                     "odom_walk_std_m_per_sqrt_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackConfig.{name} must be finite and >= 0, got {v!r}")
@@ -117,7 +123,8 @@ class FusedTrack:
         j2 = np.array([1.0, a2[1], -a2[0], 0.0])  # -ez x (R p2)
         b1 = self.x[1:] - self.p1_m
         j1 = np.array([-1.0, b1[1], -b1[0], 0.0])  # -ez x (t - p1)
-        Q = c.yaw_rate_std_rad**2 * (np.outer(j1, j1) + np.outer(j2, j2)) + np.diag([0.0] + [c.t_rate_std_m**2] * 3)
+        qt = c.t_rate_std_m**2 + 2.0 * c.odom_walk_std_m_per_sqrt_s**2
+        Q = c.yaw_rate_std_rad**2 * (np.outer(j1, j1) + np.outer(j2, j2)) + np.diag([0.0, qt, qt, qt])
         return Q * max(dt_s, 0.0) + np.diag([0.0, self.jump_var_m2, self.jump_var_m2, 0.0])
 
     def predicted(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:

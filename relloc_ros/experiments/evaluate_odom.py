@@ -285,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not ws:
             raise ValueError(f"no complete window of {n} samples in the bag")
         tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after,
-                           max_speed_mps=a.max_speed)
+                           max_speed_mps=a.max_speed, odom_walk_std_m_per_sqrt_s=a.walk)
         rows, fused, track = evaluate_run(run, ws, noise, cfg, tcfg)
     except (OSError, ValueError) as err:
         print(f"evaluate_odom: error: {err}", file=sys.stderr)

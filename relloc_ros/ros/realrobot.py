@@ -107,7 +107,8 @@ def track_config_from_params(p: Mapping[str, object], window_size: int, stride: 
     """The fused track's options (overlapping windows count with ``stride / window_size`` of their information)."""
     return TrackConfig(float(p["track_yaw_rate_std_rad"]), float(p["track_t_rate_std_m"]),
                        information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]),
-                       max_speed_mps=float(p["odom_max_speed_mps"]))
+                       max_speed_mps=float(p["odom_max_speed_mps"]),
+                       odom_walk_std_m_per_sqrt_s=float(p["odom_walk_std_m_per_sqrt_s"]))
 
 
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:

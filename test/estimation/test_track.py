@@ -62,19 +62,21 @@ def test_peer_pose_composition_and_covariance():
     assert abs(cov[5, 5] - P[0, 0]) < 1e-12
 
 
-def test_fused_track_nees_on_the_synthetic_ground_run():
-    """Drifting odometry (scale 10 % / 8 %, heading drift), 20 s windows every 10 s, 3 seeded runs of 150 s:
+@pytest.mark.parametrize("walk", [0.0, 0.02])
+def test_fused_track_nees_on_the_synthetic_ground_run(walk):
+    """Drifting odometry (scale 10 % / 8 %, heading drift; with ``walk`` also a position random walk, modelled
+    at its rate), 20 s windows every 10 s, 3 seeded runs of 150 s:
     the fused track's 3-DoF NEES (yaw, x, y) against the drifting truth is honest in the bulk (median near the
     chi^2(3) median 2.37) with few points beyond its 99 % point (11.3): the window model is an approximation
     (a window estimates the transform averaged over 20 s; the truth drifts within it)."""
     nees, yaw_err = [], []
     for seed in range(3):
-        run = ground_run(GroundConfig(duration_s=150.0, seed=seed))
+        run = ground_run(GroundConfig(duration_s=150.0, seed=seed, odom_walk_std_m_per_sqrt_s=walk))
         ws = feed(run, OdomAssembler(OdomAssemblerConfig(window_size=200, window_stride=100)))
         # drift rate: the run's relative heading drift 0.0065 rad/s over a 10 s stride is 0.065 rad
         # = sqrt(2 * 10 s) * 0.015 rad/sqrt(s) (both UAVs' heading random walks)
-        tr = FusedTrack(TrackConfig(0.015, 0.02, information_scale=0.5))
-        cfg = Dof4Config(tz_prior_m=0.0, odom_model=OdomErrorModel(0.1, 0.007, 0.02))
+        tr = FusedTrack(TrackConfig(0.015, 0.02, information_scale=0.5, odom_walk_std_m_per_sqrt_s=walk))
+        cfg = Dof4Config(tz_prior_m=0.0, odom_model=OdomErrorModel(0.1, 0.007, 0.02, 0.0, walk))
         for w in ws:
             res = solve_window_4dof(w, NoiseModel(0.01), cfg)
             mid = int(w.stamps_ns[w.n // 2])
