@@ -20,10 +20,10 @@ Steps of :func:`solve_window_4dof`:
    trust-region problem whose global minimum is a root of a quartic (one quadratic constraint: the
    S-lemma makes this relaxation exact, no SDP needed). Exact on noise-free data.
 2. **yaw profile**: for each of ``YAW_STARTS`` yaws the squared-range equations are linear in ``t``
-   (and ``b``): their weighted least squares give starts around the circle;
-3. **ML refinement** (Levenberg-Marquardt, Fisher scoring) on the exact NLL from the closed form and
-   from the profile's local minima; distinct minima within ``AMBIGUITY_NATS`` of the best make the
-   window ``ambiguous``;
+   (and ``b``): their weighted least squares give starts around the circle, with their NLLs;
+3. **ML refinement** (Levenberg-Marquardt, Fisher scoring) on the exact NLL from the closed form, the
+   profile's local minima and its ``PROFILE_BEST`` lowest starts; distinct minima within ``AMBIGUITY_NATS``
+   of the best make the window ``ambiguous``;
 4. **observability**: Fisher information (yaw scaled by the length scale) of rank < p or condition
    > ``COND_LIMIT``: ``unobservable``. Planar motion is observable in (yaw, tx, ty); ``tz`` is not when
    both tracks are level at the same height (the range depends on tz only to second order): give it a
@@ -31,10 +31,12 @@ Steps of :func:`solve_window_4dof`:
    separable from the distance when the range barely varies (the condition test catches it);
 5. **profile check**: NLL profiled at yaw +- 3 sigma (t, b re-optimised); a rise below half the
    Gaussian's 4.5 nats (the likelihood much flatter than the CRLB claims, e.g. short windows of
-   slow robots) makes the window ``ambiguous``.
+   slow robots) makes the window ``ambiguous``;
+6. **residual check**: a residual chi-square beyond its ``RESIDUAL_P`` point makes it ``inconsistent``.
 
 The covariance is the CRLB at the estimate (inverse Fisher information, with the tz prior when given)
-over ``(yaw, t)`` with ``b`` marginalised, published as the ROS 6x6 (x, y, z, rot X, rot Y, rot Z) with
+over ``(yaw, t)`` with ``b`` marginalised, widened by the odometry's residual random walk and glitches when
+the odometry model has them (:mod:`relloc_ros.estimation.dof4_walk`), published as the ROS 6x6 (x, y, z, rot X, rot Y, rot Z) with
 fixed roll / pitch variances :data:`ROLL_PITCH_VAR_RAD2` (the model holds them at zero; the value says how
 well gravity alignment holds). Variances are taken at the measured ranges (a weighted least squares);
 with ``mu = 0`` this is the exact Gaussian likelihood.
@@ -42,6 +44,7 @@ with ``mu = 0`` this is the exact Gaussian likelihood.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 
@@ -86,6 +89,8 @@ STAGE2 = 4
 DECREMENT_TOL = 1e-10
 MAX_ITER = 50
 PROFILE_K = 3.0
+#: A window whose residual chi-square exceeds this point of its distribution is ``inconsistent``.
+RESIDUAL_P = 0.999
 PROFILE_RATIO = 0.5
 
 
@@ -710,6 +715,27 @@ def _published_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps
     return walk_covariance(F, J, 1.0 / lik.v, gh, tau, m.walk_std_m_per_sqrt_s, ex)[:cfg.n_pose, :cfg.n_pose]
 
 
+def residual_chi2(lik: Likelihood4, x: np.ndarray) -> tuple[float, int, float]:
+    """The window's residual chi-square against its own noise model (ranges and bearings, priors left out), its
+    degrees of freedom (measurements minus all parameters) and the chi-square's ``RESIDUAL_P`` point."""
+    e = lik.residuals(x)[0]
+    val = float(np.sum(e * e / lik.v))
+    m = e.shape[0]
+    if lik.bear is not None:
+        eb = lik.bearing_residuals(x)[0]
+        val += float(np.einsum("n,na,na->", lik.bear.weight, eb, eb))
+        m += 2 * int(np.sum(lik.bear.weight > 0))
+    dof = max(m - lik.p, 1)
+    return val, dof, _chi2_point(dof)
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_point(dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(RESIDUAL_P, dof))
+
+
 def _marginal_information(F: np.ndarray, n_pose: int) -> np.ndarray:
     """Information of the pose parameters with the odometry parameters marginalised (Schur complement)."""
     if F.shape[0] == n_pose:
@@ -798,6 +824,12 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
                 status = "ambiguous"
                 message = (f"profile check failed: yaw +-{PROFILE_K:g} sigma raises the NLL {ratio * 4.5:.2f} nats"
                            f" where the CRLB's Gaussian predicts 4.5 (ratio {ratio:.2f})")
+        if status == "ok":
+            chi2, dof, limit = residual_chi2(lik, x)
+            if chi2 > limit:
+                status = "inconsistent"
+                message = (f"residual chi-square {chi2:.1f} over {dof} degrees of freedom exceeds its"
+                           f" {100 * RESIDUAL_P:g} % point {limit:.1f}: the noise model cannot explain the ranges")
     notes = []
     if cfg.bias:
         notes.append(f"bias {x[4]:+.3f} m (std {np.sqrt(cov[4, 4]):.3f} m)")

@@ -281,3 +281,21 @@ def test_bearings_shrink_the_error_and_their_jacobian_matches():
             dx[k] = 1e-6
             num = (lik.bearing_residuals(x + dx)[0] - lik.bearing_residuals(x - dx)[0]) / 2e-6
             np.testing.assert_allclose(J[:, :, k], num, atol=1e-6)
+
+
+def test_ranges_the_noise_model_cannot_explain_make_the_window_inconsistent():
+    """The same level run with range noise at its stated 0.1 m std is published; with 0.4 m noise, the model
+    still claiming 0.1 m, the residual chi-square test withholds it (``inconsistent``)."""
+    from dataclasses import replace as dc_replace
+
+    run, ws = _ground_windows(GroundConfig(duration_s=40.0, seed=3, scale_error=(0.0, 0.0),
+                                           heading_drift_rad_per_s=(0.0, 0.0), range_std_m=0.1))
+    w = ws[0]
+    cfg = Dof4Config(tz_prior_m=0.0)
+    ok = solve_window_4dof(w, NoiseModel(0.01), cfg)
+    assert ok.status == "ok", ok.message
+    rng = np.random.default_rng(0)
+    loud = dc_replace(w, d_m=np.abs(w.d_m + 0.4 * rng.standard_normal(w.n)))
+    bad = solve_window_4dof(loud, NoiseModel(0.01), cfg)
+    assert bad.status == "inconsistent", (bad.status, bad.message)
+    assert "residual chi-square" in bad.message and not bad.confident
