@@ -38,8 +38,8 @@ The covariance is the CRLB at the estimate (inverse Fisher information, with the
 over ``(yaw, t)`` with ``b`` marginalised, widened by the odometry's residual random walk and glitches when
 the odometry model has them (:mod:`relloc_ros.estimation.dof4_walk`), published as the ROS 6x6
 (x, y, z, rot X, rot Y, rot Z) with fixed roll / pitch variances :data:`ROLL_PITCH_VAR_RAD2` (the model holds
-them at zero; the value says how well gravity alignment holds). Variances are taken at the measured ranges (a weighted least squares);
-with ``mu = 0`` this is the exact Gaussian likelihood.
+them at zero; the value says how well gravity alignment holds). Variances are taken at the measured ranges (a
+weighted least squares); with ``mu = 0`` this is the exact Gaussian likelihood.
 """
 
 from __future__ import annotations
