@@ -150,7 +150,7 @@ def test_estimator_node_with_odometry_publishes_window_fused_and_peer_pose(ros_c
                 ex.spin_once(timeout_sec=0.0)
         assert spin_until(ex, lambda: est.stats["windows_solved"] >= 4, 120.0), \
             (est.stats, {k: len(v) for k, v in got.items()})
-        assert len(got["relative_pose_fused"]) >= 1
+        assert spin_until(ex, lambda: len(got["relative_pose_fused"]) >= 1, 10.0)  # delivered, not only sent
         # peer_pose follows UAV 2's odometry once the track exists: a few more odometry messages, at its origin
         n_peer = len(got["peer_pose"])
         last = int(run.stamps_ns[-1])
