@@ -43,6 +43,7 @@ EXTRAS = {
     ],
     "test": [
         "pytest>=8,<10",
+        "hypothesis>=6.100,<7",
         "ruff>=0.17,<0.18",
         "colcon-core>=0.21,<0.22",
         "colcon-ros>=0.5,<0.6",
@@ -122,6 +123,9 @@ setup(
             "evaluate_odom = relloc_ros.experiments.evaluate_odom:main",
             "experiments = relloc_ros.experiments.figures:main",
             "demo_cli = relloc_ros.experiments.demo_cli:main",
+            "swarm_estimator = relloc_ros.ros.swarm_estimator:main",
+            "swarm_simulator = relloc_ros.ros.swarm_simulator:main",
+            "swarm_demo = relloc_ros.ros.swarm_demo:main",
         ],
     },
 )

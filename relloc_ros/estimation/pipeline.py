@@ -49,6 +49,7 @@ with a vague prior, huge along the unobservable directions.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -57,7 +58,7 @@ import numpy as np
 from relloc_ros.core.crlb import Crlb, left_jacobian
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.so3 import hat, so3_log
 from relloc_ros.core.types import Pose, Window, validate_window
 from relloc_ros.estimation.ambiguity import (
     AMBIGUITY_NATS,
@@ -68,6 +69,17 @@ from relloc_ros.estimation.ambiguity import (
     observability,
     search_candidates,
 )
+from relloc_ros.estimation.canonical import (
+    Frames,
+    frames_of,
+    left_cov_back,
+    left_fisher_back,
+    lever_bend_negligible,
+    pose_back,
+    ros_cov_back,
+    ros_cov_back_unscented,
+    to_canonical,
+)
 from relloc_ros.estimation.joint import JOINT_METHOD, certified_sdr, joint_cwls, linear_aoa_start
 from relloc_ros.estimation.laplace import (
     LAPLACE_K,
@@ -77,7 +89,17 @@ from relloc_ros.estimation.laplace import (
     laplace_check,
     profile_covariance,
 )
+from relloc_ros.estimation.robust import (
+    CLEANED_P,
+    INCONSISTENT_P,
+    OUTLIER_SIGMA,
+    Consistency,
+    OutlierFit,
+    consistency,
+    remove_outliers,
+)
 from relloc_ros.estimation.sdr import METHODS, Estimate, estimate, length_scale_m
+from relloc_ros.solvers.lm import Refined
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
@@ -94,7 +116,7 @@ QUICK_BEARING_STD_RAD = 0.1
 _PERM = [3, 4, 5, 0, 1, 2]  # (dtheta, t) -> ROS (t, dtheta)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WindowResult:
     """The answer for one window.
 
@@ -104,7 +126,8 @@ class WindowResult:
         cov_ros: 6 x 6 covariance in ROS order (x, y, z, rot X, rot Y, rot Z), left perturbation.
         bound: the CRLB at the estimate.
         sdr: the raw convex (SDR / CWLS) estimate, before refinement.
-        status: "ok", "unobservable", "ambiguous" or "failed".
+        status: "ok", "unobservable", "ambiguous", "inconsistent" (the residuals are too large even without
+            the outliers, or too many outliers) or "failed".
         message: human-readable reason for a status other than "ok".
         candidates: the distinct likelihood minima (and valley points) within the ambiguity threshold, best
             first (when ambiguous).
@@ -122,6 +145,12 @@ class WindowResult:
         covariance_inflation: largest variance factor of the published covariance over the CRLB (``ok``
             only: 1 when ``cov_ros`` is the CRLB, > 1 when it is the profile-likelihood covariance of a window
             whose 3-sigma ratio is below :data:`relloc_ros.estimation.laplace.PROFILE_COV_GATE`; nan otherwise).
+        consistency_chi2, consistency_dof: the residual chi-square of the answer and its dof
+            (:func:`relloc_ros.estimation.robust.consistency`; nan / 0 when not tested).
+        outliers_removed: ranges plus bearings left out by the robust pass (:mod:`relloc_ros.estimation.robust`).
+        range_outliers, bearing_outliers: their sample indices in the window (a range outlier leaves out its
+            sample, bearing included; ``bearing_outliers`` lists samples that lost only their bearing).
+        outlier_stamps_ns: stamps of the samples with an outlier (from ``stamps_ns``, else ``stamps_s``).
     """
 
     method: str
@@ -142,6 +171,12 @@ class WindowResult:
     laplace_ratio: float = float("nan")
     laplace_ratio_outer: float = float("nan")
     covariance_inflation: float = float("nan")
+    consistency_chi2: float = float("nan")
+    consistency_dof: int = 0
+    outliers_removed: int = 0
+    range_outliers: tuple[int, ...] = ()
+    bearing_outliers: tuple[int, ...] = ()
+    outlier_stamps_ns: tuple[int, ...] = ()
 
     @property
     def confident(self) -> bool:
@@ -180,6 +215,109 @@ def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) ->
         inf = np.full((6, 6), np.inf)
         return Crlb(F, inf, inf, rank, cond)
     return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), 6, cond)
+
+
+def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable: bool, frames: Frames) -> Crlb:
+    """The canonical-frame :class:`Crlb` in the original frames at ``pose`` (the original-frame estimate).
+
+    The covariances are mapped directly (not re-inverted): far from the origin the original-frame information
+    is badly conditioned while the canonical one is not.
+    """
+    T = np.eye(6)
+    T[:3, :3] = left_jacobian(pose.phi_rad)
+    F_left = left_fisher_back(fisher_left_c, pose.R, frames)
+    F = T.T @ F_left @ T
+    F = 0.5 * (F + F.T)
+    ev = np.linalg.eigvalsh(F)
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    if not observable:
+        inf = np.full((6, 6), np.inf)
+        return Crlb(F, inf, inf, bound_c.rank, cond)
+    cov_left = left_cov_back(bound_c.cov_left, pose.R, frames)
+    Ti = np.linalg.inv(T)
+    cov = Ti @ cov_left @ Ti.T
+    return Crlb(F, 0.5 * (cov + cov.T), cov_left, 6, cond)
+
+
+#: A published pose is ``ambiguous`` when the map to the original frames bends its Gaussian (the exact map's
+#: covariance exceeds the linear one by more than :data:`LEVER_BEND_RATIO` in some direction) and the rotation
+#: is this uncertain (rad, sqrt of the trace of its block): the pose is then a banana of the lever arm's radius.
+LEVER_ROTATION_SD_RAD = 0.1
+LEVER_BEND_RATIO = 2.0
+#: The exact map's covariance is published instead of the linearly mapped one when it is this much larger in
+#: some direction (below, the CRLB is published unchanged: the map is linear to well within its precision).
+UT_GATE = 1.1
+#: The Laplace check also probes along the published axes when UAV 2's origin is this many length scales
+#: or more from its track's centroid (the scenarios' own windows sit at 0.25-0.6: the two checks then agree).
+PUBLISHED_PROBE_MIN = 0.7
+
+
+def _published_laplace(lik: Likelihood, best: Refined, frames: Frames, L_m: float,
+                       toa_only: bool) -> tuple[LaplaceCheck, Likelihood, Refined, np.ndarray] | None:
+    """The Laplace check in the published parametrisation (None when UAV 2's origin is near the window).
+
+    The published ``(R, t)`` perturbs the rotation about UAV 2's own origin; when that origin is away from the
+    track's centroid (more than :data:`PUBLISHED_PROBE_MIN` length scales), a valley the canonical probes
+    (about the centroid) miss can show along the published axes, where the CRLB would then be dishonest. The
+    probes run on the canonical window with UAV 2's positions shifted back to its origin (axes stay canonical:
+    turning either frame does not change them). Returns the check (flat points in the canonical
+    parametrisation), its likelihood, the estimate and ``J = d(published) / d(canonical)`` (left, (dtheta, t)).
+    """
+    s = frames.A2 @ frames.m2_m
+    if float(np.linalg.norm(s)) <= PUBLISHED_PROBE_MIN * L_m:
+        return None
+    lp = Likelihood(Window(lik.p1, lik.p2 + s, lik.d, lik.u), lik.noise, lik.with_bearings)
+    if lik.bw is not None:
+        lp.bw = lik.bw
+    J = np.eye(6)
+    J[3:, :3] = hat(best.R @ s)
+    Ji = np.eye(6)
+    Ji[3:, :3] = -J[3:, :3]
+    ref = Refined(best.R, best.t_m - best.R @ s, best.nll, best.iterations, best.converged, best.decrement,
+                  Ji.T @ best.fisher_left @ Ji)
+    check = laplace_check(lp, ref, k_outer=LAPLACE_K_OUTER if toa_only else None)
+    flat = []
+    for f in check.flat:  # back to the canonical parametrisation (for the mixture covariance)
+        Jf = np.eye(6)
+        Jf[3:, :3] = hat(f.R @ s)
+        flat.append(Refined(f.R, f.t_m + f.R @ s, f.nll, f.iterations, f.converged, f.decrement,
+                            Jf.T @ f.fisher_left @ Jf))
+    return dataclasses.replace(check, flat=tuple(flat)), lp, ref, J
+
+
+def _published_profile(pub: tuple[LaplaceCheck, Likelihood, Refined, np.ndarray]) -> tuple[np.ndarray, float]:
+    """The profile-likelihood covariance from the published-axes probes, in the canonical parametrisation."""
+    check, lp, ref, J = pub
+    cov_pub, inflation = profile_covariance(lp, ref, check)
+    Ji = np.eye(6)
+    Ji[3:, :3] = -J[3:, :3]
+    c = Ji @ cov_pub @ Ji.T
+    return 0.5 * (c + c.T), inflation
+
+
+def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
+    """Largest variance factor of the exact map's covariance over the linear map's (1 for a linear map)."""
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(lin))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.linalg.eigvalsh(Li @ ut @ Li.T)[-1])
+
+
+def _bent_by_lever(cov_c: np.ndarray, bend: float, pose: Pose, frames: Frames) -> str:
+    """Why the published Gaussian would be dishonest in the original frames ("" when it is not)."""
+    sd_rot = float(np.sqrt(max(np.trace(cov_c[3:, 3:]), 0.0)))
+    if sd_rot <= LEVER_ROTATION_SD_RAD or bend <= LEVER_BEND_RATIO:
+        return ""
+    lever = float(np.linalg.norm(pose.R @ frames.m2_m))
+    return (f"pose not Gaussian in the published frames: rotation sd {sd_rot:.3f} rad about UAV 2's origin"
+            f" {lever:.0f} m from its track bends the covariance {bend:.1f}x")
+
+
+def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
+    """The convex estimate in the original frames."""
+    p = pose_back(Pose(e.R, e.t_m), frames)
+    return dataclasses.replace(e, R=p.R, t_m=p.t_m, phi_rad=so3_log(p.R))
 
 
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
@@ -232,7 +370,7 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     extra: list[Pose] = []
     fast = None
     if method == "sdr_toa_aoa" and constraints == "tight":
-        fast = certified_sdr(method, w, noise, validated=True)  # solve_window validated w
+        fast = certified_sdr(method, w, noise)
     elif method != "sdr_toa_aoa":
         # TOA only: no fast attempt. The TOA relaxation of a 5 s window is rarely tight (certified in
         # 6-8 % of s3 windows), so polishing and certifying first cost 3.4 ms per window and saved an SDP
@@ -250,7 +388,8 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
 
 
 def solve_window(
-    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True
+    method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True,
+    robust: bool = True, outlier_sigma: float = OUTLIER_SIGMA,
 ) -> WindowResult:
     """Estimate the pose of one window and attach a covariance, a certificate and a status.
 
@@ -261,6 +400,9 @@ def solve_window(
         constraints: SDP constraint set of the ``sdr_*`` methods ("tight" or "paper";
             the fast certified path is used with "tight" only).
         refine: run the ML refinement and the ambiguity search (the raw answer stays in ``sdr``).
+        robust: test the refined answer's residuals and, when they are too large, solve again without the
+            outliers (:mod:`relloc_ros.estimation.robust`; needs ``refine``).
+        outlier_sigma: a sample this many standard deviations off is an outlier (the robust pass only).
 
     Raises:
         ValueError: unknown method or an invalid window (see ``validate_window``).
@@ -270,6 +412,8 @@ def solve_window(
     t0 = time.perf_counter()
     with_bearings = method in BEARING_METHODS
     validate_window(w, 6, need_bearings=with_bearings)
+    frames = frames_of(w)  # solve in the window's own frames: invariant to both odometry origins and axes
+    w = to_canonical(w, frames)
     L_m = length_scale_m(w.p1_m, w.p2_m, w.d_m)
     lik = Likelihood(w, noise, with_bearings)
     if not refine:
@@ -281,11 +425,25 @@ def solve_window(
             cert, path = Certificate("eig_ratio", bool(e.tight), float("nan"), e.eig_ratio, float("nan")), "sdp"
         pose = Pose(e.R, e.t_m)
         _, _, F = lik.evaluate(pose.R, pose.t_m)
-        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False)
+        return _finish(method, pose, F, e, cert, path, None, L_m, t0, lik.nll(pose.R, pose.t_m), refined=False,
+                       frames=frames)
     e, cert, path, extra = _convex_answer(method, w, noise, constraints, lik)
     quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
+    check, fit = None, None
+    if robust:
+        check = consistency(lik, best.pose)
+        if not check.passed:
+            # outliers: leave them out one at a time, then solve the inliers' window again from that estimate
+            fit = remove_outliers(w, noise, with_bearings, best.pose, outlier_sigma)
+            lik = fit.likelihood
+            L_m = length_scale_m(fit.window.p1_m, fit.window.p2_m, fit.window.d_m)
+            starts = [fit.pose, *(grid_starts_toa(lik, top=GRID_STARTS_TOA) if extra else [])]
+            cands = search_candidates(lik, starts, L_m, mirrors=not quick)
+            best = cands.best
+            cleaned = bool(fit.range_outliers or fit.bearing_outliers)
+            check = consistency(lik, best.pose, CLEANED_P if cleaned else INCONSISTENT_P)
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:
@@ -293,12 +451,41 @@ def solve_window(
         # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
         toa_only = not lik.with_bearings or not np.any(lik.bw)
         laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
+        pub = _published_laplace(lik, best, frames, L_m, toa_only) if laplace.valid else None
+        if pub is not None and (not pub[0].valid or pub[0].ratio < laplace.ratio):
+            laplace = pub[0]  # the published axes see a flatter profile than the canonical ones
+        else:
+            pub = None
     prof = None
     if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
-        prof = profile_covariance(lik, best, laplace)
+        prof = profile_covariance(lik, best, laplace) if pub is None else _published_profile(pub)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
-                   obs=obs, laplace=laplace, prof=prof)
+                   obs=obs, laplace=laplace, prof=prof, frames=frames, check=check, fit=fit, stamps=_stamps_ns(w))
+
+
+def _stamps_ns(w: Window) -> np.ndarray | None:
+    """The window's integer stamps (ns) when it has them (a StampedWindow), else from ``stamps_s``."""
+    s = getattr(w, "stamps_ns", None)
+    if s is not None:
+        return np.asarray(s, dtype=np.int64)
+    return None if w.stamps_s is None else np.round(np.asarray(w.stamps_s) * 1e9).astype(np.int64)
+
+
+def _outlier_fields(fit: OutlierFit | None, stamps: np.ndarray | None) -> dict:
+    """The outlier attributes of :class:`WindowResult`."""
+    if fit is None:
+        return {}
+    rng, brg = fit.range_outliers, fit.bearing_outliers
+    idx = tuple(sorted(set(rng) | set(brg)))
+    st = () if stamps is None else tuple(int(stamps[i]) for i in idx)
+    return {"range_outliers": rng, "bearing_outliers": brg, "outliers_removed": len(rng) + len(brg),
+            "outlier_stamps_ns": st}
+
+
+def _outlier_note(fit: OutlierFit) -> str:
+    return (f"{len(fit.range_outliers)} range and {len(fit.bearing_outliers)} bearing outliers removed"
+            f" (samples {', '.join(str(i) for i in sorted(set(fit.range_outliers) | set(fit.bearing_outliers)))})")
 
 
 def _laplace_message(check: LaplaceCheck) -> str:
@@ -312,9 +499,12 @@ def _laplace_message(check: LaplaceCheck) -> str:
 def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert: Certificate, path: str,
             cands: Candidates | None, L_m: float, t0: float, nll: float, refined: bool,
             obs: Observability | None = None, laplace: LaplaceCheck | None = None,
-            prof: tuple[np.ndarray, float] | None = None) -> WindowResult:
+            prof: tuple[np.ndarray, float] | None = None, frames: Frames | None = None,
+            check: Consistency | None = None, fit: OutlierFit | None = None,
+            stamps: np.ndarray | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
+    canonical_pose = pose
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates, inflation = "ok", "", (), float("nan")
     if not obs.observable:
@@ -336,8 +526,43 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     elif prof is not None:
         cov, inflation = _ros_order(prof[0]), prof[1]
     else:
-        cov, inflation = ros_covariance(bound), 1.0
+        cov, inflation = None, 1.0  # the CRLB: ros_covariance(bound) below, in the original frames
+    if fit is not None and status in ("ok", "ambiguous") and check is not None and (fit.capped or not check.passed):
+        status, candidates, inflation = "inconsistent", (), float("nan")
+        why = "more outliers than the caps allow" if fit.capped else "even"
+        message = (f"residual chi-square {check.chi2:.1f} (threshold {check.threshold:.1f}, {check.dof} dof), {why}"
+                   f" with " + _outlier_note(fit))
+        cov = _vague_covariance(fisher_left)
+    elif fit is not None and fit.range_outliers + fit.bearing_outliers:
+        message = _outlier_note(fit) + (f"; {message}" if message else "")
+    if frames is not None:  # back to the window's original frames
+        pose = pose_back(canonical_pose, frames)
+        bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
+        if status == "ok":  # the published covariance: through the exact map when a far origin bends it
+            c_ok = ros_covariance(_bound_from_fisher(canonical_pose, fisher_left, True)) if cov is None else cov
+            lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
+            if lever_bend_negligible(c_ok, pose.R, frames):
+                ut, bend = lin, 1.0
+            else:
+                ut = ros_cov_back_unscented(c_ok, canonical_pose, frames)
+                bend = _bend(lin, ut)
+            cov = lin if bend <= UT_GATE else ut
+            if bend > UT_GATE:
+                inflation = max(inflation, bend)
+            bent = _bent_by_lever(c_ok, bend, pose, frames)
+            if bent:
+                status, message, candidates, inflation = "ambiguous", bent, (pose,), float("nan")
+        else:
+            cov = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
+        candidates = tuple(pose_back(c, frames) for c in candidates)
+        e = _estimate_back(e, frames)
     ratio = laplace.ratio if laplace is not None else float("nan")
     ratio_outer = laplace.ratio_outer if laplace is not None else float("nan")
-    return WindowResult(method, pose, cov, bound, e, status, message, candidates, time.perf_counter() - t0,
-                        cert, path, refined, nll, gap, obs, ratio, ratio_outer, inflation)
+    if cov is None:
+        cov = ros_covariance(bound)
+    chi2_fields = {} if check is None else {"consistency_chi2": check.chi2, "consistency_dof": check.dof}
+    return WindowResult(
+        method=method, pose=pose, cov_ros=cov, bound=bound, sdr=e, status=status, message=message,
+        candidates=candidates, solve_time_s=time.perf_counter() - t0, certificate=cert, path=path, refined=refined,
+        nll=nll, ambiguity_gap_nats=gap, observability=obs, laplace_ratio=ratio, laplace_ratio_outer=ratio_outer,
+        covariance_inflation=inflation, **chi2_fields, **_outlier_fields(fit, stamps))

@@ -49,7 +49,7 @@ from relloc_ros.io.topics import CONFIG_KEY, CONFIG_TOPIC, INPUT_TOPICS, REQUIRE
 
 __all__ = ["EvalSettings", "WindowRow", "Evaluation", "EvaluateError", "evaluate_bag", "settings_from", "main"]
 
-#: The estimator node's defaults (``relloc_ros.ros.estimator.ESTIMATOR_PARAMS``; a test keeps them equal).
+#: The estimator node's defaults (``relloc_ros.ros.params.ESTIMATOR_PARAMS``; a test keeps them equal).
 DEFAULTS: dict[str, Any] = {
     "method": "sdr_toa",
     "window_size": 25,
@@ -61,7 +61,7 @@ DEFAULTS: dict[str, Any] = {
     "eta": 0.3,
     "sync_tolerance_s": 0.02,
     "match_timeout_s": 0.0,
-    "max_waiting_ranges": 200,
+    "max_waiting_ranges": 10_000,
     "bearing_unit_tolerance": 1e-3,
     "bearing_frame": "",
     "constraints": "tight",
