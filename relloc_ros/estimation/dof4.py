@@ -20,10 +20,10 @@ Steps of :func:`solve_window_4dof`:
    trust-region problem whose global minimum is a root of a quartic (one quadratic constraint: the
    S-lemma makes this relaxation exact, no SDP needed). Exact on noise-free data.
 2. **yaw profile**: for each of ``YAW_STARTS`` yaws the squared-range equations are linear in ``t``
-   (and ``b``): their weighted least squares give starts around the circle;
-3. **ML refinement** (Levenberg-Marquardt, Fisher scoring) on the exact NLL from the closed form and
-   from the profile's local minima; distinct minima within ``AMBIGUITY_NATS`` of the best make the
-   window ``ambiguous``;
+   (and ``b``): their weighted least squares give starts around the circle, with their NLLs;
+3. **ML refinement** (Levenberg-Marquardt, Fisher scoring) on the exact NLL from the closed form, the
+   profile's local minima and its ``PROFILE_BEST`` lowest starts; distinct minima within ``AMBIGUITY_NATS``
+   of the best make the window ``ambiguous``;
 4. **observability**: Fisher information (yaw scaled by the length scale) of rank < p or condition
    > ``COND_LIMIT``: ``unobservable``. Planar motion is observable in (yaw, tx, ty); ``tz`` is not when
    both tracks are level at the same height (the range depends on tz only to second order): give it a
@@ -31,17 +31,20 @@ Steps of :func:`solve_window_4dof`:
    separable from the distance when the range barely varies (the condition test catches it);
 5. **profile check**: NLL profiled at yaw +- 3 sigma (t, b re-optimised); a rise below half the
    Gaussian's 4.5 nats (the likelihood much flatter than the CRLB claims, e.g. short windows of
-   slow robots) makes the window ``ambiguous``.
+   slow robots) makes the window ``ambiguous``;
+6. **residual check**: a residual chi-square beyond its ``RESIDUAL_P`` point makes it ``inconsistent``.
 
 The covariance is the CRLB at the estimate (inverse Fisher information, with the tz prior when given)
-over ``(yaw, t)`` with ``b`` marginalised, published as the ROS 6x6 (x, y, z, rot X, rot Y, rot Z) with
-fixed roll / pitch variances :data:`ROLL_PITCH_VAR_RAD2` (the model holds them at zero; the value says how
-well gravity alignment holds). Variances are taken at the measured ranges (a weighted least squares);
-with ``mu = 0`` this is the exact Gaussian likelihood.
+over ``(yaw, t)`` with ``b`` marginalised, widened by the odometry's residual random walk and glitches when
+the odometry model has them (:mod:`relloc_ros.estimation.dof4_walk`), published as the ROS 6x6
+(x, y, z, rot X, rot Y, rot Z) with fixed roll / pitch variances :data:`ROLL_PITCH_VAR_RAD2` (the model holds
+them at zero; the value says how well gravity alignment holds). Variances are taken at the measured ranges (a
+weighted least squares); with ``mu = 0`` this is the exact Gaussian likelihood.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 
@@ -54,6 +57,7 @@ from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rot_z
 from relloc_ros.core.types import Pose, Window, WindowError, validate_window
 from relloc_ros.estimation.ambiguity import AMBIGUITY_NATS, COND_LIMIT, Certificate, Observability, length_scale_m
+from relloc_ros.estimation.dof4_walk import excess_steps_m, walk_covariance
 from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.io.odometry import OdomErrorModel
@@ -77,12 +81,16 @@ YAW_STARTS = 24
 #: Stage 1 (every start, pose only): LM iterations and decrement tolerance (nats); its minima are refined again.
 STAGE1_ITER = 20
 STAGE1_TOL = 1e-4
+#: Besides the local minima of the yaw profile, its lowest starts refined in stage 1.
+PROFILE_BEST = 4
 #: Distinct pose-only minima refined again with the odometry parameters.
 STAGE2 = 4
 #: LM stops when the Newton decrement falls below this (nats).
 DECREMENT_TOL = 1e-10
 MAX_ITER = 50
 PROFILE_K = 3.0
+#: A window whose residual chi-square exceeds this point of its distribution is ``inconsistent``.
+RESIDUAL_P = 0.999
 PROFILE_RATIO = 0.5
 
 
@@ -432,31 +440,42 @@ def _linear_columns(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, cfg: Dof4Conf
     return np.column_stack(cols), np.column_stack([-2 * m, -2 * k]), h, names
 
 
+#: Angles of the hard-case fallback of :func:`_circle_min` (g orthogonal to an eigenvector of H).
+_CIRCLE_GRID = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+_CIRCLE_GRID_CS = np.column_stack([np.cos(_CIRCLE_GRID), np.sin(_CIRCLE_GRID)])
+
+
 def _circle_min(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Global minimiser of ``x^T H x - 2 g^T x`` on ``|x| = 1`` (2-D): the secular equation's quartic."""
     ev, V = np.linalg.eigh(0.5 * (H + H.T))
-    h1, h2 = ev
-    a1, a2 = V.T @ g
-    # a1^2 (h2 - l)^2 + a2^2 (h1 - l)^2 - (h1 - l)^2 (h2 - l)^2 = 0
-    p1 = np.array([1.0, -2 * h1, h1 * h1])
-    p2 = np.array([1.0, -2 * h2, h2 * h2])
-    poly = np.polysub(np.polyadd(float(a1 * a1) * p2, float(a2 * a2) * p1), np.polymul(p1, p2))
-    cands = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
-    for lam in np.roots(poly):
-        if abs(lam.imag) > 1e-9 * (1 + abs(lam.real)):
-            continue
-        y = np.array([a1 / (h1 - lam.real) if h1 != lam.real else 0.0, a2 / (h2 - lam.real) if h2 != lam.real else 0.0])
-        ny = np.linalg.norm(y)
-        if ny > 0 and np.isfinite(ny):
-            cands.append(V @ (y / ny))
-    ang = np.linspace(-np.pi, np.pi, 72, endpoint=False)  # the hard case (g orthogonal to an eigenvector)
-    X = np.vstack([np.array(cands), np.column_stack([np.cos(ang), np.sin(ang)])])
-    costs = np.einsum("ki,ij,kj->k", X, H, X) - 2 * X @ g
+    h1, h2 = float(ev[0]), float(ev[1])
+    a1 = float(V[0, 0] * g[0] + V[1, 0] * g[1])
+    a2 = float(V[0, 1] * g[0] + V[1, 1] * g[1])
+    A1, A2 = a1 * a1, a2 * a2
+    # a1^2 (h2 - l)^2 + a2^2 (h1 - l)^2 - (h1 - l)^2 (h2 - l)^2 = 0, expanded (leading coefficient -1)
+    c3 = 2.0 * (h1 + h2)
+    c2 = A1 + A2 - h1 * h1 - h2 * h2 - 4.0 * h1 * h2
+    c1 = -2.0 * (A1 * h2 + A2 * h1) + 2.0 * h1 * h2 * (h1 + h2)
+    c0 = A1 * h2 * h2 + A2 * h1 * h1 - h1 * h1 * h2 * h2
+    cands = [_CIRCLE_GRID_CS]
+    if np.isfinite(c0 + c1 + c2 + c3):
+        comp = np.array([[c3, c2, c1, c0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        for lam in np.linalg.eigvals(comp).tolist():  # the companion matrix of l^4 - c3 l^3 - c2 l^2 - c1 l - c0
+            lr = lam.real
+            if abs(lam.imag) > 1e-9 * (1 + abs(lr)):
+                continue
+            y1 = a1 / (h1 - lr) if h1 != lr else 0.0
+            y2 = a2 / (h2 - lr) if h2 != lr else 0.0
+            ny = np.hypot(y1, y2)
+            if ny > 0 and np.isfinite(ny):
+                cands.append((V @ np.array([y1 / ny, y2 / ny]))[None])
+    X = np.vstack(cands)
+    costs = ((X @ H) * X).sum(1) - 2 * X @ g
     return X[int(np.argmin(costs))]
 
 
-def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config
-                     ) -> tuple[np.ndarray, float]:
+def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.ndarray, cfg: Dof4Config,
+                     length_m: float | None = None) -> tuple[np.ndarray, float]:
     """The relaxation's answer ``x = (yaw, t[, b])`` and its tightness ``| |(alpha, beta)| - |(tx, ty)| | / L``.
 
     Weighted by the squared ranges' variances ``4 d^2 v``; rank-deficient designs (e.g. tz free on a level
@@ -468,16 +487,17 @@ def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.n
     scale = np.linalg.norm(A, axis=0)
     scale[scale == 0] = 1.0
     An = A / scale
-    U, sv, _ = np.linalg.svd(An, full_matrices=False)
-    U = U[:, sv > 1e-10 * sv[0]]
+    U, sv, Vt = np.linalg.svd(An, full_matrices=False)
+    keep = sv > 1e-10 * sv[0]
+    U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
     M = B - U @ (U.T @ B)
     f = h - U @ (U.T @ h)
     cs = _circle_min(M.T @ M, M.T @ f)
-    z = np.linalg.lstsq(An, h - B @ cs, rcond=1e-10)[0] / scale
+    z = (Vt.T @ ((U.T @ (h - B @ cs)) / sv)) / scale  # the pseudo-inverse's least squares
     zz = dict(zip(names, z, strict=True))
     tz = zz.get("tz", cfg.tz_prior_m if cfg.tz_prior_m is not None else 0.0)
-    x = np.r_[np.arctan2(cs[1], cs[0]), zz["tx"], zz["ty"], tz, [zz["b"]] if cfg.bias else []]
-    L = max(length_scale_m(q1, q2, d), 1e-9)
+    x = np.array([np.arctan2(cs[1], cs[0]), zz["tx"], zz["ty"], tz] + ([zz["b"]] if cfg.bias else []), float)
+    L = max(length_scale_m(q1, q2, d) if length_m is None else length_m, 1e-9)
     gap = abs(np.hypot(zz["alpha"], zz["beta"]) - np.hypot(zz["tx"], zz["ty"])) / L
     return x, float(gap)
 
@@ -506,6 +526,29 @@ def _profile_starts(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.nd
     tz = z[:, 2] if cfg.tz_prior_m is None else np.full(k, cfg.tz_prior_m)
     cols = [yaws, z[:, 0], z[:, 1], tz] + ([z[:, -1]] if cfg.bias else [])
     return np.column_stack(cols)
+
+
+def profile_starts_nll(lik: Likelihood4, var_m2: np.ndarray, k: int = YAW_STARTS) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_profile_starts` (squared-range weights from ``var_m2``) and their pose-only NLLs under ``lik``
+    (compiled when the kernels are on)."""
+    if kernels.use_compiled() and np.array_equal(var_m2, lik.v):
+        a = lik.kernel_args()
+        tz = lik.cfg.tz_prior_m
+        yaws = np.linspace(-np.pi, np.pi, k, endpoint=False)
+        return fastdof4.profile_starts4(a[0], a[1], a[6], a[7], yaws, tz is None, 0.0 if tz is None else float(tz),
+                                        bool(lik.cfg.bias), a[10], a[11], a[12])
+    X = _profile_starts(lik.q1, lik.q2, lik.d, var_m2, lik.cfg, k)
+    return X, _evaluate_batch(lik, X)[0]
+
+
+def _profile_minima(fp: np.ndarray) -> np.ndarray:
+    """Rows worth refining among ``[closed form, profile starts round the circle]`` (``fp`` the profile starts'
+    NLLs): the closed form, every start whose NLL is no larger than both circular neighbours' (one per basin of the yaw
+    profile; a start in a basin's slope would descend into the same minimum) and the ``PROFILE_BEST`` lowest
+    (flat profiles of short windows hide basins between the grid points)."""
+    loc = (fp <= np.roll(fp, 1)) & (fp <= np.roll(fp, -1))
+    loc[np.argsort(fp, kind="stable")[:PROFILE_BEST]] = True
+    return np.concatenate(([0], 1 + np.flatnonzero(loc)))
 
 
 def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
@@ -658,6 +701,41 @@ def _profile_ratio(lik: Likelihood4, x: np.ndarray, f: float, cov: np.ndarray) -
     return float(min(rises) / pred)
 
 
+def _published_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps_s: np.ndarray,
+                          cfg: Dof4Config) -> np.ndarray:
+    """Pose block of the CRLB, widened by the odometry model's random walk when it has one (the sandwich of
+    :func:`relloc_ros.estimation.dof4_walk.walk_covariance`)."""
+    m = cfg.odom_model
+    if m is None or (m.walk_std_m_per_sqrt_s <= 0 and m.max_speed_mps <= 0):
+        return np.linalg.inv(_marginal_information(F, cfg.n_pose))
+    _, J, gh = lik.residuals(x)
+    st = np.asarray(stamps_s, float)
+    tau = st - st[st.shape[0] // 2]
+    ex = (excess_steps_m(lik.q1, st, m.max_speed_mps), excess_steps_m(lik.q2, st, m.max_speed_mps))
+    return walk_covariance(F, J, 1.0 / lik.v, gh, tau, m.walk_std_m_per_sqrt_s, ex)[:cfg.n_pose, :cfg.n_pose]
+
+
+def residual_chi2(lik: Likelihood4, x: np.ndarray) -> tuple[float, int, float]:
+    """The window's residual chi-square against its own noise model (ranges and bearings, priors left out), its
+    degrees of freedom (measurements minus all parameters) and the chi-square's ``RESIDUAL_P`` point."""
+    e = lik.residuals(x)[0]
+    val = float(np.sum(e * e / lik.v))
+    m = e.shape[0]
+    if lik.bear is not None:
+        eb = lik.bearing_residuals(x)[0]
+        val += float(np.einsum("n,na,na->", lik.bear.weight, eb, eb))
+        m += 2 * int(np.sum(lik.bear.weight > 0))
+    dof = max(m - lik.p, 1)
+    return val, dof, _chi2_point(dof)
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_point(dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(RESIDUAL_P, dof))
+
+
 def _marginal_information(F: np.ndarray, n_pose: int) -> np.ndarray:
     """Information of the pose parameters with the odometry parameters marginalised (Schur complement)."""
     if F.shape[0] == n_pose:
@@ -688,21 +766,25 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     v = range_variances(w, noise, q1, q2, None, cfg)
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s)
     nu0 = lik.nuisance_start()
-    c1, c2 = lik.positions(np.r_[np.zeros(cfg.n_pose), nu0])
-    x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg)
-    starts = np.vstack([x_cf, _profile_starts(c1, c2, d, v, cfg)])
+    c1, c2 = lik.positions(np.concatenate((np.zeros(cfg.n_pose), nu0)))
+    x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg, L_m)
+    v0 = v
     v = range_variances(w, noise, q1, q2, x_cf, cfg)
-    # stage 1: every start refined at once on the pose-only likelihood (odometry at its prior mean)
+    # stage 1: the closed form and the profile's local minima refined at once on the pose-only likelihood
+    # (odometry at its prior mean)
     lik0 = Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None))
+    prof, f_prof = profile_starts_nll(lik0, v0)
+    starts = np.vstack([x_cf, prof])
+    starts = starts[_profile_minima(f_prof)]
     X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
     best1 = int(np.argmin(f1))
-    firsts = _distinct_minima(X1, f1, _evaluate_batch(lik0, X1[best1:best1 + 1])[2][0])
+    firsts = _distinct_minima(X1, f1, lm_4dof(lik0, X1[best1], max_iter=0)[2]) if len(f1) > 1 else [0]
     # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
-    found = sorted((lm_4dof(lik, np.r_[X1[i], nu0]) for i in firsts[:STAGE2]), key=lambda r: r[1])
+    found = sorted((lm_4dof(lik, np.concatenate((X1[i], nu0))) for i in firsts[:STAGE2]), key=lambda r: r[1])
     x, f, F, _ = found[0]
     v2 = range_variances(w, noise, q1, q2, x, cfg)
-    if not np.allclose(v2, v):  # second pass: message covariances re-projected at the answer
+    if not np.array_equal(v2, v) and not np.allclose(v2, v):  # message covariances re-projected at the answer
         lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s, bear)
         x, f, F, _ = lm_4dof(lik, x)
         found = [(x, f, F, True)] + [(r[0], lik.evaluate(r[0])[0], r[2], r[3]) for r in found[1:]]
@@ -723,7 +805,7 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
                                          if cfg.tz_prior_m is None else ""))
         cov = np.linalg.inv(Fm + np.eye(npose) / UNINFORMATIVE_VAR)
     else:
-        cov = np.linalg.inv(Fm)
+        cov = _published_covariance(lik, x, F, w.stamps_s, cfg)
         if gap_nats < AMBIGUITY_NATS:
             status = "ambiguous"
             keep = [r for r in others if r[1] - f < AMBIGUITY_NATS]
@@ -742,6 +824,12 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
                 status = "ambiguous"
                 message = (f"profile check failed: yaw +-{PROFILE_K:g} sigma raises the NLL {ratio * 4.5:.2f} nats"
                            f" where the CRLB's Gaussian predicts 4.5 (ratio {ratio:.2f})")
+        if status == "ok":
+            chi2, dof, limit = residual_chi2(lik, x)
+            if chi2 > limit:
+                status = "inconsistent"
+                message = (f"residual chi-square {chi2:.1f} over {dof} degrees of freedom exceeds its"
+                           f" {100 * RESIDUAL_P:g} % point {limit:.1f}: the noise model cannot explain the ranges")
     notes = []
     if cfg.bias:
         notes.append(f"bias {x[4]:+.3f} m (std {np.sqrt(cov[4, 4]):.3f} m)")

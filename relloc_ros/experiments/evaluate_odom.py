@@ -165,6 +165,7 @@ def evaluate_run(run: OdomRun, windows: Sequence[OdomWindow], noise: NoiseModel,
         ts = (mid - t0) / 1e9
         rows.append(_row(ts, res.status, sol.yaw_rad, sol.t_m, sol.cov, ty, tt, res.message))
         track.set_positions(w.p1_m[w.n // 2], w.p2_m[w.n // 2])
+        track.observe_odometry(w.stamps_ns, w.p1_m, w.p2_m)
         if res.status == "ok":
             track.update(mid, sol.yaw_rad, sol.t_m, sol.cov)
         if track.x is not None:
@@ -250,6 +251,8 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--scale-error", type=float, default=0.1, help="odometry scale error std")
     ap.add_argument("--heading-drift", type=float, default=0.007, help="odometry heading drift std (rad/s)")
     ap.add_argument("--floor-m", type=float, default=0.02, help="odometry per-sample std (m)")
+    ap.add_argument("--walk", type=float, default=0.02, help="odometry residual random walk (m/sqrt(s))")
+    ap.add_argument("--max-speed", type=float, default=0.0, help="odometry: platform top speed (m/s), 0 = none")
     ap.add_argument("--scale-mean", type=float, default=0.0, help="odometry scale error prior mean")
     ap.add_argument("--no-bias", action="store_true", help="do not estimate a range bias")
     ap.add_argument("--bias-prior-m", type=float, default=0.2)
@@ -266,7 +269,7 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
 def settings(a: argparse.Namespace) -> tuple[int, int, NoiseModel, Dof4Config, OdomErrorModel]:
     """Window sizes, noise, 4-DoF config and odometry model from parsed options."""
     n, stride = int(round(a.window_s * a.rate_hz)), int(round(a.stride_s * a.rate_hz))
-    model = OdomErrorModel(a.scale_error, a.heading_drift, a.floor_m, a.scale_mean)
+    model = OdomErrorModel(a.scale_error, a.heading_drift, a.floor_m, a.scale_mean, a.walk, a.max_speed)
     cfg = Dof4Config(bias=not a.no_bias, bias_prior_std_m=a.bias_prior_m,
                      tz_prior_m=None if np.isnan(a.tz_prior_m) else a.tz_prior_m, odom_model=model)
     return n, stride, NoiseModel(a.range_std_m**2), cfg, model
@@ -281,7 +284,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ws, asm = windows_of(run, n, stride)
         if not ws:
             raise ValueError(f"no complete window of {n} samples in the bag")
-        tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after)
+        tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after,
+                           max_speed_mps=a.max_speed, odom_walk_std_m_per_sqrt_s=a.walk)
         rows, fused, track = evaluate_run(run, ws, noise, cfg, tcfg)
     except (OSError, ValueError) as err:
         print(f"evaluate_odom: error: {err}", file=sys.stderr)

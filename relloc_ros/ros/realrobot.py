@@ -66,6 +66,11 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_heading_drift_rad_per_s", 0.007, "odometry model: std of the heading drift rate (rad/s)",
               in_range(0.0)),
     ParamSpec("odom_floor_std_m", 0.02, "odometry model: independent per-sample position std (m)", in_range(0.0)),
+    ParamSpec("odom_walk_std_m_per_sqrt_s", 0.02,
+              "odometry model: residual position random walk per UAV (m/sqrt(s)); widens the covariance",
+              in_range(0.0)),
+    ParamSpec("odom_max_speed_mps", 0.0, "odometry model: platform top speed (m/s); faster odometry steps are "
+              "glitches that widen the covariance (0 = no limit)", in_range(0.0)),
     ParamSpec("odom_model", True, "4-DoF: estimate and marginalise the odometry scale / drift errors (when the "
               "odometry messages carry no covariance)", is_bool),
     ParamSpec("dof4_bearings", False, "4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/"
@@ -88,7 +93,8 @@ def dof4_config_from_params(p: Mapping[str, object]) -> Dof4Config:
     tz = float(p["tz_prior_m"])
     bstd = float(p["bias_prior_std_m"])
     model = OdomErrorModel(float(p["odom_scale_error"]), float(p["odom_heading_drift_rad_per_s"]),
-                           float(p["odom_floor_std_m"]), float(p["odom_scale_mean"]))
+                           float(p["odom_floor_std_m"]), float(p["odom_scale_mean"]),
+                           float(p["odom_walk_std_m_per_sqrt_s"]), float(p["odom_max_speed_mps"]))
     return Dof4Config(bias=bool(p["range_bias"]), bias_prior_std_m=bstd if bstd > 0 else None,
                       tz_prior_m=None if np.isnan(tz) else tz, tz_prior_std_m=float(p["tz_prior_std_m"]),
                       lever1_m=tuple(float(x) for x in p["lever1_m"]), lever2_m=tuple(float(x) for x in p["lever2_m"]),
@@ -100,7 +106,9 @@ def dof4_config_from_params(p: Mapping[str, object]) -> Dof4Config:
 def track_config_from_params(p: Mapping[str, object], window_size: int, stride: int) -> TrackConfig:
     """The fused track's options (overlapping windows count with ``stride / window_size`` of their information)."""
     return TrackConfig(float(p["track_yaw_rate_std_rad"]), float(p["track_t_rate_std_m"]),
-                       information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]))
+                       information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]),
+                       max_speed_mps=float(p["odom_max_speed_mps"]),
+                       odom_walk_std_m_per_sqrt_s=float(p["odom_walk_std_m_per_sqrt_s"]))
 
 
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -180,8 +188,14 @@ class RealRobotIO:
         return solve_window_4dof(w, noise, self.cfg4)
 
     def after_window(self, res: WindowResult, w) -> None:
-        """Fuse a confident 4-DoF window into the track and publish the fused transform."""
-        if self.track is None or not res.confident or not np.all(np.isfinite(res.cov_ros)):
+        """Every solved window: the track watches its odometry for glitches; a confident 4-DoF window is fused
+        and the fused transform published."""
+        if self.track is None:
+            return
+        if w.stamps_ns is not None:
+            with self.node._lock:
+                self.track.observe_odometry(w.stamps_ns, w.p1_m, w.p2_m)
+        if not res.confident or not np.all(np.isfinite(res.cov_ros)):
             return
         sol = Solution4.of(res)
         mid = int(w.stamps_ns[w.n // 2]) if w.stamps_ns is not None else 0
