@@ -13,7 +13,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "relloc_ros", "bags", "config")
-EXECUTABLES = ("estimator", "simulator", "demo")
+EXECUTABLES = ("estimator", "simulator", "demo", "record", "replay", "evaluate", "evaluate_odom", "experiments",
+               "swarm_estimator", "swarm_simulator", "swarm_demo")
 
 
 def _colcon() -> str | None:
