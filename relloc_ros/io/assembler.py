@@ -84,6 +84,7 @@ import numpy as np
 from relloc_ros.core.types import NS_PER_S, Window
 
 __all__ = [
+    "RejectionCounter",
     "config_from_params",
     "AssemblerConfig",
     "AssemblerError",
@@ -282,7 +283,31 @@ def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
         return None
     return a
 
-class SampleAssembler:
+class RejectionCounter:
+    """Counted, reported rejections of bad input (shared by the sample and the odometry assemblers).
+
+    Attributes:
+        rejections: count per reason.
+        on_reject: called with every :class:`Rejection` (e.g. to log it), or None.
+    """
+
+    def __init__(self, on_reject: Callable[[Rejection], None] | None = None) -> None:
+        self.on_reject = on_reject
+        self.rejections: dict[str, int] = {}
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejections.values())
+
+    def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:
+        self.rejections[reason] = self.rejections.get(reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(Rejection(stream, reason, stamp_ns, detail))
+        return reason
+
+
+class SampleAssembler(RejectionCounter):
     """Match, check, dead-reckon and window the four input streams (see the module docstring).
 
     Attributes:
@@ -294,8 +319,7 @@ class SampleAssembler:
 
     def __init__(self, config: AssemblerConfig | None = None, on_reject: Callable[[Rejection], None] | None = None):
         self.config = config or AssemblerConfig()
-        self.on_reject = on_reject
-        self.rejections: dict[str, int] = {}
+        super().__init__(on_reject)
         self.accepted = 0
         self.received: dict[str, int] = dict.fromkeys(STREAMS, 0)
         self._tw1 = _Track(np.asarray(self.config.p1_initial_m, float))
@@ -422,18 +446,7 @@ class SampleAssembler:
         """Accepted samples not yet handed out in a window."""
         return len(self._samples)
 
-    @property
-    def rejected_total(self) -> int:
-        """All rejections so far."""
-        return sum(self.rejections.values())
-
     # ---------------------------------------------------------------- internal
-    def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:
-        self.rejections[reason] = self.rejections.get(reason, 0) + 1
-        if self.on_reject is not None:
-            self.on_reject(Rejection(stream, reason, stamp_ns, detail))
-        return reason
-
     def _check_order(self, stream: str, stamp_ns: int) -> str | None:
         """Stamp checks of one message (see the module docstring); commits the stamp when it passes."""
         bad = self._check_stamp(stream, stamp_ns)

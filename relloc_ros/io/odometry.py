@@ -31,7 +31,7 @@ import numpy as np
 
 from relloc_ros.core.so3 import matrix_xyzw, slerp_xyzw
 from relloc_ros.core.types import NS_PER_S
-from relloc_ros.io.assembler import AssemblerError, Rejection, StampedWindow
+from relloc_ros.io.assembler import AssemblerError, Rejection, RejectionCounter, StampedWindow
 
 __all__ = [
     "OdomErrorModel",
@@ -211,7 +211,7 @@ def _psd(m: np.ndarray) -> np.ndarray:
     return (V * np.maximum(ev, 0.0)) @ V.T
 
 
-class OdomAssembler:
+class OdomAssembler(RejectionCounter):
     """Match ranges with both UAVs' odometry and window them (see the module docstring).
 
     Attributes:
@@ -222,8 +222,7 @@ class OdomAssembler:
     def __init__(self, config: OdomAssemblerConfig | None = None,
                  on_reject: Callable[[Rejection], None] | None = None) -> None:
         self.config = config or OdomAssemblerConfig()
-        self.on_reject = on_reject
-        self.rejections: dict[str, int] = {}
+        super().__init__(on_reject)
         self.accepted = 0
         self.tracks = (OdomTrack(), OdomTrack())
         self._last: dict[str, int | None] = {"range": None, "odom1": None, "odom2": None, "bearing": None}
@@ -335,18 +334,7 @@ class OdomAssembler:
         """Ranges waiting for odometry."""
         return len(self._pending)
 
-    @property
-    def rejected_total(self) -> int:
-        """All rejections so far."""
-        return sum(self.rejections.values())
-
     # -------------------------------------------------------------- internal
-    def _reject(self, stream: str, reason: str, stamp_ns: int, detail: str) -> str:
-        self.rejections[reason] = self.rejections.get(reason, 0) + 1
-        if self.on_reject is not None:
-            self.on_reject(Rejection(stream, reason, stamp_ns, detail))
-        return reason
-
     def _order(self, stream: str, stamp_ns: int) -> str | None:
         last = self._last[stream]
         if last is not None and stamp_ns == last:
