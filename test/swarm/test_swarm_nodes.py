@@ -225,8 +225,8 @@ def test_swarm_estimator_executable_exits_cleanly_on_sigint(ros_domain_id):
             if "pairs, method" in line:
                 break
         p.send_signal(signal.SIGINT)
-        rest = p.stderr.read()  # drained, and shown when the exit is not clean
-        assert p.wait(timeout=60) == 0, rest[-3000:]
+        _, rest = p.communicate(timeout=60)  # drained, and shown when the exit is not clean
+        assert p.returncode == 0, rest[-3000:]
     finally:
         if p.poll() is None:
             p.kill()
