@@ -151,16 +151,28 @@ def warm_up() -> str:
     """
     k = _K
     with k.lock:
-        if k.state in (READY, UNAVAILABLE):
+        if k.state in (READY, UNAVAILABLE, FAILED):
             return k.state
-        if k.state in (LOADING, COMPILING):
-            wait = True
-        else:
-            wait = False
-            k.state, k.error = (LOADING if cache_is_warm() else COMPILING), ""
-    if wait:
+        mine = _claim()
+    if not mine:  # another thread is loading or compiling
         k.ready_event.wait()
         return k.state
+    _build()
+    return k.state
+
+
+def _claim() -> bool:
+    """Under the lock: move a cold (or failed) state to loading / compiling; True when the caller is to build."""
+    k = _K
+    if k.state in (LOADING, COMPILING, READY, UNAVAILABLE):
+        return False
+    k.state, k.error = (LOADING if cache_is_warm() else COMPILING), ""
+    return True
+
+
+def _build() -> None:
+    """Compile or load every kernel (the caller claimed the build), then mark the state and the cache."""
+    k = _K
     t0 = time.perf_counter()
     try:
         _compile_all()
@@ -176,14 +188,19 @@ def warm_up() -> str:
         with k.lock:
             k.state, k.compile_s = READY, time.perf_counter() - t0
     k.ready_event.set()
-    return k.state
 
 
 def start_warm_up() -> threading.Thread | None:
-    """Compile or load the kernels in a daemon thread (numpy path meanwhile); None if nothing to do."""
-    if _K.state != COLD or _K.backend == "numpy":
+    """Load or compile the kernels in a daemon thread (numpy path meanwhile); None if nothing to do.
+
+    The state is ``loading`` or ``compiling`` when this returns.
+    """
+    if _K.backend == "numpy":
         return None
-    thread = threading.Thread(target=warm_up, name="relloc_ros-kernels", daemon=True)
+    with _K.lock:
+        if _K.state != COLD or not _claim():
+            return None
+    thread = threading.Thread(target=_build, name="relloc_ros-kernels", daemon=True)
     thread.start()
     return thread
 
