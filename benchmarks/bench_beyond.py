@@ -1,4 +1,4 @@
-"""Issue 6 benchmark: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency, the Laplace check, long runs.
+"""Beyond the paper: CRLB efficiency, joint vs TOA-only over eta, NEES, flags, latency, the Laplace check, long runs.
 
 Usage (from the repository root)::
 

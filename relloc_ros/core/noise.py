@@ -1,4 +1,4 @@
-"""The distance-dependent noise model of the paper, as decided in NOTES.md.
+"""The distance-dependent noise model of the paper, as decided in docs/design.md.
 
 Range noise: ``var(dd_n) = kappa * (d_n / d_ref)^mu`` (m^2).
 Bearing noise: ``u_n = exp([dq_n]x) u_n^o`` with ``dq_n ~ N(0, sigma_q^2 I3)`` and

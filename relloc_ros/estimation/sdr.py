@@ -1,6 +1,6 @@
 """The lifted SDPs of the paper: SDR-TOA-RAW, SDR-TOA (Algorithm 1) and SDR-TOA-AOA (Algorithm 2).
 
-TOA lifting (NOTES.md): ``x = [vec(R); t; s = R^T t; tau = |t|^2]`` (16), with
+TOA lifting (docs/design.md): ``x = [vec(R); t; s = R^T t; tau = |t|^2]`` (16), with
 ``X = [x; 1][x; 1]^T`` (17 x 17) and per sample the squared-range row
 ``-2 (p2 kron p1)^T vec(R) - 2 p1^T t + 2 p2^T s + tau = d^2 - |p1|^2 - |p2|^2``.
 

@@ -5,7 +5,7 @@ Usage::
     python -m relloc_ros.experiments {fig2,fig3,fig4,fig5,all} --out DIR [--runs 1000] [--jobs N] ...
     ros2 run relloc_ros experiments all --out DIR
 
-Metric (NOTES.md): RMSE is the RMS over runs of the error vector's norm,
+Metric (docs/design.md): RMSE is the RMS over runs of the error vector's norm,
 ``|phi_hat - phi|`` (rad) and ``|t_hat - t|`` (m); the CRLB curves are the square
 roots of the traces of the rotation / translation blocks of the bound at the
 truth. A singular Fisher information (s1) gives an infinite bound, which is left

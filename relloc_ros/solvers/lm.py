@@ -149,7 +149,7 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
     """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.kernels.lm.lm_batch`.
 
-    TOA-only likelihoods use its ranges-only evaluation (bit for bit the kernel of session 2),
+    TOA-only likelihoods use its ranges-only evaluation,
     likelihoods with bearings :func:`relloc_ros.kernels.lm.evaluate_full`.
     """
     nz = lik.noise

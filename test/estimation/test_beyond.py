@@ -1,4 +1,4 @@
-"""Seeded Monte Carlo tests (CI size) of issue 6: CRLB efficiency, NEES, flags, joint method, certificates.
+"""Seeded Monte Carlo tests (CI size) beyond the paper: CRLB efficiency, NEES, flags, joint method, certificates.
 
 The full figures come from ``benchmarks/bench_beyond.py``; the bounds here are
 looser by the Monte Carlo error of the small run counts.
