@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import signal
 import struct
 import sys
 import time
@@ -49,6 +48,7 @@ from relloc_ros.io.topics import (
     resolve_topic,
     typestore,
 )
+from relloc_ros.ros.conversions import StopSignals
 
 __all__ = ["Recorder", "Replayer", "record_main", "replay_main", "main", "msg_class", "ReplayError"]
 
@@ -199,21 +199,6 @@ def _check_json_object(text: str) -> None:
         raise BagError(f"run configuration must be a JSON object, got {type(obj).__name__}")
 
 
-class _Stop:
-    """SIGINT/SIGTERM -> a flag, so the spin loop ends and the bag is closed in ``finally``."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        self.signum = signum
-
-    def restore(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-
 def _record_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="record", description="Record the relloc_ros contract topics into an MCAP bag.")
     ap.add_argument("-o", "--output", required=True, help="bag directory to create (must not exist)")
@@ -273,7 +258,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     except (OSError, BagError) as err:
         print(f"record: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = _Stop()
+    stop = StopSignals()
     rclpy.init(args=["record", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
     node: Recorder | None = None
     try:
@@ -466,7 +451,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     except (BagError, ValueError) as err:
         print(f"replay: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = _Stop()
+    stop = StopSignals()
     rclpy.init(args=["replay", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
     node: Replayer | None = None
     try:

@@ -330,10 +330,34 @@ def param_values(node: Node, specs: Sequence[ParamSpec]) -> dict[str, object]:
     return out
 
 
-def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None],
+class StopSignals:
+    """SIGINT / SIGTERM -> a flag (instead of rclpy's shutdown from the signal handler), so a spin loop ends and
+    the node is destroyed and the context shut down in order."""
+
+    def __init__(self) -> None:
+        import signal
+
+        self.signum: int | None = None
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.signum = signum
+
+    def restore(self) -> None:
+        """Put the previous handlers back."""
+        import signal
+
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None] | None,
              args: list[str] | None = None, make_executor: Callable[[], object] | None = None) -> int:
     """The ``main`` of a node executable: init, build, spin, clean shutdown.
 
+    ``spin``: how to spin (rclpy's signal handling shuts the context down on SIGINT); None: spin here until
+    SIGINT / SIGTERM with :class:`StopSignals`, then destroy the node and shut down in order (for executors
+    whose wait does not end cleanly on rclpy's asynchronous shutdown, e.g. the EventsExecutor).
     ``make_executor``: the executor to spin (default a SingleThreadedExecutor).
     Returns 0, or 2 with the reason on stderr when the node refuses its parameters.
     """
@@ -342,14 +366,20 @@ def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, N
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args)
+    stop = StopSignals() if spin is None else None
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO if stop is not None else None)
     node = None
     try:
         node = make_node()
         executor = SingleThreadedExecutor() if make_executor is None else make_executor()
         executor.add_node(node)
-        spin(executor, node)
+        if stop is None:
+            spin(executor, node)
+        else:
+            while stop.signum is None and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, ValueError) as exc:
@@ -359,4 +389,6 @@ def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, N
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        if stop is not None:
+            stop.restore()
     return 0

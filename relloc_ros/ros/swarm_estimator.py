@@ -548,13 +548,6 @@ def make_executor(kind: str, context=None):
     return SingleThreadedExecutor(context=context)
 
 
-def _spin_while_ok(executor, node) -> None:
-    import rclpy
-
-    while rclpy.ok():  # SIGINT shuts the context down (EventsExecutor.spin() does not return on it)
-        executor.spin_once(timeout_sec=0.1)
-
-
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros swarm_estimator --ros-args -p ego_id:=3 -p num_uavs:=6`` (or ``-p composed:=true``).
 
@@ -562,7 +555,7 @@ def main(args: list[str] | None = None) -> int:
     """
     import os
 
-    return run_node("swarm_estimator", SwarmEstimatorNode, _spin_while_ok, args,
+    return run_node("swarm_estimator", SwarmEstimatorNode, None, args,
                     make_executor=lambda: make_executor(os.environ.get("RELLOC_ROS_EXECUTOR", "events")))
 
 
