@@ -116,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
     if args.role:
-        return _role(args.role, args.timeout)
+        code = _role(args.role, args.timeout)
+        sys.stdout.flush()
+        os._exit(code)  # the nodes are destroyed and rclpy is shut down: skip interpreter teardown (DDS threads)
     why = _setup()
     if why:
         print(f"SKIP: {why}")
