@@ -15,7 +15,6 @@ from relloc_ros.kernels.backend import (
     state,
     use_backend,
     use_compiled,
-    wait_ready,
     warm_up,
 )
 from relloc_ros.kernels.cache import NUMBA, cache_dir, kernel
@@ -34,6 +33,5 @@ __all__ = [
     "state",
     "use_backend",
     "use_compiled",
-    "wait_ready",
     "warm_up",
 ]

@@ -38,7 +38,6 @@ __all__ = [
     "last_error",
     "warm_up",
     "start_warm_up",
-    "wait_ready",
 ]
 
 BACKENDS = ("auto", "numba", "numpy")
@@ -64,7 +63,6 @@ class _Kernels:
         self.backend = _initial_backend()
         self.state = COLD if NUMBA else UNAVAILABLE
         self.error = ""
-        self.compile_s = 0.0
 
 
 _K = _Kernels()
@@ -173,7 +171,6 @@ def _claim() -> bool:
 def _build() -> None:
     """Compile or load every kernel (the caller claimed the build), then mark the state and the cache."""
     k = _K
-    t0 = time.perf_counter()
     try:
         _compile_all()
     except Exception as exc:  # noqa: BLE001 - a compiler failure leaves the numpy path running
@@ -186,7 +183,7 @@ def _build() -> None:
         except OSError:  # a read-only cache still works for this process
             pass
         with k.lock:
-            k.state, k.compile_s = READY, time.perf_counter() - t0
+            k.state = READY
     k.ready_event.set()
 
 
@@ -203,11 +200,3 @@ def start_warm_up() -> threading.Thread | None:
     thread = threading.Thread(target=_build, name="relloc_ros-kernels", daemon=True)
     thread.start()
     return thread
-
-
-def wait_ready(timeout_s: float | None = None) -> bool:
-    """Block until the kernels are ready or failed (False on time-out or when they are unavailable)."""
-    if _K.state == UNAVAILABLE:
-        return False
-    _K.ready_event.wait(timeout_s)
-    return _K.state == READY

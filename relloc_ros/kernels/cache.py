@@ -32,7 +32,6 @@ DISABLE_ENV = "RELLOC_ROS_NO_NUMBA"
 #: Overrides the cache directory (the ``kernels-<version>-<hash>`` folder is made inside it).
 CACHE_ENV = "RELLOC_ROS_CACHE_DIR"
 
-_PACKAGE_DIR = Path(__file__).resolve().parent.parent
 #: The kernels package: every compiled kernel lives in one of its files.
 KERNEL_DIR = Path(__file__).resolve().parent
 
