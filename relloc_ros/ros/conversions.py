@@ -37,6 +37,7 @@ from relloc_ros.core.types import NS_PER_S, Pose
 
 __all__ = [
     "ConversionError",
+    "spin_until_done",
     "noise_from_params",
     "stamp_to_ns",
     "ns_to_stamp",
@@ -349,6 +350,17 @@ class StopSignals:
 
         for s, h in self._old.items():
             signal.signal(s, h)
+
+
+def spin_until_done(executor, node) -> None:
+    """Spin until ``node.done`` (a finished simulator run), then half a second more so the last messages go out."""
+    import rclpy
+
+    while rclpy.ok() and not node.done:
+        executor.spin_once(timeout_sec=0.1)
+    linger_end = node.get_clock().now().nanoseconds + 500_000_000
+    while rclpy.ok() and node.get_clock().now().nanoseconds < linger_end:
+        executor.spin_once(timeout_sec=0.1)
 
 
 def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None] | None,

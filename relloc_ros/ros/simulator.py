@@ -21,7 +21,6 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from rclpy.node import Node
 from sensor_msgs.msg import Range
@@ -44,6 +43,7 @@ from relloc_ros.ros.conversions import (
     qos_profile,
     range_msg,
     run_node,
+    spin_until_done,
     twist_msg,
     vec3,
 )
@@ -219,17 +219,9 @@ class SimulatorNode(Node):
         self._pubs["truth"].publish(pose_stamped_msg(c.pose, str(p["global_frame"]), stamp))
 
 
-def _spin_until_done(executor, node: SimulatorNode) -> None:
-    while rclpy.ok() and not node.done:
-        executor.spin_once(timeout_sec=0.1)
-    linger_end = node.get_clock().now().nanoseconds + NS_PER_S // 2  # let the last messages go out
-    while rclpy.ok() and node.get_clock().now().nanoseconds < linger_end:
-        executor.spin_once(timeout_sec=0.1)
-
-
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros simulator [--ros-args -p trajectory:=s3 ...]``; exits after a ``loop=False`` run."""
-    return run_node("simulator", SimulatorNode, _spin_until_done, args)
+    return run_node("simulator", SimulatorNode, spin_until_done, args)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -197,19 +196,11 @@ def _odom_msg(stamp_ns: int, p_m: np.ndarray, v_mps: np.ndarray, frame: str) -> 
     return msg
 
 
-def _spin_until_done(executor, node: SwarmSimulatorNode) -> None:
-    while rclpy.ok() and not node.done:
-        executor.spin_once(timeout_sec=0.1)
-    end = node.get_clock().now().nanoseconds + NS_PER_S // 2
-    while rclpy.ok() and node.get_clock().now().nanoseconds < end:
-        executor.spin_once(timeout_sec=0.1)
-
-
 def main(args: list[str] | None = None) -> int:
     """``ros2 run relloc_ros swarm_simulator [--ros-args -p num_uavs:=6 -p loop:=true ...]``."""
-    from relloc_ros.ros.conversions import run_node
+    from relloc_ros.ros.conversions import run_node, spin_until_done
 
-    return run_node("swarm_simulator", SwarmSimulatorNode, _spin_until_done, args)
+    return run_node("swarm_simulator", SwarmSimulatorNode, spin_until_done, args)
 
 
 if __name__ == "__main__":
