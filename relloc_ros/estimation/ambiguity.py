@@ -34,7 +34,7 @@ from relloc_ros.core.so3 import so3_log
 from relloc_ros.core.types import Pose
 from relloc_ros.estimation.sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
 from relloc_ros.kernels.grid import diverse_picks, grid_range_cost
-from relloc_ros.solvers.lm import Refined, refine, refine_batch
+from relloc_ros.solvers.lm import Refined, refine_batch
 
 __all__ = [
     "COND_LIMIT",
@@ -428,7 +428,7 @@ def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
 
 
 def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:
-    """Refine every start: one scalar LM for a single start, else vectorised over the starts.
+    """Refine every start (vectorised over the starts).
 
     A start still unconverged after ``max_iter`` whose NLL is within :data:`AMBIGUITY_NATS`
     of the best gets up to :data:`EXTRA_ITER` more iterations: an
@@ -436,11 +436,7 @@ def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[lis
     false "ambiguous" verdicts (seen at eta = 3: a "second minimum" 3.2 nats up with
     Newton decrement 5.5 that descends to the best one).
     """
-    if len(starts) == 1 and not kernels.use_compiled():  # with numba the compiled batch is faster for one start too
-        p = starts[0]
-        out = [refine(None, lik.noise, p.R, p.t_m, lik.with_bearings, max_iter=max_iter, likelihood=lik)]  # type: ignore[arg-type]
-    else:
-        out = refine_batch(lik, starts, max_iter)
+    out = refine_batch(lik, starts, max_iter)
     first = list(out)
     best = min((r.nll for r in out if np.isfinite(r.nll)), default=np.inf)
     again = [i for i, r in enumerate(out) if not r.converged and r.nll - best < AMBIGUITY_NATS]

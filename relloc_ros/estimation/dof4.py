@@ -62,6 +62,7 @@ from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.io.odometry import OdomErrorModel
 from relloc_ros.kernels import dof4 as fastdof4
+from relloc_ros.solvers.lm import LmRule, LmRun, levenberg_marquardt
 
 __all__ = [
     "Dof4Config",
@@ -382,39 +383,39 @@ def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
             fixed_yaw: bool = False) -> tuple[np.ndarray, float, np.ndarray, bool]:
     """Levenberg-Marquardt (Fisher scoring, steps accepted only when the NLL drops) from ``x0``.
 
-    ``fixed_yaw`` keeps yaw at ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
+    The package's one loop (:func:`relloc_ros.solvers.lm.levenberg_marquardt`, a batch of one), or its
+    compiled twin :func:`relloc_ros.kernels.dof4.lm4` for range-only likelihoods. ``fixed_yaw`` keeps yaw at
+    ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
     """
     if kernels.use_compiled() and lik.bear is None:
         x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
                                      DECREMENT_TOL)
         return x, float(f), F, bool(conv)
-    x = np.array(x0, float)
-    f, g, F = lik.evaluate(x)
-    free = np.arange(lik.p)[1:] if fixed_yaw else np.arange(lik.p)
-    lam, conv = 1e-6, False
-    for _ in range(max_iter):
-        Ff, gf = F[np.ix_(free, free)], g[free]
-        dg = np.diag(Ff).copy()
-        try:
-            dec = float(gf @ np.linalg.solve(Ff + 1e-12 * dg.max() * np.eye(free.size), gf))
-            step = -np.linalg.solve(Ff + lam * np.diag(dg + 1e-12 * max(dg.max(), 1.0)), gf)
-        except np.linalg.LinAlgError:
-            break
-        if dec < DECREMENT_TOL:
-            conv = True
-            break
-        xn = x.copy()
-        xn[free] += step
-        fn, gn, Fn = lik.evaluate(xn)
-        if fn <= f:
-            x, f, g, F = xn, fn, gn, Fn
-            lam = max(lam * 0.1, 1e-9)
-        else:
-            lam *= 10.0
-            if lam > 1e8:
-                break
-    x[0] = (x[0] + np.pi) % (2 * np.pi) - np.pi
-    return x, f, F, conv
+    X = np.array(x0, float)[None]
+    held = np.zeros(X.shape, dtype=bool)
+    held[0, 0] = fixed_yaw
+    run = _lm_rows(lik, X, LmRule(max_iter=max_iter, tol=DECREMENT_TOL), held if fixed_yaw else None)
+    x = run.state[0][0]
+    F = lik.evaluate(x)[2] if fixed_yaw else run.H[0]  # the held yaw's rows of run.H are inert
+    x[0] = _wrap(x[0])
+    return x, float(run.f[0]), F, bool(run.decrement[0] < DECREMENT_TOL)
+
+
+def _lm_rows(lik: Likelihood4, X0: np.ndarray, rule: LmRule, held: np.ndarray | None = None) -> LmRun:
+    """:func:`relloc_ros.solvers.lm.levenberg_marquardt` over the rows of ``X0`` (K, p) on ``lik``."""
+    if lik.nuis or lik.bear is not None:
+        def model(state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            f, g, F = zip(*(lik.evaluate(x) for x in state[0]), strict=True)
+            return np.array(f), np.stack(g), np.stack(F)
+    else:
+        def model(state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return _evaluate_batch(lik, state[0])
+    return levenberg_marquardt((X0,), model, lambda state, step: (state[0] + step,), rule, held=held)
+
+
+def _wrap(yaw_rad: np.ndarray | float) -> np.ndarray | float:
+    """Angle(s) into ``[-pi, pi)``."""
+    return (yaw_rad + np.pi) % (2 * np.pi) - np.pi
 
 
 # ------------------------------------------------------------- closed form
@@ -561,33 +562,10 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
         raise ValueError("lm_batch_4dof runs the pose-only range likelihood")
     if kernels.use_compiled():  # start by start in the compiled loop (the same iteration as lm_4dof)
         return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
-    X = np.array(X0, float)
-    K, p = X.shape
-    f, g, F = _evaluate_batch(lik, X)
-    lam = np.full(K, 1e-6)
-    active = np.ones(K, bool)
-    eye = np.eye(p)
-    for _ in range(max_iter):
-        dg = np.diagonal(F, axis1=1, axis2=2)
-        A = F + (lam[:, None] * (dg + 1e-12))[:, :, None] * eye
-        try:
-            step = -np.linalg.solve(A, g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            break
-        dec = -np.einsum("ki,ki->k", g, step)
-        active &= dec > tol
-        if not active.any():
-            break
-        Xn = X + np.where(active[:, None], step, 0.0)
-        fn, gn, Fn = _evaluate_batch(lik, Xn)
-        ok = active & (fn <= f)
-        X = np.where(ok[:, None], Xn, X)
-        f, g = np.where(ok, fn, f), np.where(ok[:, None], gn, g)
-        F = np.where(ok[:, None, None], Fn, F)
-        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(active, lam * 10.0, lam))
-        active &= lam < 1e8
-    X[:, 0] = (X[:, 0] + np.pi) % (2 * np.pi) - np.pi
-    return X, f
+    run = _lm_rows(lik, np.array(X0, float), LmRule(max_iter=max_iter, tol=tol))
+    X = run.state[0]
+    X[:, 0] = _wrap(X[:, 0])
+    return X, run.f
 
 
 def _evaluate_batch(lik: Likelihood4, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

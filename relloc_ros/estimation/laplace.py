@@ -34,7 +34,7 @@ otherwise the same iteration vectorised over the probes with
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -42,7 +42,7 @@ from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.so3 import exp_left_batch, hat_rows, so3_log_batch
 from relloc_ros.kernels.laplace import _profile_kernel
-from relloc_ros.solvers.lm import Refined
+from relloc_ros.solvers.lm import LmRule, Refined, levenberg_marquardt
 
 __all__ = [
     "LAPLACE_K",
@@ -224,9 +224,8 @@ def _left_jacobian_batch(w: np.ndarray) -> np.ndarray:
     K = hat_rows(w)
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
-def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray,
-                    axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gradient (K, 6) and Gauss-Newton Hessian (K, 6, 6) in ``a``, the held axis made inert.
+def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient (K, 6) and Gauss-Newton Hessian (K, 6, 6) in ``a``.
 
     ``d NLL / d delta = M^T g`` with ``M = diag(J_l(dtheta), I)`` (``exp(dtheta + h) =
     exp([J_l h]x) exp(dtheta)``, ``g`` the left gradient at the current pose); ``delta = W a``.
@@ -236,45 +235,41 @@ def _whitened_model(W: np.ndarray, A: np.ndarray, g: np.ndarray, F: np.ndarray,
     M[:, :3, :3] = _left_jacobian_batch(delta[:, :3])
     M[:, 3:, 3:] = np.eye(3)
     B = M @ W  # d delta_left / d a
-    ga = np.einsum("kji,kj->ki", B, g)
-    Ha = np.transpose(B, (0, 2, 1)) @ F @ B
-    rows = np.arange(A.shape[0])
-    ga[rows, axis] = 0.0
-    Ha[rows, axis, :] = 0.0
-    Ha[rows, :, axis] = 0.0
-    Ha[rows, axis, axis] = 1.0
-    return ga, Ha
+    return np.einsum("kji,kj->ki", B, g), np.transpose(B, (0, 2, 1)) @ F @ B
+
 
 def _poses(best: Refined, W: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     delta = A @ W.T
     return exp_left_batch(delta[:, :3]) @ best.R, best.t_m + delta[:, 3:]
 
+
+#: The profile probes' iteration: damping ``lam diag H`` from :data:`_LAM0`, steps accepted when the NLL drops.
+_PROFILE_RULE = LmRule(max_iter=LAPLACE_ITER, tol=_DEC_TOL, lam0=_LAM0, ridge=0.0, floor=0.0, strict=True,
+                       lam_max=np.inf)
+
+
 def _profile_numpy(lik: Likelihood, best: Refined, k: float, max_iter: int,
                    stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The profile probes vectorised over the 12 probes: final ``R`` (12, 3, 3), ``t`` (12, 3) m and NLL (12,)."""
+    """The profile probes, one row each of :func:`relloc_ros.solvers.lm.levenberg_marquardt` in the whitened
+    coordinates ``a`` (the probe's own axis held): final ``R`` (12, 3, 3), ``t`` (12, 3) m and NLL (12,)."""
     W, A0, axis = sigma_points(best.fisher_left, k)
-    A = A0.copy()
-    R, t = _poses(best, W, A)
-    f, g, F = lik.evaluate_batch(R, t)
-    lam = np.full(A.shape[0], _LAM0)
-    active = np.ones(A.shape[0], dtype=bool)
-    for _ in range(max_iter):
-        ga, Ha = _whitened_model(W, A, g, F, axis)
-        dec = np.einsum("ki,ki->k", ga, np.linalg.solve(Ha, ga[..., None])[..., 0])
-        active &= (dec >= _DEC_TOL) & (f - best.nll >= stop)
-        if not active.any():
-            break
-        diag = np.diagonal(Ha, axis1=1, axis2=2)
-        step = -np.linalg.solve(Ha + (lam[:, None] * diag)[:, :, None] * np.eye(6), ga[..., None])[..., 0]
-        A_new = A + step
-        R_new, t_new = _poses(best, W, A_new)
-        f_new, g_new, F_new = lik.evaluate_batch(R_new, t_new)
-        ok = active & (f_new < f)
-        A = np.where(ok[:, None], A_new, A)
-        R, t = np.where(ok[:, None, None], R_new, R), np.where(ok[:, None], t_new, t)
-        f, g, F = np.where(ok, f_new, f), np.where(ok[:, None], g_new, g), np.where(ok[:, None, None], F_new, F)
-        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(active, lam * 10.0, lam))
-    return R, t, f
+    held = np.zeros(A0.shape, dtype=bool)
+    held[np.arange(A0.shape[0]), axis] = True
+
+    def model(state: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        A, R, t = state
+        f, g, F = lik.evaluate_batch(R, t)
+        return (f, *_whitened_model(W, A, g, F))
+
+    def retract(state: tuple[np.ndarray, ...], step: np.ndarray) -> tuple[np.ndarray, ...]:
+        A = state[0] + step
+        return (A, *_poses(best, W, A))
+
+    run = levenberg_marquardt((A0, *_poses(best, W, A0)), model, retract, replace(_PROFILE_RULE, max_iter=max_iter),
+                              held=held, keep=lambda f: f - best.nll >= stop)
+    _, R, t = run.state
+    return R, t, run.f
+
 
 # --------------------------------------------------------------- compiled
 def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,

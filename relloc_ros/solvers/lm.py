@@ -25,6 +25,7 @@ lowers the exact NLL, so the iteration cannot diverge."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,12 +33,15 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood, RefineError
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import exp_left, exp_left_batch, project_to_so3, project_to_so3_batch
+from relloc_ros.core.so3 import exp_left_batch, project_to_so3_batch
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.kernels.lm import lm_batch, lm_toa_batch
 
 __all__ = [
+    "LmRule",
+    "LmRun",
     "Refined",
+    "levenberg_marquardt",
     "refine",
     "refine_batch",
 ]
@@ -78,7 +82,7 @@ class Refined:
         return Pose(self.R, self.t_m)
 
 def refine(
-    w: Window,
+    w: Window | None,
     noise: NoiseModel,
     R0: np.ndarray,
     t0_m: np.ndarray,
@@ -86,10 +90,10 @@ def refine(
     max_iter: int = MAX_ITER,
     likelihood: Likelihood | None = None,
 ) -> Refined:
-    """Levenberg-Marquardt (Fisher scoring) on the exact NLL, started at ``(R0, t0_m)``.
+    """Levenberg-Marquardt (Fisher scoring) on the exact NLL, started at ``(R0, t0_m)``: :func:`refine_batch` of one.
 
     Args:
-        w: the window.
+        w: the window (may be None when ``likelihood`` is given).
         noise: the noise model.
         R0: start rotation (projected onto SO(3) if slightly off).
         t0_m: start translation (m).
@@ -103,35 +107,119 @@ def refine(
     R, t = np.asarray(R0, float), np.asarray(t0_m, float)
     if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise RefineError(f"start pose must be a finite 3x3 R and 3-vector t, got shapes {R.shape}, {t.shape}")
-    R = project_to_so3(R)
-    t = t.copy()
-    lik = likelihood or Likelihood(w, noise, with_bearings)
-    f, g, F = lik.evaluate(R, t)
-    lam = 1e-6
-    accepted = 0
-    dec = float("inf")
-    # the scalar twin of refine_batch (same steps; ~0.15 ms faster for one start)
-    for _ in range(max_iter):
-        diag = np.diag(F).copy()
-        try:
-            dec = float(g @ np.linalg.solve(F + 1e-12 * np.max(diag) * np.eye(6), g))
-        except np.linalg.LinAlgError:
-            dec = float("inf")
-        if dec < DECREMENT_TOL:
+    if likelihood is None:
+        if w is None:
+            raise RefineError("refine needs a window or a likelihood")
+        likelihood = Likelihood(w, noise, with_bearings)
+    return refine_batch(likelihood, [Pose(R, t)], max_iter)[0]
+
+
+@dataclass(frozen=True)
+class LmRule:
+    """How :func:`levenberg_marquardt` damps, accepts and stops.
+
+    Attributes:
+        max_iter: iterations (accepted or rejected steps).
+        tol: a row stops when its Newton decrement ``g^T (H + ridge max(diag H) I)^-1 g`` (nats) is below this.
+        lam0: initial damping.
+        ridge: relative ridge of the decrement's system.
+        floor: the damped system is ``H + lam (diag H + floor max(max diag H, 1)) I``.
+        strict: accept a step only if it lowers the cost strictly (else: no higher).
+        lam_max: a row stops when a rejected step raises its damping above this.
+    """
+
+    max_iter: int = MAX_ITER
+    tol: float = DECREMENT_TOL
+    lam0: float = 1e-6
+    ridge: float = 1e-12
+    floor: float = 1e-12
+    strict: bool = False
+    lam_max: float = 1e8
+
+
+@dataclass(frozen=True)
+class LmRun:
+    """Final state of :func:`levenberg_marquardt` per row: the state arrays, cost, gradient, Hessian model,
+    Newton decrement (nats) and accepted steps."""
+
+    state: tuple[np.ndarray, ...]
+    f: np.ndarray
+    g: np.ndarray
+    H: np.ndarray
+    decrement: np.ndarray
+    accepted: np.ndarray
+
+
+State = tuple[np.ndarray, ...]
+Model = Callable[[State], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def levenberg_marquardt(state: State, model: Model, retract: Callable[[State, np.ndarray], State], rule: LmRule,
+                        held: np.ndarray | None = None,
+                        keep: Callable[[np.ndarray], np.ndarray] | None = None) -> LmRun:
+    """The package's one Levenberg-Marquardt loop, vectorised over K rows (a single start is a batch of one).
+
+    ``state`` is a tuple of arrays with a leading axis K; ``model(state)`` returns the cost (K,), gradient
+    (K, p) and Hessian model (K, p, p) (Fisher scoring: the Fisher information); ``retract(state, step)`` moves
+    each row by its step (K, p) (on a manifold: the left perturbation). Every row keeps its own damping
+    (x10 on a rejected step, /10 with floor 1e-9 on an accepted one) and accepts a step only if it does not
+    raise (``rule.strict``: lowers) its cost, so no row can diverge; non-finite steps are rejected. A row
+    stops when its decrement falls below ``rule.tol``, its damping exceeds ``rule.lam_max`` or ``keep(f)`` is
+    False for it. ``held`` (K, p) marks coordinates a row keeps fixed (a profile: their gradient is zeroed and
+    their Hessian rows made inert). All rows are computed every iteration; finished ones stay unchanged.
+    """
+    f, g, H = _inert(model(state), held)
+    k, p = g.shape
+    lam = np.full(k, rule.lam0)
+    accepted = np.zeros(k, dtype=int)
+    dec = np.full(k, np.inf)
+    active = np.ones(k, dtype=bool)
+    eye = np.eye(p)
+    for _ in range(rule.max_iter):
+        diag = np.diagonal(H, axis1=1, axis2=2)
+        dmax = np.max(diag, axis=1)
+        ridge = H + (rule.ridge * dmax)[:, None, None] * eye
+        damped = H + (lam[:, None] * (diag + rule.floor * np.maximum(dmax, 1.0)[:, None]))[:, :, None] * eye
+        sol = _solve_each(np.concatenate([ridge, damped]), np.concatenate([g, g]))
+        dec_now = np.einsum("ki,ki->k", g, sol[:k])
+        dec = np.where(active, np.where(np.isfinite(dec_now), dec_now, np.inf), dec)
+        active &= dec >= rule.tol
+        if keep is not None:
+            active &= keep(f)
+        if not active.any():
             break
-        step = -np.linalg.solve(F + lam * np.diag(diag + 1e-12 * max(np.max(diag), 1.0)), g)
-        R_new = exp_left(step[:3]) @ R
-        t_new = t + step[3:]
-        f_new, g_new, F_new = lik.evaluate(R_new, t_new)  # near a minimum almost every step is accepted
-        if f_new <= f:
-            R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
-            accepted += 1
-            lam = max(lam * 0.1, 1e-9)
-        else:
-            lam *= 10.0
-            if lam > 1e8:
-                break
-    return Refined(R, t, f, accepted, dec < DECREMENT_TOL, dec, F)
+        step = -sol[k:]
+        finite = np.all(np.isfinite(step), axis=1)
+        new = retract(state, np.where(finite[:, None], step, 0.0))
+        f_new, g_new, H_new = _inert(model(new), held)
+        ok = active & finite & ((f_new < f) if rule.strict else (f_new <= f))  # nan costs are rejected
+        state = tuple(_pick(ok, a, b) for a, b in zip(new, state, strict=True))
+        f, g, H = _pick(ok, f_new, f), _pick(ok, g_new, g), _pick(ok, H_new, H)
+        accepted += ok
+        rejected = active & ~ok
+        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(rejected, lam * 10.0, lam))
+        active &= ~(rejected & (lam > rule.lam_max))
+    return LmRun(state, f, g, H, dec, accepted)
+
+
+def _pick(mask: np.ndarray, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """Rows of ``new`` where ``mask`` (K,), else of ``old``."""
+    return np.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+
+
+def _inert(fgh: tuple[np.ndarray, np.ndarray, np.ndarray], held: np.ndarray | None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Zero the held coordinates' gradient and Hessian rows / columns (unit diagonal): their step is 0."""
+    f, g, H = fgh
+    if held is None:
+        return f, g, H
+    g = np.where(held, 0.0, g)
+    both = held[:, :, None] | held[:, None, :]
+    H = np.where(both, 0.0, H)
+    rows, cols = np.nonzero(held)
+    H[rows, cols, cols] = 1.0
+    return f, g, H
+
 
 def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched ``A_k x_k = b_k``; rows whose matrix is singular get ``inf``."""
@@ -145,6 +233,12 @@ def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
             except np.linalg.LinAlgError:
                 pass
         return out
+
+def _retract_left(state: State, step: np.ndarray) -> State:
+    """``R <- exp([dtheta]x) R``, ``t <- t + dt`` row by row (step (K, 6): dtheta rad, dt m)."""
+    Rs, ts = state
+    return exp_left_batch(step[:, :3]) @ Rs, ts + step[:, 3:]
+
 
 def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
     """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.kernels.lm.lm_batch`.
@@ -167,59 +261,27 @@ def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_
             for i in range(R.shape[0])]
 
 def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
-    """:func:`refine` from several starts at once, vectorised over the starts.
+    """Levenberg-Marquardt (Fisher scoring) on the exact NLL from several starts at once.
 
-    Every start follows the iteration of :func:`refine` (its own damping, x10 on a
-    rejected step, /10 on an accepted one): a step is accepted only if it lowers the
-    NLL; a start stops when its Newton decrement falls below :data:`DECREMENT_TOL`, its
-    damping exceeds 1e8, or after ``max_iter``. All starts are computed every iteration
-    (masks keep finished ones unchanged), so the cost is that of the slowest start.
+    The iteration is :func:`levenberg_marquardt` with :class:`LmRule` defaults on the left
+    perturbation ``R <- exp([dtheta]x) R``, ``t <- t + dt``: every start has its own damping
+    and stops when its Newton decrement falls below :data:`DECREMENT_TOL`, its damping exceeds
+    1e8, or after ``max_iter``. With the compiled kernels on, every likelihood runs through the
+    twin :func:`relloc_ros.kernels.lm.lm_batch` (the same iteration; TOA-only ~9x faster).
 
-    With numba installed every likelihood runs through the compiled twin
-    :func:`relloc_ros.kernels.lm.lm_batch` (same iteration; TOA-only ~9x faster).
-
-    Kept identical to :func:`refine` on purpose: which minimum a far start reaches depends
-    on the optimiser, and the ambiguity threshold was calibrated with this one (a variant
-    with steps about UAV 2's centroid and Nielsen's damping converged faster but slid past
-    shallow minima 0.2-2 nats from the best on s2 TOA-only, turning ambiguous windows into
-    confident wrong ones, NEES ~400).
+    The optimiser is part of the ambiguity test: which minimum a far start reaches depends on
+    it, and the ambiguity threshold was calibrated with this one (steps about UAV 2's centroid
+    with Nielsen's damping converge faster but slide past shallow minima 0.2-2 nats from the
+    best on s2 TOA-only, turning ambiguous windows into confident wrong ones, NEES ~400).
     """
     Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     if kernels.use_compiled():
         return _refine_batch_compiled(lik, Rs, ts, max_iter)
+    run = levenberg_marquardt((Rs, ts), lambda st: lik.evaluate_batch(*st), _retract_left,
+                              LmRule(max_iter=max_iter))
+    (Rs, ts), f, F, dec, accepted = run.state, run.f, run.H, run.decrement, run.accepted
     k = Rs.shape[0]
-    f, g, F = lik.evaluate_batch(Rs, ts)
-    lam = np.full(k, 1e-6)
-    accepted = np.zeros(k, dtype=int)
-    dec = np.full(k, np.inf)
-    active = np.ones(k, dtype=bool)
-    eye = np.eye(6)
-    for _ in range(max_iter):
-        diag = np.diagonal(F, axis1=1, axis2=2)
-        dmax = np.max(diag, axis=1)
-        ridge = F + (1e-12 * dmax)[:, None, None] * eye
-        damped = F + (lam[:, None] * (diag + 1e-12 * np.maximum(dmax, 1.0)[:, None]))[:, :, None] * eye
-        sol = _solve_each(np.concatenate([ridge, damped]), np.concatenate([g, g]))
-        dec_now = np.einsum("ki,ki->k", g, sol[:k])
-        dec = np.where(active, np.where(np.isfinite(dec_now), dec_now, np.inf), dec)
-        active &= dec >= DECREMENT_TOL
-        if not active.any():
-            break
-        step = -sol[k:]
-        finite = np.all(np.isfinite(step), axis=1)
-        step = np.where(finite[:, None], step, 0.0)
-        R_new, t_new = exp_left_batch(step[:, :3]) @ Rs, ts + step[:, 3:]
-        f_new, g_new, F_new = lik.evaluate_batch(R_new, t_new)
-        ok = active & finite & (f_new <= f)  # nan / inf steps are rejected
-        Rs = np.where(ok[:, None, None], R_new, Rs)
-        ts = np.where(ok[:, None], t_new, ts)
-        f, g = np.where(ok, f_new, f), np.where(ok[:, None], g_new, g)
-        F = np.where(ok[:, None, None], F_new, F)
-        accepted += ok
-        rejected = active & ~ok
-        lam = np.where(ok, np.maximum(lam * 0.1, 1e-9), np.where(rejected, lam * 10.0, lam))
-        active &= ~(rejected & (lam > 1e8))
     return [
         Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
         for i in range(k)

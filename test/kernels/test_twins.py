@@ -36,7 +36,8 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
     R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, lik.p1, lik.p2, lik.d, noise.kappa_m2, float(noise.mu),
                                                noise.d_ref_m, 25, 1e-6)
     for i, p in enumerate(starts):
-        one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
+        with kernels.use_backend("numpy"):
+            one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
         assert acc[i] == one.iterations and (dec[i] < 1e-6) == one.converged
         assert abs(f[i] - one.nll) < 1e-8 * max(1.0, abs(one.nll))
         if name == "s1":  # unobservable: rounding drifts along the null directions, the NLL does not
@@ -56,7 +57,8 @@ def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu
     starts = [sc.pose, far, *grid_starts_toa(lik, top=4)]
     batch = compiled_refine_batch(lik, starts)
     for p, b in zip(starts, batch, strict=True):
-        one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
+        with kernels.use_backend("numpy"):
+            one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
         assert b.iterations == one.iterations and b.converged == one.converged
         assert abs(b.nll - one.nll) < 1e-8 * max(1.0, abs(one.nll))
         assert np.allclose(b.R, one.R, atol=1e-8) and np.allclose(b.t_m, one.t_m, atol=1e-6)

@@ -118,8 +118,9 @@ def test_batch_evaluation_equals_one_pose_at_a_time(with_bearings: bool) -> None
         assert np.allclose(F[k], F1, rtol=1e-10, atol=1e-10 * np.max(np.abs(F1)))
 
 
-def test_batch_refinement_reaches_the_scalar_minima() -> None:
-    """Noise-free far starts converge to the truth; from noisy near and far starts every batch result is refine's."""
+def test_each_row_of_a_batch_is_its_start_refined_alone() -> None:
+    """Noise-free far starts converge to the truth; from noisy near and far starts every row of a batch is the
+    refinement of its start alone (rows never mix: own damping, own stop)."""
     noise = NoiseModel.from_db(-20, eta=0.3)
     sc = make_scenario("s3", n_samples=N)
     clean = simulate(sc, None)
