@@ -27,7 +27,7 @@ import numpy as np
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import project_to_so3, rotation_angle_rad
 from relloc_ros.core.types import Window
-from relloc_ros.estimation import sdr
+from relloc_ros.estimation import lifting, sdr
 from relloc_ros.sim.scenario import make_scenario, simulate
 
 
@@ -46,27 +46,28 @@ def _top_vector(X: np.ndarray) -> np.ndarray:
 
 def baseline_toa(w: Window, noise: NoiseModel, passes: int) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 1 via cvxpy, rebuilt per pass, unscaled."""
-    cons = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
-    A, b = sdr.toa_rows(w.p1_m, w.p2_m, w.d_m)
+    cons = (lifting.rotation_constraints(16, "tight") + lifting.toa_lifting_constraints("tight")
+            + [({(16, 16): 1.0}, 1.0)])
+    A, b = lifting.toa_rows(w.p1_m, w.p2_m, w.d_m)
     weights = np.ones(w.n)
     for k in range(passes):
         if k:
             dist = np.linalg.norm(w.p2_m @ R.T + t - w.p1_m, axis=1)  # noqa: F821 (set in pass 0)
             weights = 1.0 / (4 * dist**2 * noise.range_var_m2(dist))
-        x = _top_vector(_cvxpy_sdp(sdr._cost_matrix_rows(A, b, weights), cons))
+        x = _top_vector(_cvxpy_sdp(lifting.cost_matrix_rows(A, b, weights), cons))
         R, t = project_to_so3(x[:9].reshape(3, 3, order="F")), x[9:12]
     return R, t
 
 
 def baseline_aoa(w: Window, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 2 via cvxpy, rebuilt per pass, unscaled, full 13 x 13."""
-    cons = sdr.rotation_constraints(12, "tight") + [({(12, 12): 1.0}, 1.0)]
-    A, b = sdr.aoa_rows(w.p1_m, w.p2_m, w.d_m, w.u)
+    cons = lifting.rotation_constraints(12, "tight") + [({(12, 12): 1.0}, 1.0)]
+    A, b = lifting.aoa_rows(w.p1_m, w.p2_m, w.d_m, w.u)
     W = np.broadcast_to(np.eye(3), (w.n, 3, 3))
     for k in range(2):
         if k:
-            W = sdr.aoa_weights(w.p1_m, w.p2_m, w.u, R, t, noise, 1.0)  # noqa: F821 (set in pass 0)
-        x = _top_vector(_cvxpy_sdp(sdr._cost_matrix_blocks(A, b, W), cons))
+            W = lifting.aoa_weights(w.p1_m, w.p2_m, w.u, R, t, noise, 1.0)  # noqa: F821 (set in pass 0)
+        x = _top_vector(_cvxpy_sdp(lifting.cost_matrix_blocks(A, b, W), cons))
         R, t = project_to_so3(x[:9].reshape(3, 3, order="F")), x[9:12]
     return R, t
 
@@ -101,7 +102,7 @@ def main() -> None:
            f" {'speed-up':>8s}")
     print(hdr + f" {'goal':>6s}  RMSE ours rot/t   RMSE base rot/t (same windows)")
     for method in sdr.METHODS:
-        for solver in sdr.SOLVERS:
+        for solver in lifting.SOLVERS:
             sdr.estimate(method, windows[0], noise, solver=solver)  # build the cached solvers once
         lat, inner, errs, lat_cl = [], [], [], []
         for w in windows:

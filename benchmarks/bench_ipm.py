@@ -31,7 +31,7 @@ import numpy as np
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.types import Window
-from relloc_ros.estimation import sdr
+from relloc_ros.estimation import lifting
 from relloc_ros.sim.scenario import make_scenario, simulate
 from relloc_ros.solvers.ipm import DenseSdp
 from relloc_ros.solvers.sdp import SdpSolution, SdpStructure
@@ -52,24 +52,24 @@ class Problem:
 
 def toa_costs(w: Window, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """First-pass (``W = I``) and final-pass (reweighted) costs of SDR-TOA."""
-    sc = sdr.scale_window(w)
-    A, b = sdr.toa_rows(sc.p1, sc.p2, sc.d)
-    D1 = sdr._cost_matrix_rows(A, b, np.ones(w.n))
-    R, t, _ = sdr._extract(sdr.toa_structure("tight", "clarabel").solve(D1, tol=TOLS[0], precise=False))
-    weights = sdr.toa_weights(sc.p1, sc.p2, R, t, noise, sc.length_m)
-    return D1, sdr._cost_matrix_rows(A, b, weights)
+    sc = lifting.scale_window(w)
+    A, b = lifting.toa_rows(sc.p1, sc.p2, sc.d)
+    D1 = lifting.cost_matrix_rows(A, b, np.ones(w.n))
+    R, t, _ = lifting.extract_solution(lifting.toa_structure("tight", "clarabel").solve(D1, tol=TOLS[0], precise=False))
+    weights = lifting.toa_weights(sc.p1, sc.p2, R, t, noise, sc.length_m)
+    return D1, lifting.cost_matrix_rows(A, b, weights)
 
 
 def aoa_costs(w: Window, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """First-pass (``W_n = I``) and final-pass (reweighted) reduced 10 x 10 costs of SDR-TOA-AOA."""
-    sc = sdr.scale_window(w)
+    sc = lifting.scale_window(w)
     u = np.asarray(w.u, float)
-    A, b = sdr.aoa_rows(sc.p1, sc.p2, sc.d, u)
-    D1, G = sdr.eliminate_translation(sdr._cost_matrix_blocks(A, b, np.broadcast_to(np.eye(3), (w.n, 3, 3))))
-    R, _, _ = sdr._extract(sdr.aoa_structure("tight", "clarabel").solve(D1, tol=TOLS[0], precise=False))
+    A, b = lifting.aoa_rows(sc.p1, sc.p2, sc.d, u)
+    D1, G = lifting.eliminate_translation(lifting.cost_matrix_blocks(A, b, np.broadcast_to(np.eye(3), (w.n, 3, 3))))
+    R, _, _ = lifting.extract_solution(lifting.aoa_structure("tight", "clarabel").solve(D1, tol=TOLS[0], precise=False))
     t = G @ np.append(R.flatten(order="F"), 1.0)
-    W = sdr.aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
-    return D1, sdr.eliminate_translation(sdr._cost_matrix_blocks(A, b, W))[0]
+    W = lifting.aoa_weights(sc.p1, sc.p2, u, R, t, noise, sc.length_m)
+    return D1, lifting.eliminate_translation(lifting.cost_matrix_blocks(A, b, W))[0]
 
 
 def passes(solve: Callable[[np.ndarray], SdpSolution], Ds: list[np.ndarray], repeat: int):
@@ -150,13 +150,14 @@ def main() -> None:
     noise = NoiseModel.from_db(-20.0, eta=0.3)
     rng = np.random.default_rng(args.seed)
     windows = [simulate(scenario, noise, rng) for _ in range(args.windows)]
-    toa_cons = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
-    aoa_cons = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
+    toa_cons = (lifting.rotation_constraints(16, "tight") + lifting.toa_lifting_constraints("tight")
+                + [({(16, 16): 1.0}, 1.0)])
+    aoa_cons = lifting.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
     print(f"s3, N = 25, -20 dB, eta 0.3, seed {args.seed}\n")
     for problem in (
-        Problem("TOA 17x17", sdr.toa_structure("tight", "clarabel"), DenseSdp(17, toa_cons),
+        Problem("TOA 17x17", lifting.toa_structure("tight", "clarabel"), DenseSdp(17, toa_cons),
                 DenseSdp(17, toa_cons, compiled=False), toa_costs),
-        Problem("TOA-AOA 10x10", sdr.aoa_structure("tight", "clarabel"),
+        Problem("TOA-AOA 10x10", lifting.aoa_structure("tight", "clarabel"),
                 DenseSdp(10, aoa_cons, start=1.0, step_fraction=0.98),
                 DenseSdp(10, aoa_cons, start=1.0, step_fraction=0.98, compiled=False), aoa_costs),
     ):

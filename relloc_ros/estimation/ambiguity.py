@@ -32,7 +32,7 @@ from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.so3 import so3_log
 from relloc_ros.core.types import Pose
-from relloc_ros.estimation.sdr import length_scale_m, rotation_constraints, toa_lifting_constraints
+from relloc_ros.estimation.lifting import length_scale_m, rotation_constraints, toa_lifting_constraints
 from relloc_ros.kernels.grid import diverse_picks, grid_range_cost
 from relloc_ros.solvers.lm import Refined, refine_batch
 

@@ -14,7 +14,7 @@ The constrained weighted least squares (CWLS) is solved by a fast certifiable
 path: a linear start (unconstrained least squares of the AOA rows, projected
 onto SO(3)), Gauss-Newton on the CWLS cost over SO(3) x R^3, and the Lagrangian
 dual certificate (:func:`relloc_ros.estimation.ambiguity.dual_certificate`); only when the
-certificate fails is the 17 x 17 SDP solved (``sdr.toa_structure``). Weights
+certificate fails is the 17 x 17 SDP solved (``lifting.toa_structure``). Weights
 use the measured ranges (one pass); bearings noisier than
 ``refine.BEARING_STD_LIMIT_RAD`` are left out, as in the likelihood. The result then goes to the ML refinement.
 """
@@ -39,8 +39,7 @@ from relloc_ros.estimation.ambiguity import (
     stack_constraints,
     toa_lifting_constraint_matrices,
 )
-from relloc_ros.estimation.sdr import (
-    Estimate,
+from relloc_ros.estimation.lifting import (
     ScaledWindow,
     aoa_rows,
     aoa_weights,
@@ -52,6 +51,7 @@ from relloc_ros.estimation.sdr import (
     toa_structure,
     toa_weights,
 )
+from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.kernels.polish import polish_cwls
 
 __all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "CertifiedSdr", "certified_sdr",
@@ -140,7 +140,7 @@ def _angular_rows(p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def _problem(w: Window, noise: NoiseModel) -> _Problem:
-    """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.estimation.sdr.scale_window`."""
+    """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.estimation.lifting.scale_window`."""
     sc = scale_window(w)
     p1, p2, d, L_m = sc.p1, sc.p2, sc.d, sc.length_m
     u = np.asarray(w.u, float)

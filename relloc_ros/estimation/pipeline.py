@@ -89,6 +89,7 @@ from relloc_ros.estimation.laplace import (
     laplace_check,
     profile_covariance,
 )
+from relloc_ros.estimation.lifting import length_scale_m
 from relloc_ros.estimation.robust import (
     CLEANED_P,
     INCONSISTENT_P,
@@ -98,7 +99,7 @@ from relloc_ros.estimation.robust import (
     consistency,
     remove_outliers,
 )
-from relloc_ros.estimation.sdr import METHODS, Estimate, estimate, length_scale_m
+from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
 from relloc_ros.solvers.lm import Refined
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]

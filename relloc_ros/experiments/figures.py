@@ -33,8 +33,8 @@ import numpy as np
 from relloc_ros.core.crlb import crlb
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import hat
+from relloc_ros.estimation.lifting import SOLVERS
 from relloc_ros.estimation.sdr import METHODS as SDR_METHODS
-from relloc_ros.estimation.sdr import SOLVERS
 from relloc_ros.experiments.montecarlo import (
     Cell,
     CellResult,

@@ -51,8 +51,9 @@ import numpy as np
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rotation_angle_rad, so3_log
 from relloc_ros.core.types import Window
+from relloc_ros.estimation.lifting import SOLVERS
 from relloc_ros.estimation.sdr import METHODS as SDR_METHODS
-from relloc_ros.estimation.sdr import SOLVERS, estimate
+from relloc_ros.estimation.sdr import estimate
 from relloc_ros.sim.scenario import Scenario, make_scenario, simulate
 
 __all__ = [
@@ -126,7 +127,7 @@ def method_registry(variant: str = "ours", solver: str = "dense") -> dict[str, M
 
     ``variant="ours"`` is the tight constraint set with Gauss-Newton polish;
     ``"paper"`` the paper's constraints without polish (extra pipeline methods get the paper's constraints).
-    ``solver``: the SDP back end of the SDR methods (:data:`relloc_ros.estimation.sdr.SOLVERS`: "dense", the
+    ``solver``: the SDP back end of the SDR methods (:data:`relloc_ros.estimation.lifting.SOLVERS`: "dense", the
     package's interior-point solver, or "clarabel", the reference); the pipeline methods use the default.
 
     Raises:

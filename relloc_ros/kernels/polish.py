@@ -22,7 +22,7 @@ def _lifted_residual(R, t, A, b, sw):  # pragma: no cover - compiled
     """``r = sw (A y - b)`` (N), ``J = sw (A dy/d(dtheta, dt))`` (N x 6) and ``r . r``.
 
     ``y = [vec R, t, R^T t, |t|^2]`` (16, ``vec`` column-major), left perturbation
-    ``R <- exp([dtheta]x) R``: :func:`relloc_ros.estimation.sdr.lift_jacobian` and the residual of
+    ``R <- exp([dtheta]x) R``: :func:`relloc_ros.estimation.lifting.lift_jacobian` and the residual of
     :func:`relloc_ros.estimation.sdr.polish_toa`, operation for operation (products through BLAS
     like numpy's ``@``).
     """

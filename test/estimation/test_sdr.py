@@ -7,7 +7,8 @@ from relloc_ros.core.crlb import crlb
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rotation_angle_rad, so3_exp
 from relloc_ros.core.types import Window
-from relloc_ros.estimation.sdr import METHODS, estimate, sdr_toa, sdr_toa_aoa, sdr_toa_raw, toa_rows
+from relloc_ros.estimation.lifting import toa_rows
+from relloc_ros.estimation.sdr import METHODS, SdrOptions, estimate, sdr_toa, sdr_toa_aoa, sdr_toa_raw
 from relloc_ros.sim.scenario import make_scenario, simulate
 
 NOISE = NoiseModel.from_db(-20)
@@ -51,8 +52,8 @@ def test_paper_constraint_set_is_worse_than_the_tight_set():
     relaxation is further from rank one and the unpolished SDR answer misses the pose more."""
     sc = make_scenario("s3")
     w = simulate(sc, None).head(N)
-    tight = sdr_toa_raw(w, "tight", polish=False)
-    paper = sdr_toa_raw(w, "paper", polish=False)
+    tight = sdr_toa_raw(w, SdrOptions("tight", polish=False))
+    paper = sdr_toa_raw(w, SdrOptions("paper", polish=False))
     assert paper.eig_ratio > 10 * tight.eig_ratio
     assert _errors(paper, sc.pose)[0] > 3 * _errors(tight, sc.pose)[0]
 
@@ -82,7 +83,7 @@ def test_monte_carlo_toa_aoa_rmse_near_crlb(name):
 def test_cached_and_rebuilt_solvers_agree():
     sc = make_scenario("s3")
     w = simulate(sc, NOISE, np.random.default_rng(3)).head(N)
-    a, b = sdr_toa(w, NOISE, cached=True), sdr_toa(w, NOISE, cached=False)
+    a, b = sdr_toa(w, NOISE, SdrOptions(cached=True)), sdr_toa(w, NOISE, SdrOptions(cached=False))
     assert rotation_angle_rad(a.R, b.R) < 1e-6 and np.allclose(a.t_m, b.t_m, atol=1e-5)
 
 
@@ -118,7 +119,9 @@ def test_aoa_without_bearings_and_unknown_names_are_refused():
     with pytest.raises(ValueError, match="unknown method"):
         estimate("sdr_magic", w, NOISE)
     with pytest.raises(ValueError, match="constraints must be one of"):
-        sdr_toa_raw(w, "loose")
+        SdrOptions("loose")
+    with pytest.raises(ValueError, match="solver must be one of"):
+        estimate("sdr_toa", w, NOISE, solver="scs")
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -10,7 +10,7 @@ from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import exp_left
 from relloc_ros.core.types import Pose, Window
-from relloc_ros.estimation import sdr
+from relloc_ros.estimation import lifting, sdr
 from relloc_ros.estimation.ambiguity import _diverse, _rotation_grid, grid_starts_toa
 from relloc_ros.kernels.lm import lm_toa_batch
 from relloc_ros.kernels.polish import polish_toa_gn
@@ -111,11 +111,11 @@ _EQ_CASES = [("s2", 11), ("s2", 12), ("s3", 11), ("s3", 12), ("s3", 13), ("s4", 
 
 def _polish_problem(w: Window, noise: NoiseModel) -> tuple[np.ndarray, ...]:
     """Lifted rows, reweighted weights and the unpolished SDR answer (scaled units) of a window."""
-    sc = sdr.scale_window(w)
-    A, b = sdr.toa_rows(sc.p1, sc.p2, sc.d)
+    sc = lifting.scale_window(w)
+    A, b = lifting.toa_rows(sc.p1, sc.p2, sc.d)
     e = sdr.estimate("sdr_toa", w, noise, polish=False)
     t = (e.t_m + e.R @ sc.c2 - sc.c1) / sc.length_m  # back to the scaled, centred frame
-    return A, b, sdr.toa_weights(sc.p1, sc.p2, e.R, t, noise, sc.length_m), e.R, t
+    return A, b, lifting.toa_weights(sc.p1, sc.p2, e.R, t, noise, sc.length_m), e.R, t
 
 
 def _polish_both(*args: np.ndarray) -> tuple[tuple, tuple]:
@@ -190,7 +190,7 @@ def test_compiled_cwls_polish_equals_numpy(name: str, eta: float) -> None:
 
     noise = NoiseModel.from_db(-20, eta=eta)
     w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(8))
-    sc = sdr.scale_window(w)
+    sc = lifting.scale_window(w)
     R0, t0 = joint.linear_aoa_start(w)
     prob17 = joint._problem(w, noise)
     prob10 = joint._aoa_problem(sc, joint._aoa_base_rows(sc, np.asarray(w.u, float)), None)

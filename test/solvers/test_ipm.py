@@ -19,13 +19,14 @@ from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rotation_angle_rad
 from relloc_ros.core.types import Window
-from relloc_ros.estimation import sdr
+from relloc_ros.estimation import lifting
 from relloc_ros.sim.scenario import make_scenario, simulate
 from relloc_ros.solvers.ipm import ALMOST_TOL, DenseSdp, constraint_matrices, reduce_constraints
 from relloc_ros.solvers.sdp import SdpError
 
-TOA_CONS = sdr.rotation_constraints(16, "tight") + sdr.toa_lifting_constraints("tight") + [({(16, 16): 1.0}, 1.0)]
-AOA_CONS = sdr.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
+TOA_CONS = (lifting.rotation_constraints(16, "tight") + lifting.toa_lifting_constraints("tight")
+            + [({(16, 16): 1.0}, 1.0)])
+AOA_CONS = lifting.rotation_constraints(9, "tight") + [({(9, 9): 1.0}, 1.0)]
 
 
 #: Both iteration loops: the numpy one (the reference, and the path without numba) and the compiled kernel.
@@ -49,21 +50,21 @@ def noisy_window(seed: int) -> Window:
 
 def toa_cost(w: Window) -> np.ndarray:
     """First-pass TOA cost as in ``sdr._solve_toa``."""
-    sc = sdr.scale_window(w)
-    A, b = sdr.toa_rows(sc.p1, sc.p2, sc.d)
-    return sdr._cost_matrix_rows(A, b, np.ones(w.n))
+    sc = lifting.scale_window(w)
+    A, b = lifting.toa_rows(sc.p1, sc.p2, sc.d)
+    return lifting.cost_matrix_rows(A, b, np.ones(w.n))
 
 
 def aoa_cost(w: Window) -> np.ndarray:
     """First-pass reduced 10 x 10 TOA-AOA cost as in ``sdr.sdr_toa_aoa``."""
-    sc = sdr.scale_window(w)
-    A, b = sdr.aoa_rows(sc.p1, sc.p2, sc.d, np.asarray(w.u))
-    return sdr.eliminate_translation(sdr._cost_matrix_blocks(A, b, np.broadcast_to(np.eye(3), (w.n, 3, 3))))[0]
+    sc = lifting.scale_window(w)
+    A, b = lifting.aoa_rows(sc.p1, sc.p2, sc.d, np.asarray(w.u))
+    return lifting.eliminate_translation(lifting.cost_matrix_blocks(A, b, np.broadcast_to(np.eye(3), (w.n, 3, 3))))[0]
 
 
 CASES = {
-    "toa": (toa_dense, lambda kind: sdr.toa_structure(kind, "clarabel"), TOA_CONS, 17, toa_cost),
-    "aoa": (aoa_dense, lambda kind: sdr.aoa_structure(kind, "clarabel"), AOA_CONS, 10, aoa_cost),
+    "toa": (toa_dense, lambda kind: lifting.toa_structure(kind, "clarabel"), TOA_CONS, 17, toa_cost),
+    "aoa": (aoa_dense, lambda kind: lifting.aoa_structure(kind, "clarabel"), AOA_CONS, 10, aoa_cost),
 }
 
 
@@ -81,8 +82,8 @@ def check_solution(sol, D: np.ndarray, cons, n: int) -> None:
 
 
 def test_constraint_rank() -> None:
-    assert (toa_dense().m_eq, toa_dense().rank) == (sdr.toa_structure("tight").m_eq, 29) == (39, 29)
-    assert (aoa_dense().m_eq, aoa_dense().rank) == (sdr.aoa_structure("tight").m_eq, 21) == (31, 21)
+    assert (toa_dense().m_eq, toa_dense().rank) == (lifting.toa_structure("tight").m_eq, 29) == (39, 29)
+    assert (aoa_dense().m_eq, aoa_dense().rank) == (lifting.aoa_structure("tight").m_eq, 21) == (31, 21)
 
 
 @pytest.mark.parametrize("compiled", LOOPS)
@@ -121,11 +122,11 @@ def test_noise_free_is_rank_one_and_recovers_rotation(name: str, compiled: bool)
     D = toa_cost(w)
     sol = toa_dense(compiled).solve(D, tol=1e-12)  # below the accuracy floor: often "AlmostSolved" (last PD iterate)
     assert sol.status in ("Solved", "AlmostSolved")
-    R, _, ratio = sdr._extract(sol)
+    R, _, ratio = lifting.extract_solution(sol)
     assert ratio < 1e-6
     assert rotation_angle_rad(R, scenario.pose.R) < 1e-5
     # at the package tolerance the relaxation is rank one to ~1e-5 only (Clarabel likewise)
-    R9, _, ratio9 = sdr._extract(toa_dense(compiled).solve(D, tol=1e-9))
+    R9, _, ratio9 = lifting.extract_solution(toa_dense(compiled).solve(D, tol=1e-9))
     assert ratio9 < 1e-4
     assert rotation_angle_rad(R9, scenario.pose.R) < 1e-3
 
