@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import hat_rows
 from relloc_ros.core.types import Window
@@ -20,7 +21,7 @@ __all__ = [
 #: tangent-plane Gaussian of ``u = exp([dq]x) u0`` no longer describes them (the noise wraps round the sphere).
 BEARING_STD_LIMIT_RAD = 0.5
 
-class RefineError(ValueError):
+class RefineError(RellocError, ValueError):
     """Invalid input to the refinement (window without bearings, bad start pose...)."""
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

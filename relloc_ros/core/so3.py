@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from relloc_ros.core.errors import RellocError
+
 __all__ = [
     "GeometryError",
     "rot_z",
@@ -29,7 +31,7 @@ __all__ = [
 ]
 
 
-class GeometryError(ValueError):
+class GeometryError(RellocError, ValueError):
     """Raised when an input is not a valid vector, skew matrix or rotation."""
 
 

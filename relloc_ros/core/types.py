@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.so3 import so3_exp, so3_log
 
 __all__ = [
@@ -19,7 +20,7 @@ __all__ = [
 
 UNIT_TOL = 1e-6
 
-class WindowError(ValueError):
+class WindowError(RellocError, ValueError):
     """A measurement window that cannot be estimated from (shape, NaN, range <= 0...)."""
 
 @dataclass(frozen=True)

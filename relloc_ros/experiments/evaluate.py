@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_from_quat, project_to_so3, rotation_angle_rad
 from relloc_ros.core.types import NS_PER_S, Pose
@@ -74,7 +75,7 @@ CSV_FIELDS = (
 )  # fmt: skip
 
 
-class EvaluateError(ValueError):
+class EvaluateError(RellocError, ValueError):
     """A setting that cannot be used (the message names it)."""
 
 

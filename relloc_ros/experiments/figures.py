@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc_ros.core.crlb import crlb
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import hat
 from relloc_ros.estimation.lifting import SOLVERS
@@ -82,7 +83,7 @@ FIG5_COLUMNS = (
 )  # fmt: skip
 
 
-class ExperimentError(ValueError):
+class ExperimentError(RellocError, ValueError):
     """A bad experiment setting (names the offending value)."""
 
 

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rotation_angle_rad, so3_log
 from relloc_ros.core.types import Window
@@ -97,7 +98,7 @@ VARIANTS = ("ours", "paper")
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
 
 
-class MonteCarloError(ValueError):
+class MonteCarloError(RellocError, ValueError):
     """A bad Monte Carlo parameter (unknown method, runs < 1, jobs < 1, ...)."""
 
 

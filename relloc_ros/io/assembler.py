@@ -81,6 +81,7 @@ from typing import Any
 
 import numpy as np
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.types import NS_PER_S, Window
 
 __all__ = [
@@ -115,7 +116,7 @@ REASONS = (
     "twist_implausible_accel",
 )
 
-class AssemblerError(ValueError):
+class AssemblerError(RellocError, ValueError):
     """An invalid assembler configuration (the message names the value)."""
 
 @dataclass(frozen=True)

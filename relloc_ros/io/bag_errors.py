@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from relloc_ros.core.errors import RellocError
+
 __all__ = [
     "BagError",
     "BagFormatError",
@@ -10,7 +12,7 @@ __all__ = [
 ]
 
 
-class BagError(Exception):
+class BagError(RellocError):
     """A bag that cannot be used (base class)."""
 
 class BagFormatError(BagError):

@@ -31,6 +31,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Range
 
+from relloc_ros.core.errors import RellocError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_from_quat, project_to_so3, quat_from_matrix, so3_log
 from relloc_ros.core.types import NS_PER_S, Pose
@@ -65,7 +66,7 @@ __all__ = [
 ]
 
 
-class ConversionError(ValueError):
+class ConversionError(RellocError, ValueError):
     """A message that cannot be converted (the message names the value)."""
 
 

@@ -18,13 +18,15 @@ import clarabel
 import numpy as np
 from scipy import sparse
 
+from relloc_ros.core.errors import RellocError
+
 __all__ = ["Monomials", "SdpStructure", "SdpSolution", "SdpError"]
 
 #: A quadratic constraint ``sum coeff * y_i y_j = rhs`` as ({(i, j): coeff}, rhs).
 Monomials = tuple[dict[tuple[int, int], float], float]
 
 
-class SdpError(RuntimeError):
+class SdpError(RellocError, RuntimeError):
     """The SDP solver failed (status other than Solved / AlmostSolved)."""
 
 

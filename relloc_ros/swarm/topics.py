@@ -19,6 +19,8 @@ import re
 import string
 from dataclasses import dataclass, fields
 
+from relloc_ros.core.errors import RellocError
+
 __all__ = ["SwarmTopics", "TopicError", "PAIR_FIELDS", "UAV_FIELDS"]
 
 #: Patterns with both ``{i}`` and ``{j}``.
@@ -28,7 +30,7 @@ UAV_FIELDS = ("twist", "odom", "frame")
 _NAME = re.compile(r"^[~/]?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
-class TopicError(ValueError):
+class TopicError(RellocError, ValueError):
     """A topic pattern that cannot give valid ROS names (the message names the pattern)."""
 
 
