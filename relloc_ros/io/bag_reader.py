@@ -35,6 +35,7 @@ from relloc_ros.io.bag_errors import BagError, BagFormatError, BagTopicError, Ba
 from relloc_ros.io.topics import CONFIG_KEY, CONFIG_TOPIC, CONTRACT_TYPES, REQUIRED_INPUTS, resolve_topic, typestore
 
 __all__ = [
+    "parse_config",
     "BagMessage",
     "BagReader",
     "read_config",
@@ -255,10 +256,19 @@ def read_config(reader: BagReader, namespace: str = "/") -> dict[str, Any]:
         where = f"topic {topic!r}"
     if text is None:
         return {}
+    return parse_config(text, f"bag {str(reader.path)!r}: {where}", BagFormatError)
+
+
+def parse_config(text: str, where: str = "run configuration", error: type[BagError] = BagError) -> dict[str, Any]:
+    """A run configuration's JSON text as a dict.
+
+    Raises:
+        error: ``text`` is not JSON, or not a JSON object (``where`` names it in the message).
+    """
     try:
         cfg = json.loads(text)
     except json.JSONDecodeError as err:
-        raise BagFormatError(f"bag {str(reader.path)!r}: {where} is not JSON: {err}") from err
+        raise error(f"{where} is not JSON: {err}: {text[:80]!r}") from err
     if not isinstance(cfg, dict):
-        raise BagFormatError(f"bag {str(reader.path)!r}: {where} must be a JSON object, got {type(cfg).__name__}")
+        raise error(f"{where} must be a JSON object, got {type(cfg).__name__}")
     return cfg

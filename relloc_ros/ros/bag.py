@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import struct
 import sys
 import time
@@ -37,7 +36,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from relloc_ros.io.bag_errors import BagError
-from relloc_ros.io.bag_reader import BagReader
+from relloc_ros.io.bag_reader import BagReader, parse_config
 from relloc_ros.io.bag_writer import BagWriter
 from relloc_ros.io.topics import (
     CONFIG_KEY,
@@ -121,7 +120,7 @@ class Recorder(Node):
         topics = dict(CONTRACT_TYPES if topics is None else topics)
         classes = {name: msg_class(t) for name, t in topics.items()}
         if config is not None:
-            _check_json_object(config)
+            parse_config(config)
         if log_time not in ("receive", "header"):
             raise BagError(f"log_time must be 'receive' or 'header', got {log_time!r}")
         super().__init__(node_name, **node_kw)
@@ -184,19 +183,10 @@ def header_stamp_ns(cdr: bytes) -> int | None:
 def _config_text(data: bytes, msgtype: str) -> str | None:
     try:
         text = typestore().deserialize_cdr(data, msgtype).data
-        _check_json_object(text)
+        parse_config(text)
         return text
     except Exception:  # a bad config message is recorded as is, but not promoted to custom_data
         return None
-
-
-def _check_json_object(text: str) -> None:
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise BagError(f"run configuration is not JSON: {err}: {text[:80]!r}") from err
-    if not isinstance(obj, dict):
-        raise BagError(f"run configuration must be a JSON object, got {type(obj).__name__}")
 
 
 def _record_parser() -> argparse.ArgumentParser:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -42,6 +43,7 @@ __all__ = [
     "noise_from_params",
     "stamp_to_ns",
     "ns_to_stamp",
+    "stamped",
     "vector3_to_array",
     "array_to_vector3",
     "pose_to_msg",
@@ -82,6 +84,13 @@ def ns_to_stamp(stamp_ns: int) -> Time:
         raise ConversionError(f"stamp must be >= 0 ns, got {stamp_ns}")
     sec, nanosec = divmod(stamp_ns, NS_PER_S)
     return Time(sec=sec, nanosec=nanosec)
+
+
+def stamped(msg: Any, stamp_ns: int, frame_id: str) -> Any:
+    """``msg`` with its header's stamp (ns since the epoch) and frame id set."""
+    msg.header.frame_id = frame_id
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    return msg
 
 
 def vector3_to_array(v: Vector3 | Point) -> np.ndarray:
@@ -134,9 +143,7 @@ def pose_with_covariance_msg(
     pose: Pose, cov_ros: np.ndarray, frame_id: str, stamp_ns: int
 ) -> PoseWithCovarianceStamped:
     """The estimator's output message."""
-    msg = PoseWithCovarianceStamped()
-    msg.header.frame_id = frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg = stamped(PoseWithCovarianceStamped(), stamp_ns, frame_id)
     msg.pose.pose = pose_to_msg(pose)
     msg.pose.covariance = covariance_to_msg(cov_ros)
     return msg
@@ -144,9 +151,7 @@ def pose_with_covariance_msg(
 
 def pose_stamped_msg(pose: Pose, frame_id: str, stamp_ns: int) -> PoseStamped:
     """The simulator's ground truth message."""
-    msg = PoseStamped()
-    msg.header.frame_id = frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg = stamped(PoseStamped(), stamp_ns, frame_id)
     msg.pose = pose_to_msg(pose)
     return msg
 
@@ -160,9 +165,7 @@ def range_msg(
     field_of_view_rad: float = 2 * np.pi,
 ) -> Range:
     """A ``sensor_msgs/Range`` carrying a UAV-to-UAV distance (m)."""
-    msg = Range()
-    msg.header.frame_id = frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg = stamped(Range(), stamp_ns, frame_id)
     msg.radiation_type = Range.INFRARED
     msg.field_of_view = float(field_of_view_rad)
     msg.min_range = float(min_range_m)
@@ -173,18 +176,14 @@ def range_msg(
 
 def bearing_msg(stamp_ns: int, u: Sequence[float] | np.ndarray, frame_id: str) -> Vector3Stamped:
     """A bearing (unit vector UAV 1 -> UAV 2 in UAV 2's axes) as ``Vector3Stamped``."""
-    msg = Vector3Stamped()
-    msg.header.frame_id = frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg = stamped(Vector3Stamped(), stamp_ns, frame_id)
     msg.vector = array_to_vector3(u)
     return msg
 
 
 def twist_msg(stamp_ns: int, v_mps: Sequence[float] | np.ndarray, frame_id: str) -> TwistStamped:
     """A linear velocity (m/s) as ``TwistStamped`` (angular part zero)."""
-    msg = TwistStamped()
-    msg.header.frame_id = frame_id
-    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg = stamped(TwistStamped(), stamp_ns, frame_id)
     msg.twist.linear = array_to_vector3(v_mps)
     return msg
 
