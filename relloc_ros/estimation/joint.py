@@ -14,7 +14,7 @@ The constrained weighted least squares (CWLS) is solved by a fast certifiable
 path: a linear start (unconstrained least squares of the AOA rows, projected
 onto SO(3)), Gauss-Newton on the CWLS cost over SO(3) x R^3, and the Lagrangian
 dual certificate (:func:`relloc_ros.estimation.ambiguity.dual_certificate`); only when the
-certificate fails is the 17 x 17 SDP solved (``lifting.toa_structure``). Weights
+certificate fails is the 17 x 17 SDP solved (:func:`relloc_ros.estimation.lifting.toa_structure`). Weights
 use the measured ranges (one pass); bearings noisier than
 ``refine.BEARING_STD_LIMIT_RAD`` are left out, as in the likelihood. The result then goes to the ML refinement.
 """
@@ -32,24 +32,13 @@ from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, project_to_so3, so3_log
 from relloc_ros.core.types import Window, validate_window
+from relloc_ros.estimation import lifting
 from relloc_ros.estimation.ambiguity import (
     Certificate,
     certify,
     rotation_constraint_matrices,
     stack_constraints,
     toa_lifting_constraint_matrices,
-)
-from relloc_ros.estimation.lifting import (
-    ScaledWindow,
-    aoa_rows,
-    aoa_weights,
-    eliminate_translation,
-    lift_jacobian,
-    scale_window,
-    solve_sdp,
-    toa_rows,
-    toa_structure,
-    toa_weights,
 )
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.kernels.polish import polish_cwls
@@ -77,7 +66,7 @@ def lift(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def _lift_jacobian(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """d y / d(dtheta, dt) for the left perturbation ``R <- exp([dtheta]x) R`` (17, 6; the last row is 0)."""
     J = np.zeros((17, 6))
-    J[:16] = lift_jacobian(R, t)[1]
+    J[:16] = lifting.lift_jacobian(R, t)[1]
     return J
 
 
@@ -141,7 +130,7 @@ def _angular_rows(p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def _problem(w: Window, noise: NoiseModel) -> _Problem:
     """The joint CWLS (17 x 17) in the scaled units of :func:`relloc_ros.estimation.lifting.scale_window`."""
-    sc = scale_window(w)
+    sc = lifting.scale_window(w)
     p1, p2, d, L_m = sc.p1, sc.p2, sc.d, sc.length_m
     u = np.asarray(w.u, float)
     var_d = noise.range_var_m2(w.d_m) / L_m**2
@@ -287,7 +276,7 @@ def joint_cwls(w: Window, noise: NoiseModel, force_sdp: bool = False) -> JointCw
             R_m, t_m = prob.pose_m(R, t)
             e = Estimate(JOINT_METHOD, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
             return JointCwls(e, cert, "certified")
-    sol = solve_sdp(toa_structure, "tight", "dense", prob.D)
+    sol = lifting.solve_sdp(lifting.toa_structure, "tight", "dense", prob.D)
     evals, evecs = np.linalg.eigh(sol.X)
     v = evecs[:, -1]
     ratio = float(max(evals[-2], 0.0) / evals[-1]) if evals[-1] > 0 else 1.0
@@ -308,26 +297,26 @@ def _rotation_stack() -> np.ndarray:
     return stack_constraints(rot)
 
 
-def _toa_base_rows(sc: ScaledWindow) -> np.ndarray:
+def _toa_base_rows(sc: lifting.ScaledWindow) -> np.ndarray:
     """Rows ``[A, -b]`` (N, 17) of the squared-range model in scaled units."""
-    A, b = toa_rows(sc.p1, sc.p2, sc.d)
+    A, b = lifting.toa_rows(sc.p1, sc.p2, sc.d)
     return np.hstack([A, -b[:, None]])
 
 
-def _toa_problem(sc: ScaledWindow, base: np.ndarray, weights: np.ndarray) -> _Problem:
+def _toa_problem(sc: lifting.ScaledWindow, base: np.ndarray, weights: np.ndarray) -> _Problem:
     """The SDR-TOA CWLS (17 x 17) with the pass weights."""
     rows = base * np.sqrt(weights / np.max(weights))[:, None]
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
     return _Problem(rows.T @ rows, rows, sc.c1, sc.c2, sc.length_m, 17)
 
 
-def _aoa_base_rows(sc: ScaledWindow, u: np.ndarray) -> np.ndarray:
+def _aoa_base_rows(sc: lifting.ScaledWindow, u: np.ndarray) -> np.ndarray:
     """Blocks ``[A, -b]`` (N, 3, 13) of ``R (d u - p2) - t = -p1`` in scaled units."""
-    A, b = aoa_rows(sc.p1, sc.p2, sc.d, u)
+    A, b = lifting.aoa_rows(sc.p1, sc.p2, sc.d, u)
     return np.concatenate([A, -b[:, :, None]], axis=2)
 
 
-def _aoa_problem(sc: ScaledWindow, base: np.ndarray, W: np.ndarray | None) -> _Problem:
+def _aoa_problem(sc: lifting.ScaledWindow, base: np.ndarray, W: np.ndarray | None) -> _Problem:
     """The SDR-TOA-AOA CWLS with ``t`` eliminated: 10 x 10 over ``[vec R; 1]`` (the SDP's reduction).
 
     ``W`` (N, 3, 3) are the pass weights; ``None`` is ``W = I``.
@@ -338,7 +327,7 @@ def _aoa_problem(sc: ScaledWindow, base: np.ndarray, W: np.ndarray | None) -> _P
         Lc = np.linalg.cholesky(W)  # W = Lc Lc^T: r^T W r = |Lc^T r|^2
         rows = (np.transpose(Lc, (0, 2, 1)) @ base).reshape(-1, 13)
     rows = rows / (float(np.max(np.abs(rows))) or 1.0)
-    D_red, G = eliminate_translation(rows.T @ rows)
+    D_red, G = lifting.eliminate_translation(rows.T @ rows)
     return _Problem(D_red, rows, sc.c1, sc.c2, sc.length_m, 10, G)
 
 
@@ -370,15 +359,15 @@ def certified_sdr(
     R_m, t_m = start
     passes = 1 if method == "sdr_toa_raw" else 2
     cert = Certificate("none", False)
-    sc = scale_window(w)
+    sc = lifting.scale_window(w)
     u = np.asarray(w.u, float) if aoa else None
     base = _aoa_base_rows(sc, u) if aoa else _toa_base_rows(sc)
     for k in range(passes):
         if aoa:
-            W = None if k == 0 else aoa_weights(w.p1_m, w.p2_m, u, R_m, t_m, noise, 1.0)
+            W = None if k == 0 else lifting.aoa_weights(w.p1_m, w.p2_m, u, R_m, t_m, noise, 1.0)
             prob, Cs = _aoa_problem(sc, base, W), _rotation_stack()
         else:
-            wts = np.ones(w.n) if k == 0 else toa_weights(w.p1_m, w.p2_m, R_m, t_m, noise)
+            wts = np.ones(w.n) if k == 0 else lifting.toa_weights(w.p1_m, w.p2_m, R_m, t_m, noise)
             prob, Cs = _toa_problem(sc, base, wts), _constraint_stack()
         R, t, _ = _polish(prob, R_m, prob.scaled_t(R_m, t_m))
         cert = certify(prob.D, prob.lift(R, t), Cs)

@@ -86,40 +86,43 @@ def rotation_constraints(one: int, kind: str = "tight") -> list[Monomials]:
 def toa_lifting_constraints(kind: str = "tight") -> list[Monomials]:
     """Ties of ``t`` (9-11), ``s = R^T t`` (12-14) and ``tau`` (15) in the 17-dim TOA lifting."""
     one = 16
-    cons: list[Monomials] = []
-    for j in range(3):  # s_j = sum_i R_ij t_i
-        terms = {(_R[i, j], _T[i]): -1.0 for i in range(3)}
-        terms[(_S[j], one)] = 1.0
-        cons.append((terms, 0.0))
-    tt = {(_T[i], _T[i]): 1.0 for i in range(3)}
-    tt[(_TAU, one)] = -1.0
-    cons.append((tt, 0.0))
+    cons = [_product_tie(_R[:, j], _T, _S[j], one) for j in range(3)] + [_norm_tie(_T, one)]  # s = R^T t, tau = t^T t
     if kind == "paper":
         return cons
-    for i in range(3):  # t_i = sum_j R_ij s_j
-        terms = {(_R[i, j], _S[j]): -1.0 for j in range(3)}
-        terms[(_T[i], one)] = 1.0
-        cons.append((terms, 0.0))
-    ss = {(_S[i], _S[i]): 1.0 for i in range(3)}
-    ss[(_TAU, one)] = -1.0
-    cons.append((ss, 0.0))
-    return cons
+    return cons + [_product_tie(_R[i, :], _S, _T[i], one) for i in range(3)] + [_norm_tie(_S, one)]  # t = R s, s^T s
 
 
-def check_constraint_set(kind: str) -> None:
-    """Raise ``ValueError`` unless ``kind`` is one of :data:`CONSTRAINT_SETS`."""
-    if kind not in CONSTRAINT_SETS:
-        raise ValueError(f"constraints must be one of {CONSTRAINT_SETS}, got {kind!r}")
+def _product_tie(left: np.ndarray, right: np.ndarray, target: int, one: int) -> Monomials:
+    """``x_target = sum_i x_left_i x_right_i``."""
+    terms = {(int(a), int(b)): -1.0 for a, b in zip(left, right, strict=True)}
+    terms[(target, one)] = 1.0
+    return terms, 0.0
+
+
+def _norm_tie(v: np.ndarray, one: int) -> Monomials:
+    """``tau = |x_v|^2``."""
+    terms = {(int(i), int(i)): 1.0 for i in v}
+    terms[(_TAU, one)] = -1.0
+    return terms, 0.0
 
 
 #: SDP back ends: the dense interior-point method (default) and Clarabel (the reference).
 SOLVERS = ("dense", "clarabel")
 
 
+def check_constraint_set(kind: str) -> None:
+    """Raise ``ValueError`` unless ``kind`` is one of :data:`CONSTRAINT_SETS`."""
+    _check_choice("constraints", kind, CONSTRAINT_SETS)
+
+
 def check_solver(solver: str) -> None:
     """Raise ``ValueError`` unless ``solver`` is one of :data:`SOLVERS`."""
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    _check_choice("solver", solver, SOLVERS)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
 @cache

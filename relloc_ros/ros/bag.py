@@ -24,7 +24,7 @@ import importlib
 import struct
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -248,11 +248,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     except (OSError, BagError) as err:
         print(f"record: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = StopSignals()
-    rclpy.init(args=["record", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    node: Recorder | None = None
-    try:
-        node = Recorder(a.output, topics, a.storage, config, a.reliability, a.depth, a.log_time)
+    def spin(node: Recorder, stop: StopSignals) -> int:
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         t0 = time.monotonic()
@@ -268,12 +264,29 @@ def record_main(argv: Sequence[str] | None = None) -> int:
         for _ in range(20):  # take what DDS already delivered
             ex.spin_once(timeout_sec=0.0)
         return EXIT_OK
+
+    return _run_tool("record", ros_args,
+                     lambda: Recorder(a.output, topics, a.storage, config, a.reliability, a.depth, a.log_time), spin)
+
+
+def _run_tool(name: str, ros_args: list[str], make_node: Callable[[], Node],
+              body: Callable[[Any, StopSignals], int]) -> int:
+    """Init rclpy (our own SIGINT / SIGTERM handling), build the node, run ``body``, then close and shut down
+    in order; a :class:`BagError` becomes ``EXIT_ERROR`` with the reason on stderr."""
+    stop = StopSignals()
+    rclpy.init(args=[name, *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    node: Node | None = None
+    try:
+        node = make_node()
+        return body(node, stop)
     except BagError as err:
-        print(f"record: error: {err}", file=sys.stderr)
+        print(f"{name}: error: {err}", file=sys.stderr)
         return EXIT_ERROR
     finally:
         if node is not None:
-            node.close()
+            close = getattr(node, "close", None)  # the recorder finishes its bag
+            if callable(close):
+                close()
             node.destroy_node()
         stop.restore()
         if rclpy.ok():
@@ -441,11 +454,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     except (BagError, ValueError) as err:
         print(f"replay: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = StopSignals()
-    rclpy.init(args=["replay", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    node: Replayer | None = None
-    try:
-        node = Replayer(a.bag, topics, a.rate, a.reliability, a.depth)
+    def play(node: Replayer, stop: StopSignals) -> int:
         n_sub = a.wait_subscribers if a.wait_subscribers is not None else (1 if a.rate == 0 else 0)
         node.wait_for_subscribers(n_sub, a.wait_timeout)
         if n_sub:
@@ -459,15 +468,8 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
             + ("" if acked else "; not all acknowledged")
         )
         return EXIT_INTERRUPTED if stop.signum is not None else EXIT_OK
-    except BagError as err:
-        print(f"replay: error: {err}", file=sys.stderr)
-        return EXIT_ERROR
-    finally:
-        if node is not None:
-            node.destroy_node()
-        stop.restore()
-        if rclpy.ok():
-            rclpy.shutdown()
+
+    return _run_tool("replay", ros_args, lambda: Replayer(a.bag, topics, a.rate, a.reliability, a.depth), play)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
