@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relloc_ros.core.measurement import bearing_jacobian, range_jacobian
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import hat, hat_batch
+from relloc_ros.core.so3 import hat
 from relloc_ros.core.types import Pose
 
 __all__ = ["Crlb", "crlb", "fisher_information", "left_jacobian", "measurement_jacobians"]
@@ -45,16 +46,8 @@ def measurement_jacobians(pose: Pose, p1_m: np.ndarray, p2_m: np.ndarray) -> tup
     g = Rp2 + pose.t_m - p1_m
     d = np.linalg.norm(g, axis=1)
     gh = g / d[:, None]
-    n = d.shape[0]
-    hat_rp2 = hat_batch(Rp2)
-    Jd = np.zeros((n, 6))
-    Jd[:, :3] = -np.einsum("ni,nij->nj", gh, hat_rp2)
-    Jd[:, 3:] = gh
-    P = np.eye(3)[None] - np.einsum("ni,nj->nij", gh, gh)
-    hat_gh = hat_batch(gh)
-    Ju = np.zeros((n, 3, 6))
-    Ju[:, :, :3] = np.einsum("ji,njk->nik", pose.R, hat_gh - np.einsum("nij,njk->nik", P, hat_rp2) / d[:, None, None])
-    Ju[:, :, 3:] = np.einsum("ji,njk->nik", pose.R, P) / d[:, None, None]
+    Jd = range_jacobian(Rp2, gh)
+    Ju = np.einsum("ji,njk->nik", pose.R, bearing_jacobian(Rp2, gh, d))  # R^T (R du0 / dparam)
     u = gh @ pose.R
     return d, u, Jd, Ju
 

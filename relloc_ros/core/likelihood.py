@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from relloc_ros.core.errors import RellocError
+from relloc_ros.core.measurement import bearing_jacobian, cross_rows, range_jacobian
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import hat_rows
 from relloc_ros.core.types import Window
 
 __all__ = [
@@ -23,14 +23,6 @@ BEARING_STD_LIMIT_RAD = 0.5
 
 class RefineError(RellocError, ValueError):
     """Invalid input to the refinement (window without bearings, bad start pose...)."""
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (M, 3) arrays (faster than ``np.cross`` for small M)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
 
 class Likelihood:
     """The exact NLL of a window, its gradient and Fisher information.
@@ -95,7 +87,7 @@ class Likelihood:
         e = self._tile(self.d, k) - r
         per = 0.5 * (e * e / v + np.log(v))
         if self.with_bearings:
-            c = _cross(g / r[:, None], (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3))
+            c = cross_rows(g / r[:, None], (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3))
             vq = self.eta2 * v
             per += self._tile(self.bw, k) * (0.5 * np.einsum("ni,ni->n", c, c) / vq + np.log(vq))
         return per.reshape(k, -1).sum(1)
@@ -111,7 +103,7 @@ class Likelihood:
             return z2, None
         ug = self.u @ R.T
         gh = g / r[:, None]
-        ang = np.arctan2(np.linalg.norm(_cross(gh, ug), axis=1), np.einsum("ni,ni->n", gh, ug))
+        ang = np.arctan2(np.linalg.norm(cross_rows(gh, ug), axis=1), np.einsum("ni,ni->n", gh, ug))
         return z2, np.where(self.bw > 0, ang * ang / (self.eta2 * v), 0.0)
 
     def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -128,10 +120,7 @@ class Likelihood:
         Rp2, g, r = self._rows(Rs, ts)
         gh = g / r[:, None]
         v, rel = self._var(r)
-        m = r.shape[0]
-        Jd = np.empty((m, 6))
-        Jd[:, :3] = _cross(Rp2, gh)  # gh^T (-[Rp2]x) = (Rp2 x gh)^T
-        Jd[:, 3:] = gh
+        Jd = range_jacobian(Rp2, gh)
         e = self._tile(self.d, k) - r
         per = 0.5 * (e * e / v + np.log(v))
         dnll_dr = -e / v - 0.5 * e * e / v * rel + 0.5 * rel
@@ -139,7 +128,7 @@ class Likelihood:
         if self.with_bearings:
             # bearing residual in global axes: c = gh x (R u) = R (u0 x u); |c| is the same
             ug = (self.u @ np.transpose(Rs, (0, 2, 1))).reshape(-1, 3)
-            c = _cross(gh, ug)
+            c = cross_rows(gh, ug)
             vq = self.eta2 * v
             cc = np.einsum("ni,ni->n", c, c)
             bw = self._tile(self.bw, k)
@@ -150,13 +139,9 @@ class Likelihood:
         Jk = Jd.reshape(k, -1, 6)
         F = np.transpose((Jd * wd[:, None]).reshape(k, -1, 6), (0, 2, 1)) @ Jk
         if self.with_bearings:
-            # R du0 = J dparam with J = [[gh]x - P_g [Rp2]x / r, P_g / r], P_g = I - gh gh^T
-            J = np.empty((m, 3, 6))
-            ri = (1.0 / r)[:, None, None]
-            J[:, :, :3] = hat_rows(gh) - (hat_rows(Rp2) - gh[:, :, None] * _cross(gh, Rp2)[:, None, :]) * ri
-            J[:, :, 3:] = (np.eye(3)[None] - gh[:, :, None] * gh[:, None, :]) * ri
+            J = bearing_jacobian(Rp2, gh, r)  # R du0 = J dparam
             # d(|c|^2 / 2) = -(R (c_local x u))^T R du0 = -(c x ug)^T J
-            grad -= np.einsum("ni,nik->nk", _cross(c, ug) * (bw / vq)[:, None], J).reshape(k, -1, 6).sum(1)
+            grad -= np.einsum("ni,nik->nk", cross_rows(c, ug) * (bw / vq)[:, None], J).reshape(k, -1, 6).sum(1)
             Js = (J * np.sqrt(bw / vq)[:, None, None]).reshape(k, -1, 6)
             F += np.transpose(Js, (0, 2, 1)) @ Js  # J already lies in the tangent plane of gh: P J = J
         return per.reshape(k, -1).sum(1), grad, 0.5 * (F + np.transpose(F, (0, 2, 1)))
