@@ -21,7 +21,11 @@ Gaussian would mislead the estimate; they carry little information anyway.
 The minimiser is found by Levenberg-Marquardt with the Fisher information as
 the (expected) Hessian (Fisher scoring), on the left perturbation
 ``R <- exp([dtheta]x) R``, ``t <- t + dt``: every step is accepted only if it
-lowers the exact NLL, so the iteration cannot diverge."""
+lowers the exact NLL, so the iteration cannot diverge.
+
+:func:`levenberg_marquardt` is the package's one LM loop (vectorised over starts; its
+:class:`LmRule` says how it damps, accepts and stops): the 4-DoF refinement and the
+Laplace check's profile probes run on it too."""
 
 from __future__ import annotations
 
