@@ -41,8 +41,8 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.so3 import exp_left_batch, hat_rows, so3_log_batch
-from relloc_ros.kernels.laplace import _profile_kernel
-from relloc_ros.solvers.lm import LmRule, Refined, levenberg_marquardt
+from relloc_ros.kernels.laplace import _profile_kernel, profile_rule, profile_start
+from relloc_ros.solvers.lm import LmRule, Refined, kernel_inputs, levenberg_marquardt
 
 __all__ = [
     "LAPLACE_K",
@@ -91,7 +91,6 @@ PROFILE_COV_GATE = 0.8
 #: equivalent point is at most ``|delta| / sqrt(2 * 0.5)``, i.e. no closer to the best than the probe itself).
 _RISE_FLOOR = 0.5
 
-_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)  # the kernel's bearing arrays of a TOA-only likelihood (never read)
 
 @dataclass(frozen=True)
 class LaplaceCheck:
@@ -275,9 +274,6 @@ def _profile_numpy(lik: Likelihood, best: Refined, k: float, max_iter: int,
 def _profile_compiled(lik: Likelihood, best: Refined, k: float, max_iter: int,
                       stop: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_profile_numpy` through the compiled kernel (same probes and iteration, probe by probe)."""
-    nz = lik.noise
-    u, bw = (lik.u, lik.bw) if lik.with_bearings else (_NO_U, _NO_BW)
-    return _profile_kernel(
-        best.R, best.t_m, float(best.nll), best.fisher_left, float(k), lik.p1, lik.p2, lik.d, u, bw,
-        float(nz.kappa_m2), float(nz.mu), float(nz.d_ref_m), float(lik.eta2), bool(lik.with_bearings),
-        int(max_iter), float(stop), _DEC_TOL, _LAM0)
+    smp, nz = kernel_inputs(lik)
+    return _profile_kernel(profile_start(best.R, best.t_m, best.nll, best.fisher_left), float(k), smp, nz,
+                           bool(lik.with_bearings), profile_rule(max_iter, stop, _DEC_TOL, _LAM0))

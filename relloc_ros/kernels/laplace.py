@@ -3,11 +3,44 @@ the same probes and profile iteration as the numpy path, probe by probe."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.inputs import noise_params, samples
 from relloc_ros.kernels.linalg import cho_solve, cholesky
 from relloc_ros.kernels.lm import evaluate_full
+
+
+class ProfileStart(NamedTuple):
+    """The answer a profile probes: rotation, translation (m), NLL (nats) and left Fisher information (6, 6)."""
+
+    R: np.ndarray
+    t_m: np.ndarray
+    nll: float
+    fisher_left: np.ndarray
+
+
+class ProfileRule(NamedTuple):
+    """The probes' iteration: trial steps, the rise (nats) below which a probe stops (flat), the Newton
+    decrement (nats) below which it stops (converged), the initial damping."""
+
+    max_iter: int
+    stop_nats: float
+    dec_tol: float
+    lam0: float
+
+
+def profile_start(R: np.ndarray, t_m: np.ndarray, nll: float, fisher_left: np.ndarray) -> ProfileStart:
+    """:class:`ProfileStart` with C-ordered float64 arrays and a Python float."""
+    c = np.ascontiguousarray
+    return ProfileStart(c(R, dtype=float), c(t_m, dtype=float), float(nll), c(fisher_left, dtype=float))
+
+
+def profile_rule(max_iter: int, stop_nats: float, dec_tol: float, lam0: float) -> ProfileRule:
+    """:class:`ProfileRule` of a Python int and floats."""
+    return ProfileRule(int(max_iter), float(stop_nats), float(dec_tol), float(lam0))
 
 __all__ = [
     "warm_up",
@@ -122,12 +155,16 @@ def _whitened(W, Jl, g, F, j, B, FB, ga, Ha):  # pragma: no cover - compiled
     Ha[j, j] = 1.0
 
 @kernel
-def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings,
-                    max_iter, stop, dec_tol, lam0):  # pragma: no cover - compiled
+def _profile_kernel(best, k, smp, nz, bearings, rule):  # pragma: no cover - compiled
     """Every profile probe in turn: the probes of :func:`sigma_points`, the iteration of :func:`_profile_numpy`.
+
+    ``best``: :class:`ProfileStart` (the answer probed), ``smp`` / ``nz``: the likelihood's samples and noise
+    (:mod:`relloc_ros.kernels.inputs`), ``rule``: :class:`ProfileRule`.
 
     Work arrays are allocated once per call (the probes run ~30 small iterations in all).
     """
+    R_b, t_b, f_b, fisher = best.R, best.t_m, best.nll, best.fisher_left
+    max_iter, stop, dec_tol, lam0 = rule.max_iter, rule.stop_nats, rule.dec_tol, rule.lam0
     phi, V = _jacobi_eigh(0.5 * (fisher + fisher.T))
     W = np.empty((6, 6))
     for j in range(6):
@@ -142,7 +179,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
         a[:] = 0.0
         a[s // 2] = k if s % 2 == 0 else -k
         _pose_at(R_b, t_b, W, a, R, t, Jl)
-        f = evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
+        f = evaluate_full(R, t, smp, nz, bearings, g, F, Jb)
         lam = lam0
         for _ in range(max_iter):
             if f - f_b < stop:
@@ -158,7 +195,7 @@ def _profile_kernel(R_b, t_b, f_b, fisher, k, p1, p2, d, u, bw, kappa, mu, d_ref
             for m in range(6):
                 a_new[m] = a[m] - x[m]
             _pose_at(R_b, t_b, W, a_new, R_new, t_new, Jl_new)
-            f_new = evaluate_full(R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g_new, F_new, Jb)
+            f_new = evaluate_full(R_new, t_new, smp, nz, bearings, g_new, F_new, Jb)
             if f_new < f:
                 f = f_new
                 a, a_new, R, R_new, t, t_new = a_new, a, R_new, R, t_new, t
@@ -174,6 +211,6 @@ def warm_up() -> None:
     if not NUMBA:
         return
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    # the argument types of estimation.laplace._profile_compiled (floats, ints and bools as there)
-    _profile_kernel(np.eye(3), np.ones(3), 0.0, np.eye(6), 3.0, p, p, np.full(4, 2.0), p, np.ones(4),
-                    0.01, 0.0, 1.0, 0.09, True, 1, 0.0, 1e-9, 1e-3)
+    # the argument types of estimation.laplace._profile_compiled
+    _profile_kernel(profile_start(np.eye(3), np.ones(3), 0.0, np.eye(6)), 3.0, samples(p, p, np.full(4, 2.0), p,
+                    np.ones(4)), noise_params(0.01, 0.0, 1.0, 0.09), True, profile_rule(1, 0.0, 1e-9, 1e-3))

@@ -42,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.inputs import LmStop, NoiseParams, RangeSamples, lm_stop, noise_params, samples
 from relloc_ros.kernels.linalg import _exp_left, _mirror_lower, _solve
 
 __all__ = [
@@ -62,8 +63,10 @@ def _add_range_term(g, F, J, dn, wd):  # pragma: no cover - compiled
             F[a, b] += wa * J[b]
 
 @kernel
-def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
-    """NLL, gradient (6) and Fisher information (6 x 6) of the ranges, over (dtheta left, t)."""
+def _evaluate(R, t, smp, nz):  # pragma: no cover - compiled
+    """NLL, gradient (6) and Fisher information (6 x 6) of the ranges of ``smp``, over (dtheta left, t)."""
+    p1, p2, d = smp.p1, smp.p2, smp.d
+    kappa, mu, d_ref = nz.kappa_m2, nz.mu, nz.d_ref_m
     f = 0.0
     g = np.zeros(6)
     F = np.zeros((6, 6))
@@ -89,13 +92,17 @@ def _evaluate(R, t, p1, p2, d, kappa, mu, d_ref):  # pragma: no cover - compiled
     return f, g, F
 
 @kernel
-def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb):  # pragma: no cover
+def evaluate_full(R, t, smp, nz, bearings, g, F, Jb):  # pragma: no cover - compiled
     """NLL of :class:`relloc_ros.core.likelihood.Likelihood`; left gradient into ``g`` (6), Fisher information ``F``.
 
+    ``smp`` the samples (:class:`relloc_ros.kernels.inputs.RangeSamples`), ``nz`` the noise
+    (:class:`relloc_ros.kernels.inputs.NoiseParams`), ``bearings``: use ``smp.u`` with weights ``smp.bw``.
     ``Jb`` (3, 6) is scratch space.
     The variance through its logarithm, ``log v = log kappa + mu log(r / d_ref)`` (one ``log``
     and one ``exp`` per sample, none when ``mu = 0``).
     """
+    p1, p2, d, u, bw = smp.p1, smp.p2, smp.d, smp.u, smp.bw
+    kappa, mu, d_ref, eta2 = nz.kappa_m2, nz.mu, nz.d_ref_m, nz.eta2
     f = 0.0
     g[:] = 0.0
     F[:] = 0.0
@@ -148,22 +155,24 @@ def evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F
     return f
 
 @kernel
-def _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings):  # pragma: no cover - compiled
+def _evaluate_any(full, R, t, smp, nz, bearings):  # pragma: no cover - compiled
     """``(nll, g, F)`` of the TOA-only kernel (``full`` False) or of :func:`evaluate_full`."""
     if not full:
-        return _evaluate(R, t, p1, p2, d, kappa, mu, d_ref)
+        return _evaluate(R, t, smp, nz)
     g, F, Jb = np.empty(6), np.empty((6, 6)), np.empty((3, 6))
-    f = evaluate_full(R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, g, F, Jb)
+    f = evaluate_full(R, t, smp, nz, bearings, g, F, Jb)
     return f, g, F
 
 @kernel
-def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, max_iter, tol):  # pragma: no cover
-    """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the NLL.
+def lm_batch(Rs, ts, smp, nz, bearings, full, stop):  # pragma: no cover - compiled
+    """Refine every start ``(Rs[k], ts[k])`` (rotations already on SO(3)) on the NLL of the samples ``smp``.
 
-    ``full`` False: the TOA-only kernel :func:`_evaluate` (ranges; ``u``, ``bw``, ``eta2``,
-    ``bearings`` unused); True: :func:`evaluate_full` (ranges and, when ``bearings``, the
-    bearings with weights ``bw``). Returns ``(Rs, ts, nll, decrement, accepted, fisher_left)``.
+    ``full`` False: the TOA-only kernel :func:`_evaluate` (ranges; the bearings unused); True:
+    :func:`evaluate_full` (ranges and, when ``bearings``, the bearings with weights ``smp.bw``).
+    ``stop``: :class:`relloc_ros.kernels.inputs.LmStop`. Returns ``(Rs, ts, nll, decrement, accepted,
+    fisher_left)``.
     """
+    max_iter, tol = stop.max_iter, stop.tol
     k = Rs.shape[0]
     R_out, t_out = Rs.copy(), ts.copy()
     f_out, dec_out = np.zeros(k), np.zeros(k)
@@ -171,7 +180,7 @@ def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, m
     F_out = np.zeros((k, 6, 6))
     for s in range(k):
         R, t = Rs[s].copy(), ts[s].copy()
-        f, g, F = _evaluate_any(full, R, t, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings)
+        f, g, F = _evaluate_any(full, R, t, smp, nz, bearings)
         lam, accepted, dec = 1e-6, 0, np.inf
         for _ in range(max_iter):
             mx = -np.inf
@@ -194,8 +203,7 @@ def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, m
             if ok:
                 R_new = _exp_left(step[:3]) @ R
                 t_new = t + step[3:]
-                f_new, g_new, F_new = _evaluate_any(full, R_new, t_new, p1, p2, d, u, bw, kappa, mu, d_ref, eta2,
-                                                    bearings)
+                f_new, g_new, F_new = _evaluate_any(full, R_new, t_new, smp, nz, bearings)
                 ok = f_new <= f
             if ok:
                 R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
@@ -208,21 +216,21 @@ def lm_batch(Rs, ts, p1, p2, d, u, bw, kappa, mu, d_ref, eta2, bearings, full, m
         R_out[s], t_out[s], f_out[s], dec_out[s], acc_out[s], F_out[s] = R, t, f, dec, accepted, F
     return R_out, t_out, f_out, dec_out, acc_out, F_out
 
-_NO_U, _NO_BW = np.zeros((0, 3)), np.zeros(0)
+def lm_toa_batch(Rs: np.ndarray, ts: np.ndarray, smp: RangeSamples, nz: NoiseParams, stop: LmStop
+                 ) -> tuple[np.ndarray, ...]:
+    """:func:`lm_batch` on the TOA-only NLL."""
+    return lm_batch(Rs, ts, smp, nz, False, False, stop)
 
-def lm_toa_batch(Rs: np.ndarray, ts: np.ndarray, p1: np.ndarray, p2: np.ndarray, d: np.ndarray, kappa: float,
-                 mu: float, d_ref: float, max_iter: int, tol: float) -> tuple[np.ndarray, ...]:
-    """:func:`lm_batch` on the TOA-only NLL (positions in m)."""
-    return lm_batch(Rs, ts, p1, p2, d, _NO_U, _NO_BW, kappa, mu, d_ref, 1.0, False, False, max_iter, tol)
 
 def warm_up() -> None:
     """Compile (or load from the cache) the LM kernels on a tiny problem; a no-op without numba."""
     if not NUMBA:
         return
     p, d, Rs, ts = tiny_problem()
-    lm_toa_batch(Rs, ts, p, p, d, 0.01, 0.0, 1.0, 2, 1e-6)
+    lm_toa_batch(Rs, ts, samples(p, p, d), noise_params(0.01, 0.0, 1.0), lm_stop(2, 1e-6))
     u = np.tile([[0.0, 0.0, 1.0]], (4, 1))
-    lm_batch(Rs, ts, p, p, d, u, np.ones(4), 0.01, 0.0, 1.0, 0.09, True, True, 2, 1e-6)  # with bearings
+    lm_batch(Rs, ts, samples(p, p, d, u, np.ones(4)), noise_params(0.01, 0.0, 1.0, 0.09), True, True,
+             lm_stop(2, 1e-6))  # with bearings
 
 
 def tiny_problem() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -39,6 +39,7 @@ from relloc_ros.core.likelihood import Likelihood, RefineError
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import exp_left_batch, project_to_so3_batch
 from relloc_ros.core.types import Pose, Window
+from relloc_ros.kernels.inputs import NoiseParams, RangeSamples, lm_stop, noise_params, samples
 from relloc_ros.kernels.lm import lm_batch, lm_toa_batch
 
 __all__ = [
@@ -244,23 +245,28 @@ def _retract_left(state: State, step: np.ndarray) -> State:
     return exp_left_batch(step[:, :3]) @ Rs, ts + step[:, 3:]
 
 
+def kernel_inputs(lik: Likelihood) -> tuple[RangeSamples, NoiseParams]:
+    """The likelihood's samples and noise as the compiled kernels take them (bearings only when it uses them)."""
+    nz = lik.noise
+    if lik.with_bearings:
+        return (samples(lik.p1, lik.p2, lik.d, lik.u, lik.bw),
+                noise_params(nz.kappa_m2, nz.mu, nz.d_ref_m, lik.eta2))
+    return samples(lik.p1, lik.p2, lik.d), noise_params(nz.kappa_m2, nz.mu, nz.d_ref_m)
+
+
 def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
     """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.kernels.lm.lm_batch`.
 
     TOA-only likelihoods use its ranges-only evaluation,
     likelihoods with bearings :func:`relloc_ros.kernels.lm.evaluate_full`.
     """
-    nz = lik.noise
+    smp, nz = kernel_inputs(lik)
+    stop = lm_stop(max_iter, DECREMENT_TOL)
     c = np.ascontiguousarray
     if lik.with_bearings:
-        u, bw, eta2 = c(lik.u), c(lik.bw, dtype=float), float(lik.eta2)
-        R, t, f, dec, acc, F = lm_batch(
-            c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), u, bw, float(nz.kappa_m2), float(nz.mu),
-            float(nz.d_ref_m), eta2, True, True, int(max_iter), DECREMENT_TOL)
+        R, t, f, dec, acc, F = lm_batch(c(Rs), c(ts), smp, nz, True, True, stop)
     else:
-        R, t, f, dec, acc, F = lm_toa_batch(
-            c(Rs), c(ts), c(lik.p1), c(lik.p2), c(lik.d), float(nz.kappa_m2), float(nz.mu),
-            float(nz.d_ref_m), int(max_iter), DECREMENT_TOL)
+        R, t, f, dec, acc, F = lm_toa_batch(c(Rs), c(ts), smp, nz, stop)
     return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
             for i in range(R.shape[0])]
 

@@ -351,7 +351,7 @@ def test_confident_wrong_s2_mu2_window_is_flagged_by_the_laplace_check() -> None
 def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bearings: bool, eta: float) -> None:
     from relloc_ros import kernels
     from relloc_ros.core.likelihood import Likelihood
-    from relloc_ros.solvers.lm import refine_batch
+    from relloc_ros.solvers.lm import kernel_inputs, refine_batch
 
     if not kernels.NUMBA:
         pytest.skip("numba not installed or RELLOC_ROS_NO_NUMBA set")
@@ -360,11 +360,8 @@ def test_compiled_laplace_probes_equal_the_numpy_path(name: str, mu: float, bear
     w = simulate(sc, noise, np.random.default_rng(4))
     lik = Likelihood(w if bearings else _toa_only(w), noise, bearings)
     best = refine_batch(lik, [sc.pose], 40)[0]
-    n = lik.d.shape[0]
-    u, bw = (lik.u, lik.bw) if bearings else (np.zeros((n, 3)), np.zeros(n))
     g, F = np.empty(6), np.empty((6, 6))
-    f = evaluate_full(best.R, best.t_m, lik.p1, lik.p2, lik.d, u, bw, noise.kappa_m2, float(noise.mu),
-                              noise.d_ref_m, lik.eta2, bearings, g, F, np.empty((3, 6)))
+    f = evaluate_full(best.R, best.t_m, *kernel_inputs(lik), bearings, g, F, np.empty((3, 6)))
     f0, g0, F0 = lik.evaluate(best.R, best.t_m)
     assert abs(f - f0) < 1e-9 and np.allclose(g, g0, atol=1e-8) and np.allclose(F, F0, rtol=1e-10)
     ev, V = _jacobi_eigh(F0)

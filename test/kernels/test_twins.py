@@ -12,10 +12,11 @@ from relloc_ros.core.so3 import exp_left
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation import lifting, sdr
 from relloc_ros.estimation.ambiguity import _diverse, _rotation_grid, grid_starts_toa
+from relloc_ros.kernels.inputs import lm_stop
 from relloc_ros.kernels.lm import lm_toa_batch
 from relloc_ros.kernels.polish import polish_toa_gn
 from relloc_ros.sim.scenario import make_scenario, simulate
-from relloc_ros.solvers.lm import refine
+from relloc_ros.solvers.lm import kernel_inputs, refine
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
 
@@ -33,8 +34,7 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
     starts = grid_starts_toa(lik, top=12)
     Rs = np.stack([p.R for p in starts])
     ts = np.stack([p.t_m for p in starts])
-    R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, lik.p1, lik.p2, lik.d, noise.kappa_m2, float(noise.mu),
-                                               noise.d_ref_m, 25, 1e-6)
+    R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, *kernel_inputs(lik), lm_stop(25, 1e-6))
     for i, p in enumerate(starts):
         with kernels.use_backend("numpy"):
             one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
@@ -84,8 +84,7 @@ def test_singular_start_is_rejected_not_raised() -> None:
     w, noise = _toa_window("s3", 0.0, 5)
     lik = Likelihood(w, noise, False)
     far = Pose(np.eye(3), np.full(3, 1e9))  # every range residual huge, Fisher information ~0
-    R, t, f, dec, acc, F = lm_toa_batch(far.R[None], far.t_m[None], lik.p1, lik.p2, lik.d,
-                                               noise.kappa_m2, 0.0, noise.d_ref_m, 5, 1e-6)
+    R, t, f, dec, acc, F = lm_toa_batch(far.R[None], far.t_m[None], *kernel_inputs(lik), lm_stop(5, 1e-6))
     assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
 
 
