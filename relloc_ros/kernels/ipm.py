@@ -17,6 +17,8 @@ says so, else the numpy loop. :func:`warm_up` compiles it on a tiny SDP (called 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
@@ -110,15 +112,50 @@ def _min_eig(H, abstol, work, iwork):  # pragma: no cover - compiled
     return w[0] if ints[8] == 0 else np.nan
 
 
+class ConstraintBasis(NamedTuple):
+    """The orthonormalised constraints ``A(X) = b`` of a dense SDP: ``A`` (r, n^2) = vec rows, ``At`` its
+    transpose, ``Q2`` (r n, n) the stacked ``Q_k``, ``Qh`` (n, r n) side by side, ``b`` (r,)."""
+
+    A: np.ndarray
+    At: np.ndarray
+    Q2: np.ndarray
+    Qh: np.ndarray
+    b: np.ndarray
+
+
+class IpmRule(NamedTuple):
+    """The interior-point iteration's settings (:mod:`relloc_ros.solvers.ipm` names them) and LAPACK work sizes."""
+
+    start: float
+    fraction: float
+    max_iter: int
+    sigma_start: float
+    sigma_min: float
+    sigma_max: float
+    diverged: float
+    refine_gap: float
+    refine_fraction: float
+    stuck_iters: int
+    abstol: float
+    lwork: int
+    liwork: int
+
+
 @kernel
-def ipm_loop(Dn, A, At, Q2, Qh, b, tol, start, fraction, max_iter, sigma_start, sigma_min, sigma_max,
-             diverged, refine_gap, refine_fraction, stuck_iters, abstol, lwork, liwork):  # pragma: no cover - compiled
+def ipm_loop(Dn, cons, tol, rule):  # pragma: no cover - compiled
     """The iterations of ``DenseSdp._ipm`` from ``X = Z = start I``, ``y = 0``.
 
+    ``cons``: :class:`ConstraintBasis` of the problem, ``tol`` its tolerance, ``rule``: :class:`IpmRule`.
     Returns ``(code, X, y, it, gX, gZ, gy, g_it)``: the exit code (:data:`SOLVED` ...), the
     final iterate when solved, and the last iterate verified positive definite (for the
     caller's "AlmostSolved" test when the iterates stall).
     """
+    A, At, Q2, Qh, b = cons.A, cons.At, cons.Q2, cons.Qh, cons.b
+    start, fraction, max_iter, abstol = rule.start, rule.fraction, rule.max_iter, rule.abstol
+    sigma_start, sigma_min, sigma_max = rule.sigma_start, rule.sigma_min, rule.sigma_max
+    diverged, refine_gap, refine_fraction = rule.diverged, rule.refine_gap, rule.refine_fraction
+    stuck_iters = rule.stuck_iters
+    lwork, liwork = rule.lwork, rule.liwork
     n = Dn.shape[0]
     r = b.shape[0]
     work = np.empty(lwork)
@@ -224,6 +261,7 @@ def warm_up() -> None:
     A = np.ascontiguousarray(Q.reshape(1, n * n))
     lwork, liwork, _ = lapack.dsyevr_lwork(n)
     # the argument types of solvers.ipm.DenseSdp._ipm_compiled
-    ipm_loop(np.diag([1.0, 0.5]), A, np.ascontiguousarray(A.T), np.ascontiguousarray(Q.reshape(n, n)),
-             np.ascontiguousarray(Q.transpose(1, 0, 2).reshape(n, n)), np.array([1.0 / np.sqrt(2.0)]), 1e-9, 0.5,
-             0.95, 60, 0.1, 0.03, 0.5, 1e12, 1e3, 0.01, 5, 0.0047, int(lwork), int(liwork))
+    cons = ConstraintBasis(A, np.ascontiguousarray(A.T), np.ascontiguousarray(Q.reshape(n, n)),
+                           np.ascontiguousarray(Q.transpose(1, 0, 2).reshape(n, n)), np.array([1.0 / np.sqrt(2.0)]))
+    ipm_loop(np.diag([1.0, 0.5]), cons, 1e-9,
+             IpmRule(0.5, 0.95, 60, 0.1, 0.03, 0.5, 1e12, 1e3, 0.01, 5, 0.0047, int(lwork), int(liwork)))

@@ -184,6 +184,11 @@ class DenseSdp:
         self._eye = np.eye(n)
         lwork, liwork, _ = lapack.dsyevr_lwork(n)
         self._lwork = (int(lwork), int(liwork))
+        self._cons = ipm_kernel.ConstraintBasis(self._A, self._At, self._Q2, self._Qh, np.ascontiguousarray(b, float))
+        self._rule = ipm_kernel.IpmRule(
+            self._start, self._fraction, int(MAX_ITER), float(SIGMA_START), float(SIGMA_MIN), float(SIGMA_MAX),
+            float(DIVERGED), float(REFINE_GAP), float(REFINE_FRACTION), int(STUCK_ITERS), float(self._abstol),
+            int(lwork), int(liwork))
         self.compiled = None if compiled is None else bool(compiled) and kernels.NUMBA
 
     # ------------------------------------------------------------ interface
@@ -250,10 +255,8 @@ class DenseSdp:
 
     def _ipm_compiled(self, Dn: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int, str]:
         """:meth:`_ipm` through the compiled kernel :func:`relloc_ros.kernels.ipm.ipm_loop` (same algorithm)."""
-        code, X, y, it, gX, gZ, gy, g_it = ipm_kernel.ipm_loop(
-            np.ascontiguousarray(Dn), self._A, self._At, self._Q2, self._Qh, self._b, tol, self._start,
-            self._fraction, MAX_ITER, SIGMA_START, SIGMA_MIN, SIGMA_MAX, DIVERGED, REFINE_GAP, REFINE_FRACTION,
-            STUCK_ITERS, self._abstol, *self._lwork)
+        code, X, y, it, gX, gZ, gy, g_it = ipm_kernel.ipm_loop(np.ascontiguousarray(Dn), self._cons, float(tol),
+                                                               self._rule)
         if code == ipm_kernel.SOLVED:
             return X, y, it, "Solved"
         return self._stalled(Dn, (gX, gZ, gy, g_it), tol, ipm_kernel.EXIT_MESSAGES[code])
