@@ -10,6 +10,8 @@ imports rclpy or relloc_ros (back end ``RELLOC_ROS_BACKEND=numba`` unless set; w
 - ``ros_context``: an initialised ``rclpy.context.Context`` on that domain, shut down afterwards.
   Create nodes with ``context=ros_context`` and executors with ``context=ros_context``.
 - ``spin_until``: ``spin_until(executor, predicate, timeout_s=20.0) -> bool`` spins until the predicate holds.
+- ``backend``: parametrised over the compiled kernels and the numpy path (``relloc_ros.kernels.use_backend``);
+  a test that takes it runs once per back end (the compiled run is skipped without numba).
 """
 
 from __future__ import annotations
@@ -100,3 +102,14 @@ def spin_until():
         return bool(predicate())
 
     return _spin
+
+
+@pytest.fixture(params=["numba", "numpy"])
+def backend(request):
+    """Run the test on one back end (``"numba"``: compiled kernels, skipped without numba; ``"numpy"``)."""
+    from relloc_ros import kernels
+
+    if request.param == "numba" and not kernels.NUMBA:
+        pytest.skip("numba not installed or RELLOC_ROS_NO_NUMBA set")
+    with kernels.use_backend(request.param):
+        yield request.param
