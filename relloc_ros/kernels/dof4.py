@@ -5,8 +5,7 @@ damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step, /
 accepted one, stop when the Newton decrement ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``,
 when the damping exceeds 1e8, or after ``max_iter``) on the model of :class:`relloc_ros.estimation.dof4.Likelihood4`
 (yaw, t, optional bias, optional odometry scale / drift parameters, Gaussian priors), in compiled loops
-over the samples. The numpy code stays the reference; without numba (or with ``RELLOC_ROS_NO_NUMBA=1``)
-:data:`AVAILABLE` is False and it runs instead.
+over the samples. The numpy code stays the reference; :func:`relloc_ros.kernels.use_compiled` decides which runs.
 """
 
 from __future__ import annotations

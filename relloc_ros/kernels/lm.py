@@ -1,41 +1,20 @@
-"""Compiled (numba) twins of the TOA-only hot loops; the numpy code they mirror stays the reference.
+"""Compiled (numba) twins of the likelihood and of the Levenberg-Marquardt refinement; numpy stays the reference.
 
-* :func:`lm_toa_batch`: :func:`relloc_ros.solvers.lm.refine_batch` for the TOA-only likelihood.
-  The candidate search refines 17 starts for up to 25 Levenberg-Marquardt iterations;
-  vectorised numpy spends that time in call overhead (~0.2 ms per iteration of the
-  batch). This kernel runs the same iteration start by start in compiled loops:
-  measured 0.50 ms against 4.7 ms for 17 grid starts x 25 iterations on s3 (N = 25),
-  NLLs equal to 1e-12. Same algorithm as :func:`relloc_ros.solvers.lm.refine`: Fisher scoring
-  with the damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step,
-  /10 (floor 1e-9) on an accepted one, stop when the Newton decrement
-  ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``, when the damping exceeds 1e8,
-  or after ``max_iter``. Ranges only (``with_bearings=False``).
-* :func:`grid_range_cost`: the range NLL of every rotation-grid pose
-  (:func:`relloc_ros.estimation.ambiguity._grid_cost` without bearings).
-* :func:`polish_cwls`: :func:`relloc_ros.estimation.joint._polish` (Riemannian Newton on the joint 17 x 17
-  and the reduced 10 x 10 TOA-AOA CWLS; equal to rounding, ~1e-8 in the pose).
-* :func:`polish_toa_gn`: :func:`relloc_ros.estimation.sdr.polish_toa` (damped Gauss-Newton on the CWLS
-  cost of the lifted TOA rows, same damping, acceptance and stop rules, same iterations;
-  its products through BLAS like numpy's ``@``, the 6 x 6 step by :func:`_solve`). At the
-  bottom of the basin the steps (~1e-8) change the cost by less than its rounding, so
-  which of them are accepted is decided by rounding: the answer equals the numpy path's
-  to ~1e-8 of the length scale (measured up to 5e-8), not bit for bit. 18 against 244 us
-  per s3 window.
-* :func:`diverse_picks`: the greedy diverse pick of :func:`relloc_ros.estimation.ambiguity.grid_starts_toa`
-  (the same picks; 3 against 100 us).
+* :func:`lm_batch` / :func:`lm_toa_batch`: :func:`relloc_ros.solvers.lm.levenberg_marquardt` with the default
+  :class:`relloc_ros.solvers.lm.LmRule`, as :func:`relloc_ros.solvers.lm.refine_batch` runs it (Fisher scoring,
+  the damping ``lam * (diag F + 1e-12 max(max diag F, 1))``, x10 on a rejected step, /10 (floor 1e-9) on an
+  accepted one, stop when the Newton decrement ``g^T (F + 1e-12 max diag F I)^-1 g`` falls below ``tol``,
+  when the damping exceeds 1e8, or after ``max_iter``), start by start in compiled loops. The candidate
+  search refines 17 starts for up to 25 iterations; vectorised numpy spends that time in call overhead.
+* :func:`evaluate_full`: the NLL, gradient and Fisher information of
+  :class:`relloc_ros.core.likelihood.Likelihood` (ranges and bearings); :func:`_evaluate` the TOA-only one.
 
-Every twin agrees with its numpy reference to rounding-level tolerances, not bit for bit:
-loops sum in another order than BLAS, and that order differs between CPUs and BLAS builds.
-The rules downstream (statuses, path choices) are made robust to such differences; the
-agreement of the two back ends is checked by ``scripts/check_backends.py`` and the tests.
-
-A kernel that meets a non-finite input or a zero pivot reports failure and the caller
-reruns the numpy path, which then behaves as it always did.
-
-numba is optional, and whether a caller runs a twin is decided by
-:func:`relloc_ros.kernels.use_compiled` alone (back end, compile state; :mod:`relloc_ros.kernels`).
-The compiled code is cached per user (:mod:`relloc_ros.kernels.cache`).
-This module imports numpy and the kernel cache only (sdr, ambiguity and refine import it)."""
+Inputs are the structured tuples of :mod:`relloc_ros.kernels.inputs`. Every twin agrees with its numpy
+reference to rounding-level tolerances, not bit for bit (loops sum in another order than BLAS, and that order
+differs between CPUs and BLAS builds); ``benchmarks/bench_backends.py`` and the tests compare the back ends.
+Whether a caller runs a twin is decided by :func:`relloc_ros.kernels.use_compiled` alone; the compiled code is
+cached per user (:mod:`relloc_ros.kernels.cache`).
+"""
 
 from __future__ import annotations
 
