@@ -1,4 +1,4 @@
-"""Reading rosbag2 bags (MCAP or sqlite3) in pure Python, with rosbags; no rclpy (the writer: :mod:`relloc_ros.io.bag_writer`).
+"""Reading rosbag2 bags (MCAP or sqlite3) in pure Python with rosbags, no rclpy (writing: ``io.bag_writer``).
 
 A bag holds the topic contract of the package (relative names, resolved
 against a namespace, ``/`` by default):
