@@ -1,8 +1,9 @@
 """Two swarm estimators in two network namespaces discover each other over a veth pair and exchange poses.
 
 ``python scripts/swarm_netns.py`` (root, or CAP_NET_ADMIN + CAP_SYS_ADMIN): creates the namespaces
-``rl_swarm_a`` / ``rl_swarm_b`` joined by a veth pair with private addresses 10.213.7.1/24 and
-10.213.7.2/24 (nothing else is reachable from them), then runs
+``rl_swarm_a<tag>`` / ``rl_swarm_b<tag>`` joined by a veth pair with private addresses 10.213.7.1/24 and
+10.213.7.2/24 (nothing else is reachable from them; ``<tag>`` is this run's process id, so concurrent runs on
+one machine never touch each other's namespaces), then runs
 
 - in ``a``: the swarm simulator (K = 2) and the estimator of ego 0 (``subscribe_peer_poses``);
 - in ``b``: the estimator of ego 1 (``subscribe_peer_poses``), fed across the veth by the simulator in ``a``.
@@ -19,26 +20,32 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-NS = ("rl_swarm_a", "rl_swarm_b")
 ADDR = ("10.213.7.1", "10.213.7.2")
-VETH = ("rl_swva", "rl_swvb")
+
+
+def _names(tag: str) -> tuple[tuple[str, str], tuple[str, str]]:
+    """This run's namespace and veth names (interface names stay within Linux's 15 characters)."""
+    return (f"rl_swarm_a{tag}", f"rl_swarm_b{tag}"), (f"rlva{tag}", f"rlvb{tag}")
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
 
 
-def _setup() -> str | None:
+def _setup(tag: str) -> str | None:
     """Create the namespaces and the veth pair; None, or the reason it is not possible."""
     if os.name != "posix" or subprocess.run(["which", "ip"], capture_output=True).returncode:
         return "the ip tool (iproute2) is not available"
-    _teardown()
+    NS, VETH = _names(tag)
+    _teardown(tag)
     r = _ip("netns", "add", NS[0], check=False)
     if r.returncode:
         return f"ip netns add refused ({r.stderr.strip() or 'no permission'}): needs root / CAP_SYS_ADMIN"
@@ -51,18 +58,19 @@ def _setup() -> str | None:
             _ip("-n", ns, "link", "set", dev, "up")
             _ip("-n", ns, "link", "set", "lo", "up")
     except subprocess.CalledProcessError as exc:
-        _teardown()
+        _teardown(tag)
         return f"veth set-up refused: {exc.stderr.strip()}"
     return None
 
 
-def _teardown() -> None:
+def _teardown(tag: str) -> None:
+    NS, VETH = _names(tag)
     for ns in NS:
         _ip("netns", "del", ns, check=False)
     _ip("link", "del", VETH[0], check=False)
 
 
-def _role(role: str, timeout_s: float) -> int:
+def _role(role: str, timeout_s: float, tag: str, done_dir: Path) -> int:
     """Inside a namespace: run this side's nodes until both estimates are held (or the timeout)."""
     sys.path.insert(0, str(ROOT))
     import rclpy
@@ -98,11 +106,11 @@ def _role(role: str, timeout_s: float) -> int:
             return 1
         peer = (1, 0) if ego == 0 else (0, 1)
         t = est.book[peer].pose.t_m
-        print(f"EXCHANGED ego {ego} in {NS[ego]} ({ADDR[ego]}): own {sorted(set(est.pairs))}, peer estimate "
-              f"{peer} received, t_m [{t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}]", flush=True)
-        end = time.monotonic() + 3.0  # keep serving the other side a little longer
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.1)
+        print(f"EXCHANGED ego {ego} in {_names(tag)[0][ego]} ({ADDR[ego]}): own {sorted(set(est.pairs))}, "
+              f"peer estimate {peer} received, t_m [{t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}]", flush=True)
+        (done_dir / str(ego)).touch()
+        while time.monotonic() < deadline and not (done_dir / str(1 - ego)).exists():
+            ex.spin_once(timeout_sec=0.1)  # keep serving the other side until it holds both estimates too
         return 0
     finally:
         for n in reversed(nodes):
@@ -113,17 +121,21 @@ def _role(role: str, timeout_s: float) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--role", choices=("a", "b"), help=argparse.SUPPRESS)
+    ap.add_argument("--tag", default=str(os.getpid()), help=argparse.SUPPRESS)
+    ap.add_argument("--done-dir", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
     if args.role:
-        code = _role(args.role, args.timeout)
+        code = _role(args.role, args.timeout, args.tag, args.done_dir)
         sys.stdout.flush()
         os._exit(code)  # the nodes are destroyed and rclpy is shut down: skip interpreter teardown (DDS threads)
-    why = _setup()
+    why = _setup(args.tag)
+    NS = _names(args.tag)[0]
     if why:
         print(f"SKIP: {why}")
         return 3
     procs = []
+    done_dir = Path(tempfile.mkdtemp(prefix="relloc_netns_"))
     try:
         domain = str(random.SystemRandom().randint(1, 100))
         for k, role in enumerate(("b", "a")):
@@ -132,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                        ROS_STATIC_PEERS=ADDR[1 - me])
             env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
             procs.append(subprocess.Popen(
-                ["ip", "netns", "exec", NS[me], sys.executable, __file__, "--role", role, "--timeout",
-                 str(args.timeout)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+                ["ip", "netns", "exec", NS[me], sys.executable, __file__, "--role", role, "--tag", args.tag,
+                 "--done-dir", str(done_dir), "--timeout", str(args.timeout)],
+                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
             if k == 0:
                 time.sleep(0.5)
         ok = True
@@ -147,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-        _teardown()
+        _teardown(args.tag)
+        shutil.rmtree(done_dir, ignore_errors=True)
 
 
 if __name__ == "__main__":

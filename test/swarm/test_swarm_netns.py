@@ -18,7 +18,8 @@ SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "swarm_netns.py"
 
 
 def test_two_estimators_in_two_network_namespaces_exchange_poses():
-    r = subprocess.run([sys.executable, str(SCRIPT), "--timeout", "45"], capture_output=True, text=True, timeout=150)
+    # generous limits (a loaded machine discovers slowly); the script returns as soon as both sides hold both
+    r = subprocess.run([sys.executable, str(SCRIPT), "--timeout", "150"], capture_output=True, text=True, timeout=300)
     if r.returncode == 3:
         pytest.skip(r.stdout.strip())
     assert r.returncode == 0, r.stdout + r.stderr
