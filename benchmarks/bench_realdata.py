@@ -21,6 +21,7 @@ from relloc_ros.estimation import pipeline
 from relloc_ros.estimation.dof4 import Dof4Config, solve_window_4dof
 from relloc_ros.estimation.track import TrackConfig
 from relloc_ros.experiments.evaluate_odom import (
+    calibration_of,
     evaluate_run,
     parser,
     plot,
@@ -95,10 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     run = read_odom_bag(a.bag, a.odom1, a.odom2, a.range_topic, a.truth1, a.truth2)
     n, stride, noise, cfg, model = settings(a)
     ws, asm = windows_of(run, n, stride)
+    cal = calibration_of(a, model, n, stride)
     rows, fused, track = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
                                                                        information_scale=min(1.0, stride / n),
                                                                        max_speed_mps=a.max_speed,
-                                                                       odom_walk_std_m_per_sqrt_s=a.walk))
+                                                                       odom_walk_std_m_per_sqrt_s=a.walk), cal)
     if not a.quiet:
         print(f"{'win':>3} {'t_s':>6} {'status':>12} {'yaw_err_deg':>11} {'h_err_m':>8} {'nees4':>7} "
               f"{'sd_yaw_deg':>10} {'sd_h_m':>7}  message")
@@ -120,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fused track after 30 s ({s['fused_points']} points): yaw median {s['fused_yaw_med_deg']:.2f} deg (<= 3), "
           f"horizontal median {s['fused_h_med_m']:.3f} m (<= 0.3), mean NEES(4) {s['fused_nees_mean']:.2f}; "
           f"updates {track.updates}, gated {track.gated}, resets {track.resets}")
+    if cal is not None:
+        sd = np.sqrt(np.diag(cal.P))
+        print(f"odometry calibration ({cal.updates} updates, {cal.gated} gated): scale UAV 1 {cal.K[0]:+.3f} +- {sd[0]:.3f},"
+              f" UAV 2 {cal.K[2]:+.3f} +- {sd[2]:.3f}; drift UAV 1 {cal.K[1]:+.4f} +- {sd[1]:.4f}, UAV 2 "
+              f"{cal.K[3]:+.4f} +- {sd[3]:.4f} rad/s")
     if a.plot is not None:
         plot(rows, fused, a.plot)
     limits(run, rows)

@@ -72,6 +72,9 @@ __all__ = [
     "ROLL_PITCH_VAR_RAD2",
     "METHOD_4DOF",
     "cov4_to_ros",
+    "OdomPrior",
+    "OdomPosterior",
+    "solve_window_4dof_odom",
 ]
 
 METHOD_4DOF = "toa_4dof"
@@ -95,6 +98,23 @@ PROFILE_RATIO = 0.5
 
 
 @dataclass(frozen=True)
+class OdomPrior:
+    """Gaussian prior of a window's odometry parameters ``(k1, w1, k2, w2)`` (scale errors, heading-drift rates
+    rad/s), in place of the odometry model's: a calibration learned across windows
+    (:class:`relloc_ros.estimation.odom_calib.OdomCalibration`)."""
+
+    mean: tuple[float, float, float, float]
+    std: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        m, s = np.asarray(self.mean, float), np.asarray(self.std, float)
+        if m.shape != (4,) or s.shape != (4,) or not (np.all(np.isfinite(m)) and np.all(np.isfinite(s))):
+            raise ValueError(f"OdomPrior needs 4 finite means and stds, got {self.mean!r}, {self.std!r}")
+        if np.any(s <= 0) or np.any(np.abs(m[[0, 2]]) >= 0.5):
+            raise ValueError(f"OdomPrior: stds must be > 0 and scale means in (-0.5, 0.5), got {self.mean!r}, {self.std!r}")
+
+
+@dataclass(frozen=True)
 class Dof4Config:
     """Options of the 4-DoF model.
 
@@ -108,6 +128,8 @@ class Dof4Config:
         odom_model: the odometry error model whose scale and heading-drift errors (one each per UAV and
             window, Gaussian priors) are estimated with the pose and marginalised out of its covariance;
             None = odometry taken as exact (or as the message covariances of an :class:`OdomWindow`).
+        odom_prior: the odometry parameters' prior in place of the model's (needs ``odom_model``); None = the
+            model's ``N(scale_mean, scale_error^2)``, ``N(0, heading_drift^2)`` for both UAVs.
         profile_check: run the yaw profile check.
         bearings: use the window's bearings ``u`` (AoA) too.
         bearing_frame_mode: ``"peer"`` (the paper's: the unit vector UAV 1 -> UAV 2 in UAV 2's odometry
@@ -127,6 +149,7 @@ class Dof4Config:
     bearings: bool = False
     bearing_frame_mode: str = "peer"
     aoa_fov_rad: float = 2 * np.pi
+    odom_prior: OdomPrior | None = None
 
     def __post_init__(self) -> None:
         if self.bearing_frame_mode not in ("peer", "observer"):
@@ -252,6 +275,9 @@ class Likelihood4:
             k0 = m.scale_mean
             self.prior_mean = np.array([k0, 0.0, k0, 0.0])
             self.prior_info = 1.0 / np.array([max(m.scale_error, 1e-9), max(m.heading_drift_rad_per_s, 1e-9)] * 2) ** 2
+            if cfg.odom_prior is not None:
+                self.prior_mean = np.asarray(cfg.odom_prior.mean, float).copy()
+                self.prior_info = 1.0 / np.asarray(cfg.odom_prior.std, float) ** 2
 
     def kernel_args(self) -> tuple:
         """The arrays of :func:`relloc_ros.kernels.dof4.lm4` (after ``x0``), built once."""
@@ -754,7 +780,47 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
     Raises:
         WindowError: an invalid window, or lever arms without attitudes.
     """
-    cfg = cfg or Dof4Config()
+    return _solve_4dof(w, noise, cfg or Dof4Config())[0]
+
+
+@dataclass(frozen=True)
+class OdomPosterior:
+    """A window's estimate of its odometry parameters ``(k1, w1, k2, w2)``: mean, covariance (widened like the
+    pose's by the odometry walk and glitches) and the prior it was solved with (mean, variances)."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    prior_mean: np.ndarray
+    prior_var: np.ndarray
+
+
+def solve_window_4dof_odom(w: Window, noise: NoiseModel, cfg: Dof4Config) -> tuple[WindowResult, OdomPosterior | None]:
+    """:func:`solve_window_4dof` and the window's odometry-parameter posterior (None without an odometry model,
+    or when the window's message covariances replace the model)."""
+    res, lik, x, F = _solve_4dof(w, noise, cfg)
+    if not lik.nuis:
+        return res, None
+    j = lik.cfg.n_pose
+    C = _odometry_covariance(lik, x, F, w.stamps_s, lik.cfg)
+    return res, OdomPosterior(x[j:].copy(), C, lik.prior_mean.copy(), 1.0 / lik.prior_info)
+
+
+def _odometry_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps_s: np.ndarray,
+                         cfg: Dof4Config) -> np.ndarray:
+    """Odometry-parameter block of the covariance: the inverse Fisher information, widened by the model's
+    random walk and glitches (the sandwich of :func:`_published_covariance`)."""
+    j, m = cfg.n_pose, cfg.odom_model
+    if m.walk_std_m_per_sqrt_s <= 0 and m.max_speed_mps <= 0:
+        return np.linalg.inv(F)[j:, j:]
+    _, J, gh = lik.residuals(x)
+    st = np.asarray(stamps_s, float)
+    ex = (excess_steps_m(lik.q1, st, m.max_speed_mps), excess_steps_m(lik.q2, st, m.max_speed_mps))
+    return walk_covariance(F, J, 1.0 / lik.v, gh, st - st[st.shape[0] // 2], m.walk_std_m_per_sqrt_s, ex)[j:, j:]
+
+
+def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
+                ) -> tuple[WindowResult, Likelihood4, np.ndarray, np.ndarray]:
+    """The body of :func:`solve_window_4dof`: the result, the final likelihood, its optimum and Fisher information."""
     t0 = time.perf_counter()
     validate_window(w, 6 + cfg.bias, need_bearings=cfg.bearings)
     bear = bearing_data(w, noise, cfg)
@@ -843,7 +909,7 @@ def solve_window_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config | None = Non
         method=METHOD_4DOF, pose=pose, cov_ros=cov_ros, bound=bound, sdr=sdr, status=status, message=message,
         candidates=candidates, solve_time_s=time.perf_counter() - t0, certificate=cert, path="closed_form",
         refined=True, nll=float(f), ambiguity_gap_nats=gap_nats, observability=obs, laplace_ratio=ratio,
-        covariance_inflation=1.0 if status == "ok" else float("nan"))
+        covariance_inflation=1.0 if status == "ok" else float("nan")), lik, x, F
 
 
 def _ros_to_left(cov_ros: np.ndarray) -> np.ndarray:

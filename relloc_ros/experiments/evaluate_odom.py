@@ -21,14 +21,15 @@ import argparse
 import csv
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_from_quat, yaw_of
-from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof, solve_window_4dof_odom
+from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration
 from relloc_ros.estimation.track import FusedTrack, TrackConfig
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomWindow
 
@@ -151,14 +152,27 @@ def _row(t_s: float, status: str, yaw: float, t: np.ndarray, cov: np.ndarray, ty
                    float(np.sqrt(cov[1, 1] + cov[2, 2])), message)
 
 
+def solve_calibrated(w: OdomWindow, noise: NoiseModel, cfg: Dof4Config, calibration: OdomCalibration | None):
+    """Solve one window; with a calibration, under its prior, and learn from the window when it is confident and
+    whose odometry glitches are small (:meth:`OdomCalibration.accepts`). Returns the :class:`WindowResult`."""
+    if calibration is None or cfg.odom_model is None:
+        return solve_window_4dof(w, noise, cfg)
+    res, post = solve_window_4dof_odom(w, noise, replace(cfg, odom_prior=calibration.prior()))
+    if res.status == "ok" and post is not None and calibration.accepts(w.stamps_s, w.p1_m, w.p2_m):
+        calibration.update(post)
+    return res
+
+
 def evaluate_run(run: OdomRun, windows: Sequence[OdomWindow], noise: NoiseModel, cfg: Dof4Config,
-                 track_cfg: TrackConfig) -> tuple[list[EvalRow], list[EvalRow], FusedTrack]:
-    """Solve and fuse every window; rows per window and per fused-track point (after each window)."""
+                 track_cfg: TrackConfig, calibration: OdomCalibration | None = None
+                 ) -> tuple[list[EvalRow], list[EvalRow], FusedTrack]:
+    """Solve and fuse every window (with the odometry calibration learnt across windows when given); rows per
+    window and per fused-track point (after each window)."""
     track = FusedTrack(track_cfg)
     t0 = windows[0].stamps_ns[0] if windows else 0
     rows, fused = [], []
     for w in windows:
-        res = solve_window_4dof(w, noise, cfg)
+        res = solve_calibrated(w, noise, cfg, calibration)
         sol = Solution4.of(res)
         mid = int(w.stamps_ns[w.n // 2])
         ty, tt = truth_at(run, mid)
@@ -260,6 +274,12 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--yaw-rate", type=float, default=0.015, help="fused track: heading drift rad/sqrt(s)")
     ap.add_argument("--t-rate", type=float, default=0.02, help="fused track: position drift m/sqrt(s)")
     ap.add_argument("--reset-after", type=int, default=3, help="fused track: consecutive gated windows to restart")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="learn each UAV's odometry scale error across windows (and the drift rates with --drift-window)")
+    ap.add_argument("--scale-window", type=float, default=0.05,
+                    help="calibration: std of a window's scale error about the persistent one")
+    ap.add_argument("--drift-window", type=float, default=None,
+                    help="calibration: std of a window's heading-drift rate about the persistent one (rad/s)")
     ap.add_argument("--plot", type=Path, help="write a PNG of estimate vs truth")
     ap.add_argument("--csv", type=Path, help="write one row per window")
     ap.add_argument("-q", "--quiet", action="store_true", help="only the summary")
@@ -275,18 +295,26 @@ def settings(a: argparse.Namespace) -> tuple[int, int, NoiseModel, Dof4Config, O
     return n, stride, NoiseModel(a.range_std_m**2), cfg, model
 
 
+def calibration_of(a: argparse.Namespace, model: OdomErrorModel, n: int, stride: int) -> OdomCalibration | None:
+    """The odometry calibration the options ask for (``--calibrate``), or None."""
+    if not a.calibrate:
+        return None
+    return OdomCalibration(model, OdomCalibConfig(a.scale_window, a.drift_window, min(1.0, stride / n)))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; exit 1 with ``evaluate_odom: error: ...`` on a bad bag or option."""
     a = parser().parse_args(argv)
     try:
         run = read_odom_bag(a.bag, a.odom1, a.odom2, a.range_topic, a.truth1, a.truth2)
-        n, stride, noise, cfg, _ = settings(a)
+        n, stride, noise, cfg, model = settings(a)
         ws, asm = windows_of(run, n, stride)
         if not ws:
             raise ValueError(f"no complete window of {n} samples in the bag")
         tcfg = TrackConfig(a.yaw_rate, a.t_rate, information_scale=min(1.0, stride / n), reset_after=a.reset_after,
                            max_speed_mps=a.max_speed, odom_walk_std_m_per_sqrt_s=a.walk)
-        rows, fused, track = evaluate_run(run, ws, noise, cfg, tcfg)
+        cal = calibration_of(a, model, n, stride)
+        rows, fused, track = evaluate_run(run, ws, noise, cfg, tcfg, cal)
     except (OSError, ValueError) as err:
         print(f"evaluate_odom: error: {err}", file=sys.stderr)
         return 1
