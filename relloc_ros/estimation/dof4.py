@@ -818,6 +818,18 @@ def _odometry_covariance(lik: Likelihood4, x: np.ndarray, F: np.ndarray, stamps_
     return walk_covariance(F, J, 1.0 / lik.v, gh, st - st[st.shape[0] // 2], m.walk_std_m_per_sqrt_s, ex)[j:, j:]
 
 
+def _stage1_minima(lik0: Likelihood4, v0: np.ndarray, x_cf: np.ndarray) -> list[np.ndarray]:
+    """Stage 1: the closed form and the yaw profile's local minima refined at once on a pose-only likelihood;
+    its best ``STAGE2`` distinct minima."""
+    prof, f_prof = profile_starts_nll(lik0, v0)
+    starts = np.vstack([x_cf, prof])
+    starts = starts[_profile_minima(f_prof)]
+    X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
+    best1 = int(np.argmin(f1))
+    firsts = _distinct_minima(X1, f1, lm_4dof(lik0, X1[best1], max_iter=0)[2]) if len(f1) > 1 else [0]
+    return [X1[i] for i in firsts[:STAGE2]]
+
+
 def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
                 ) -> tuple[WindowResult, Likelihood4, np.ndarray, np.ndarray]:
     """The body of :func:`solve_window_4dof`: the result, the final likelihood, its optimum and Fisher information."""
@@ -838,16 +850,13 @@ def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
     v = range_variances(w, noise, q1, q2, x_cf, cfg)
     # stage 1: the closed form and the profile's local minima refined at once on the pose-only likelihood
     # (odometry at its prior mean)
-    lik0 = Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None))
-    prof, f_prof = profile_starts_nll(lik0, v0)
-    starts = np.vstack([x_cf, prof])
-    starts = starts[_profile_minima(f_prof)]
-    X1, f1 = lm_batch_4dof(lik0, starts, max_iter=STAGE1_ITER, tol=STAGE1_TOL)
-    best1 = int(np.argmin(f1))
-    firsts = _distinct_minima(X1, f1, lm_4dof(lik0, X1[best1], max_iter=0)[2]) if len(f1) > 1 else [0]
+    stage2 = _stage1_minima(Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None)), v0, x_cf)
+    if np.any(nu0):  # a calibrated odometry prior: the uncorrected odometry's basins too (a prior mean a sigma off
+        # can move the right basin out of the corrected profile's reach)
+        stage2 += _stage1_minima(Likelihood4(q1, q2, d, v, replace(cfg, odom_model=None)), v0, x_cf)
     # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
-    found = sorted((lm_4dof(lik, np.concatenate((X1[i], nu0))) for i in firsts[:STAGE2]), key=lambda r: r[1])
+    found = sorted((lm_4dof(lik, np.concatenate((x1, nu0))) for x1 in stage2), key=lambda r: r[1])
     x, f, F, _ = found[0]
     v2 = range_variances(w, noise, q1, q2, x, cfg)
     if not np.array_equal(v2, v) and not np.allclose(v2, v):  # message covariances re-projected at the answer
