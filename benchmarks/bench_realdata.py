@@ -57,6 +57,36 @@ def heading_offsets_deg(track: list, min_speed_mps: float = 0.12, max_rate_rad_s
     return float(np.degrees(np.median(off[m])))
 
 
+def mocap_aligned(run):
+    """The run with each mocap body turned onto its odometry body: by the difference of their directions of travel
+    (:func:`heading_offsets_deg`). The run's README takes the mocap body as the odometry body; this says how much
+    of the error that assumption carries."""
+    from dataclasses import replace as dc_replace
+
+    from relloc_ros.core.so3 import matrix_from_quat, quat_from_matrix, rot_z
+
+    out = {}
+    for tr, od in (("truth1", "odom1"), ("truth2", "odom2")):
+        c = np.radians(heading_offsets_deg(getattr(run, tr)) - heading_offsets_deg(getattr(run, od)))
+        out[tr] = [(s, p, quat_from_matrix(matrix_from_quat(q) @ rot_z(c)), cov) for s, p, q, cov in getattr(run, tr)]
+    return dc_replace(run, **out)
+
+
+def variant(label: str, run, ws, a, calibrate: bool) -> None:
+    """One summary line of the same windows under other options (truth, odometry calibration)."""
+    n, stride, noise, cfg, model = settings(a)
+    a2 = type(a)(**{**vars(a), "calibrate": calibrate})
+    rows, fused, track = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
+                                                                       information_scale=min(1.0, stride / n),
+                                                                       max_speed_mps=a.max_speed,
+                                                                       odom_walk_std_m_per_sqrt_s=a.walk),
+                                      calibration_of(a2, model, n, stride))
+    s = summary(rows, fused)
+    print(f"{label}: published {s['published']}/{s['windows']}, yaw median {s['yaw_med_deg']:.2f} deg, horizontal "
+          f"median {s['h_med_m']:.3f} m, mean NEES(4) {s['nees_mean']:.2f}; fused after 30 s: yaw "
+          f"{s['fused_yaw_med_deg']:.2f} deg, horizontal {s['fused_h_med_m']:.3f} m, mean NEES(4) {s['fused_nees_mean']:.2f}")
+
+
 def limits(run, rows: list) -> None:
     """What bounds the fused track: the truth's mocap heading calibration and the windows' shared bias."""
     off = {n: heading_offsets_deg(getattr(run, n)) for n in ("truth1", "truth2", "odom1", "odom2")}
@@ -124,12 +154,17 @@ def main(argv: list[str] | None = None) -> int:
           f"updates {track.updates}, gated {track.gated}, resets {track.resets}")
     if cal is not None:
         sd = np.sqrt(np.diag(cal.P))
-        print(f"odometry calibration ({cal.updates} updates, {cal.gated} gated): scale UAV 1 {cal.K[0]:+.3f} +- {sd[0]:.3f},"
-              f" UAV 2 {cal.K[2]:+.3f} +- {sd[2]:.3f}; drift UAV 1 {cal.K[1]:+.4f} +- {sd[1]:.4f}, UAV 2 "
+        print(f"odometry calibration ({cal.updates} updates, {cal.gated} gated): scale UAV 1 {cal.K[0]:+.3f} +- "
+              f"{sd[0]:.3f}, UAV 2 {cal.K[2]:+.3f} +- {sd[2]:.3f}; drift UAV 1 {cal.K[1]:+.4f} +- {sd[1]:.4f}, UAV 2 "
               f"{cal.K[3]:+.4f} +- {sd[3]:.4f} rad/s")
     if a.plot is not None:
         plot(rows, fused, a.plot)
     limits(run, rows)
+    other = "without" if a.calibrate else "with"
+    variant(f"{other} the odometry calibration", run, ws, a, not a.calibrate)
+    aligned = mocap_aligned(run)
+    variant("mocap bodies turned onto the odometry bodies, no calibration", aligned, ws, a, False)
+    variant("mocap bodies turned onto the odometry bodies, with the calibration", aligned, ws, a, True)
     if a.fast:
         return 0
     statuses: dict[str, int] = {}

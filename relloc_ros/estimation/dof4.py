@@ -111,7 +111,8 @@ class OdomPrior:
         if m.shape != (4,) or s.shape != (4,) or not (np.all(np.isfinite(m)) and np.all(np.isfinite(s))):
             raise ValueError(f"OdomPrior needs 4 finite means and stds, got {self.mean!r}, {self.std!r}")
         if np.any(s <= 0) or np.any(np.abs(m[[0, 2]]) >= 0.5):
-            raise ValueError(f"OdomPrior: stds must be > 0 and scale means in (-0.5, 0.5), got {self.mean!r}, {self.std!r}")
+            raise ValueError(f"OdomPrior: stds must be > 0 and scale means in (-0.5, 0.5), got {self.mean!r}, "
+                             f"{self.std!r}")
 
 
 @dataclass(frozen=True)

@@ -107,7 +107,8 @@ class OdomCalibration:
         for p in (p1_m, p2_m):
             p = np.asarray(p, float)
             path = float(np.sum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)))
-            if float(np.sum(excess_steps_m(p, st, self.model.max_speed_mps))) > 0.5 * self.config.scale_window_std * path:
+            excess = float(np.sum(excess_steps_m(p, st, self.model.max_speed_mps)))
+            if excess > 0.5 * self.config.scale_window_std * path:
                 return False
         return True
 
