@@ -84,7 +84,8 @@ def variant(label: str, run, ws, a, calibrate: bool) -> None:
     s = summary(rows, fused)
     print(f"{label}: published {s['published']}/{s['windows']}, yaw median {s['yaw_med_deg']:.2f} deg, horizontal "
           f"median {s['h_med_m']:.3f} m, mean NEES(4) {s['nees_mean']:.2f}; fused after 30 s: yaw "
-          f"{s['fused_yaw_med_deg']:.2f} deg, horizontal {s['fused_h_med_m']:.3f} m, mean NEES(4) {s['fused_nees_mean']:.2f}")
+          f"{s['fused_yaw_med_deg']:.2f} deg, horizontal {s['fused_h_med_m']:.3f} m, mean NEES(4) "
+          f"{s['fused_nees_mean']:.2f}")
 
 
 def limits(run, rows: list) -> None:

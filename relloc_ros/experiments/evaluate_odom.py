@@ -275,7 +275,7 @@ def parser(default_bag: Path | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--t-rate", type=float, default=0.02, help="fused track: position drift m/sqrt(s)")
     ap.add_argument("--reset-after", type=int, default=3, help="fused track: consecutive gated windows to restart")
     ap.add_argument("--calibrate", action="store_true",
-                    help="learn each UAV's odometry scale error across windows (the drift rates too with --drift-window)")
+                    help="learn each UAV's odometry scale across windows (drift rates too with --drift-window)")
     ap.add_argument("--scale-window", type=float, default=0.05,
                     help="calibration: std of a window's scale error about the persistent one")
     ap.add_argument("--drift-window", type=float, default=None,
