@@ -72,20 +72,46 @@ def mocap_aligned(run):
     return dc_replace(run, **out)
 
 
-def variant(label: str, run, ws, a, calibrate: bool) -> None:
-    """One summary line of the same windows under other options (truth, odometry calibration)."""
+def _evaluate(run, ws, a, calibrate: bool) -> dict[str, float]:
     n, stride, noise, cfg, model = settings(a)
     a2 = type(a)(**{**vars(a), "calibrate": calibrate})
-    rows, fused, track = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
-                                                                       information_scale=min(1.0, stride / n),
-                                                                       max_speed_mps=a.max_speed,
-                                                                       odom_walk_std_m_per_sqrt_s=a.walk),
-                                      calibration_of(a2, model, n, stride))
-    s = summary(rows, fused)
-    print(f"{label}: published {s['published']}/{s['windows']}, yaw median {s['yaw_med_deg']:.2f} deg, horizontal "
-          f"median {s['h_med_m']:.3f} m, mean NEES(4) {s['nees_mean']:.2f}; fused after 30 s: yaw "
-          f"{s['fused_yaw_med_deg']:.2f} deg, horizontal {s['fused_h_med_m']:.3f} m, mean NEES(4) "
-          f"{s['fused_nees_mean']:.2f}")
+    rows, fused, _ = evaluate_run(run, ws, noise, cfg, TrackConfig(a.yaw_rate, a.t_rate, reset_after=a.reset_after,
+                                                                   information_scale=min(1.0, stride / n),
+                                                                   max_speed_mps=a.max_speed,
+                                                                   odom_walk_std_m_per_sqrt_s=a.walk),
+                                  calibration_of(a2, model, n, stride))
+    return summary(rows, fused)
+
+
+def _line(s: dict[str, float]) -> str:
+    return (f"published {s['published']}/{s['windows']}, yaw median {s['yaw_med_deg']:.2f} deg, horizontal median "
+            f"{s['h_med_m']:.3f} m, mean NEES(4) {s['nees_mean']:.2f}; fused after 30 s: yaw "
+            f"{s['fused_yaw_med_deg']:.2f} deg, horizontal {s['fused_h_med_m']:.3f} m, mean NEES(4) "
+            f"{s['fused_nees_mean']:.2f}")
+
+
+def variant(label: str, run, ws, a, calibrate: bool) -> None:
+    """One summary line of the same windows under other options (truth, odometry calibration)."""
+    print(f"{label}: {_line(_evaluate(run, ws, a, calibrate))}")
+
+
+def phases(run, a, k: int) -> None:
+    """The summary averaged over ``k`` window phases (the run's start trimmed by ``j stride / k``, j < k), with and
+    without the odometry calibration: a single set of 21 windows moves its medians by a degree."""
+    from dataclasses import replace as dc_replace
+
+    n, stride, *_ = settings(a)
+    keys = ("published", "windows", "yaw_med_deg", "h_med_m", "nees_mean", "fused_yaw_med_deg", "fused_h_med_m",
+            "fused_nees_mean")
+    for calibrate in (False, True):
+        got = []
+        for j in range(k):
+            cut = j * stride // k
+            r = dc_replace(run, **{f: getattr(run, f)[cut:] for f in ("odom1", "odom2", "ranges", "truth1", "truth2")})
+            got.append(_evaluate(r, windows_of(r, n, stride)[0], a, calibrate))
+        mean = {key: float(np.mean([g[key] for g in got])) for key in keys}
+        print(f"mean over {k} window phases, {'with' if calibrate else 'without'} the odometry calibration: "
+              f"{_line(mean)}")
 
 
 def limits(run, rows: list) -> None:
@@ -120,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = parser(default_bag=BAG)
     ap.set_defaults(max_speed=TB4_MAX_SPEED_MPS)
     ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")
+    ap.add_argument("--phases", type=int, default=0, help="also average the summary over this many window phases")
     a = ap.parse_args(argv)
     if not a.bag.exists():
         print(f"bench_realdata: the run {a.bag} is not here; nothing to do")
@@ -166,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     aligned = mocap_aligned(run)
     variant("mocap bodies turned onto the odometry bodies, no calibration", aligned, ws, a, False)
     variant("mocap bodies turned onto the odometry bodies, with the calibration", aligned, ws, a, True)
+    if a.phases > 0:
+        phases(run, a, a.phases)
     if a.fast:
         return 0
     statuses: dict[str, int] = {}
