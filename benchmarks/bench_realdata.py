@@ -72,6 +72,46 @@ def mocap_aligned(run):
     return dc_replace(run, **out)
 
 
+def _shifted(track: list, lag_s: float) -> list:
+    """A stamped pose track read ``lag_s`` later: each stamp takes the pose interpolated at stamp + lag (positions
+    linear, attitudes slerp; held at the ends)."""
+    from relloc_ros.core.so3 import slerp_xyzw
+
+    st = np.array([x[0] for x in track], float) / 1e9
+    out = []
+    for i, (s, _, _, c) in enumerate(track):
+        t = min(max(st[i] + lag_s, st[0]), st[-1])
+        j = int(min(max(np.searchsorted(st, t) - 1, 0), len(st) - 2))
+        f = float((t - st[j]) / (st[j + 1] - st[j]))
+        (_, pa, qa, _), (_, pb, qb, _) = track[j], track[j + 1]
+        out.append((s, pa + f * (pb - pa), slerp_xyzw(qa, qb, f), c))
+    return out
+
+
+def mocap_lag_s(run, max_lag_s: float = 0.2, step_s: float = 0.01) -> float:
+    """The delay of the mocap behind the odometry (s) that makes ``yaw(W_T_odomX)`` smoothest: a lag between the two
+    turns the computed truth by (yaw rate x lag), which a 5 s moving average shows as jitter."""
+    from relloc_ros.core.so3 import matrix_from_quat, yaw_of
+
+    def yaws(track):
+        return np.unwrap([yaw_of(matrix_from_quat(x[2])) for x in track])
+
+    st = np.array([x[0] for x in run.odom1], float) / 1e9
+    cost = []
+    lags_s = np.arange(-max_lag_s, max_lag_s + step_s / 2, step_s)
+    tracks = [((np.array([x[0] for x in od], float) / 1e9, yaws(od)), (np.array([x[0] for x in tr], float) / 1e9,
+                                                                        yaws(tr)))
+              for od, tr in ((run.odom1, run.truth1), (run.odom2, run.truth2))]
+    for lag in lags_s:
+        c = 0.0
+        for (so, yo), (sv, yv) in tracks:
+            off = np.interp(st + lag, sv, yv) - np.interp(st, so, yo)
+            sm = np.convolve(off, np.ones(51) / 51, "same")
+            c += float(np.var((off - sm)[60:-60]))
+        cost.append(c)
+    return float(lags_s[int(np.argmin(cost))])
+
+
 def _evaluate(run, ws, a, calibrate: bool) -> dict[str, float]:
     n, stride, noise, cfg, model = settings(a)
     a2 = type(a)(**{**vars(a), "calibrate": calibrate})
@@ -143,6 +183,8 @@ def limits(run, rows: list) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dataclasses import replace as dc_replace
+
     ap = parser(default_bag=BAG)
     ap.set_defaults(max_speed=TB4_MAX_SPEED_MPS)
     ap.add_argument("--fast", action="store_true", help="skip the 6-DoF comparison and the timing")
@@ -193,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
     aligned = mocap_aligned(run)
     variant("mocap bodies turned onto the odometry bodies, no calibration", aligned, ws, a, False)
     variant("mocap bodies turned onto the odometry bodies, with the calibration", aligned, ws, a, True)
+    lag = mocap_lag_s(run)
+    late = dc_replace(run, truth1=_shifted(run.truth1, lag), truth2=_shifted(run.truth2, lag))
+    variant(f"truth with the mocap read {lag:+.2f} s later (its lag behind the odometry), no calibration", late, ws, a,
+            False)
     if a.phases > 0:
         phases(run, a, a.phases)
     if a.fast:
