@@ -155,4 +155,6 @@ def test_evaluate_odom_on_a_synthetic_bag(tmp_path, capsys):
     assert "5 windows" in out and "published" in out
     assert (tmp_path / "w.png").stat().st_size > 10_000
     assert len((tmp_path / "w.csv").read_text().splitlines()) == 6
+    assert evaluate_odom.main(args[:13] + ["--calibrate", "-q"]) == 0  # the odometry calibration across windows
+    assert "5 windows" in capsys.readouterr().out
     assert evaluate_odom.main([str(bag), "--odom1", "/nope"]) == 1
