@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import struct
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from relloc_ros.io.bag_errors import BagError
-from relloc_ros.io.bag_reader import BagReader
+from relloc_ros.io.bag_reader import BagReader, parse_config
 from relloc_ros.io.bag_writer import BagWriter
 from relloc_ros.io.topics import (
     CONFIG_KEY,
@@ -121,7 +120,7 @@ class Recorder(Node):
         topics = dict(CONTRACT_TYPES if topics is None else topics)
         classes = {name: msg_class(t) for name, t in topics.items()}
         if config is not None:
-            _check_json_object(config)
+            parse_config(config)
         if log_time not in ("receive", "header"):
             raise BagError(f"log_time must be 'receive' or 'header', got {log_time!r}")
         super().__init__(node_name, **node_kw)
@@ -184,19 +183,10 @@ def header_stamp_ns(cdr: bytes) -> int | None:
 def _config_text(data: bytes, msgtype: str) -> str | None:
     try:
         text = typestore().deserialize_cdr(data, msgtype).data
-        _check_json_object(text)
+        parse_config(text)
         return text
     except Exception:  # a bad config message is recorded as is, but not promoted to custom_data
         return None
-
-
-def _check_json_object(text: str) -> None:
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise BagError(f"run configuration is not JSON: {err}: {text[:80]!r}") from err
-    if not isinstance(obj, dict):
-        raise BagError(f"run configuration must be a JSON object, got {type(obj).__name__}")
 
 
 def _record_parser() -> argparse.ArgumentParser:
@@ -258,11 +248,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     except (OSError, BagError) as err:
         print(f"record: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = StopSignals()
-    rclpy.init(args=["record", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    node: Recorder | None = None
-    try:
-        node = Recorder(a.output, topics, a.storage, config, a.reliability, a.depth, a.log_time)
+    def spin(node: Recorder, stop: StopSignals) -> int:
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         t0 = time.monotonic()
@@ -278,12 +264,29 @@ def record_main(argv: Sequence[str] | None = None) -> int:
         for _ in range(20):  # take what DDS already delivered
             ex.spin_once(timeout_sec=0.0)
         return EXIT_OK
+
+    return _run_tool("record", ros_args,
+                     lambda: Recorder(a.output, topics, a.storage, config, a.reliability, a.depth, a.log_time), spin)
+
+
+def _run_tool(name: str, ros_args: list[str], make_node: Callable[[], Node],
+              body: Callable[[Any, StopSignals], int]) -> int:
+    """Init rclpy (our own SIGINT / SIGTERM handling), build the node, run ``body``, then close and shut down
+    in order; a :class:`BagError` becomes ``EXIT_ERROR`` with the reason on stderr."""
+    stop = StopSignals()
+    rclpy.init(args=[name, *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    node: Node | None = None
+    try:
+        node = make_node()
+        return body(node, stop)
     except BagError as err:
-        print(f"record: error: {err}", file=sys.stderr)
+        print(f"{name}: error: {err}", file=sys.stderr)
         return EXIT_ERROR
     finally:
         if node is not None:
-            node.close()
+            close = getattr(node, "close", None)  # the recorder finishes its bag
+            if callable(close):
+                close()
             node.destroy_node()
         stop.restore()
         if rclpy.ok():
@@ -451,11 +454,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
     except (BagError, ValueError) as err:
         print(f"replay: error: {err}", file=sys.stderr)
         return EXIT_ERROR
-    stop = StopSignals()
-    rclpy.init(args=["replay", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    node: Replayer | None = None
-    try:
-        node = Replayer(a.bag, topics, a.rate, a.reliability, a.depth)
+    def play(node: Replayer, stop: StopSignals) -> int:
         n_sub = a.wait_subscribers if a.wait_subscribers is not None else (1 if a.rate == 0 else 0)
         node.wait_for_subscribers(n_sub, a.wait_timeout)
         if n_sub:
@@ -469,15 +468,8 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
             + ("" if acked else "; not all acknowledged")
         )
         return EXIT_INTERRUPTED if stop.signum is not None else EXIT_OK
-    except BagError as err:
-        print(f"replay: error: {err}", file=sys.stderr)
-        return EXIT_ERROR
-    finally:
-        if node is not None:
-            node.destroy_node()
-        stop.restore()
-        if rclpy.ok():
-            rclpy.shutdown()
+
+    return _run_tool("replay", ros_args, lambda: Replayer(a.bag, topics, a.rate, a.reliability, a.depth), play)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

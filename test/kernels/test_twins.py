@@ -10,12 +10,13 @@ from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import exp_left
 from relloc_ros.core.types import Pose, Window
-from relloc_ros.estimation import sdr
+from relloc_ros.estimation import lifting, sdr
 from relloc_ros.estimation.ambiguity import _diverse, _rotation_grid, grid_starts_toa
+from relloc_ros.kernels.inputs import lm_stop
 from relloc_ros.kernels.lm import lm_toa_batch
 from relloc_ros.kernels.polish import polish_toa_gn
 from relloc_ros.sim.scenario import make_scenario, simulate
-from relloc_ros.solvers.lm import refine
+from relloc_ros.solvers.lm import kernel_inputs, refine
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
 
@@ -33,10 +34,10 @@ def test_compiled_batch_equals_the_scalar_refinement(name: str, mu: float) -> No
     starts = grid_starts_toa(lik, top=12)
     Rs = np.stack([p.R for p in starts])
     ts = np.stack([p.t_m for p in starts])
-    R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, lik.p1, lik.p2, lik.d, noise.kappa_m2, float(noise.mu),
-                                               noise.d_ref_m, 25, 1e-6)
+    R, t, f, dec, acc, F = lm_toa_batch(Rs, ts, *kernel_inputs(lik), lm_stop(25, 1e-6))
     for i, p in enumerate(starts):
-        one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
+        with kernels.use_backend("numpy"):
+            one = refine(w, noise, p.R, p.t_m, False, max_iter=25, likelihood=lik)
         assert acc[i] == one.iterations and (dec[i] < 1e-6) == one.converged
         assert abs(f[i] - one.nll) < 1e-8 * max(1.0, abs(one.nll))
         if name == "s1":  # unobservable: rounding drifts along the null directions, the NLL does not
@@ -56,7 +57,8 @@ def test_compiled_batch_with_bearings_equals_the_scalar_refinement(name: str, mu
     starts = [sc.pose, far, *grid_starts_toa(lik, top=4)]
     batch = compiled_refine_batch(lik, starts)
     for p, b in zip(starts, batch, strict=True):
-        one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
+        with kernels.use_backend("numpy"):
+            one = refine(w, noise, p.R, p.t_m, True, max_iter=25, likelihood=lik)
         assert b.iterations == one.iterations and b.converged == one.converged
         assert abs(b.nll - one.nll) < 1e-8 * max(1.0, abs(one.nll))
         assert np.allclose(b.R, one.R, atol=1e-8) and np.allclose(b.t_m, one.t_m, atol=1e-6)
@@ -82,8 +84,7 @@ def test_singular_start_is_rejected_not_raised() -> None:
     w, noise = _toa_window("s3", 0.0, 5)
     lik = Likelihood(w, noise, False)
     far = Pose(np.eye(3), np.full(3, 1e9))  # every range residual huge, Fisher information ~0
-    R, t, f, dec, acc, F = lm_toa_batch(far.R[None], far.t_m[None], lik.p1, lik.p2, lik.d,
-                                               noise.kappa_m2, 0.0, noise.d_ref_m, 5, 1e-6)
+    R, t, f, dec, acc, F = lm_toa_batch(far.R[None], far.t_m[None], *kernel_inputs(lik), lm_stop(5, 1e-6))
     assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
 
 
@@ -109,11 +110,11 @@ _EQ_CASES = [("s2", 11), ("s2", 12), ("s3", 11), ("s3", 12), ("s3", 13), ("s4", 
 
 def _polish_problem(w: Window, noise: NoiseModel) -> tuple[np.ndarray, ...]:
     """Lifted rows, reweighted weights and the unpolished SDR answer (scaled units) of a window."""
-    sc = sdr.scale_window(w)
-    A, b = sdr.toa_rows(sc.p1, sc.p2, sc.d)
+    sc = lifting.scale_window(w)
+    A, b = lifting.toa_rows(sc.p1, sc.p2, sc.d)
     e = sdr.estimate("sdr_toa", w, noise, polish=False)
     t = (e.t_m + e.R @ sc.c2 - sc.c1) / sc.length_m  # back to the scaled, centred frame
-    return A, b, sdr.toa_weights(sc.p1, sc.p2, e.R, t, noise, sc.length_m), e.R, t
+    return A, b, lifting.toa_weights(sc.p1, sc.p2, e.R, t, noise, sc.length_m), e.R, t
 
 
 def _polish_both(*args: np.ndarray) -> tuple[tuple, tuple]:
@@ -188,7 +189,7 @@ def test_compiled_cwls_polish_equals_numpy(name: str, eta: float) -> None:
 
     noise = NoiseModel.from_db(-20, eta=eta)
     w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(8))
-    sc = sdr.scale_window(w)
+    sc = lifting.scale_window(w)
     R0, t0 = joint.linear_aoa_start(w)
     prob17 = joint._problem(w, noise)
     prob10 = joint._aoa_problem(sc, joint._aoa_base_rows(sc, np.asarray(w.u, float)), None)
