@@ -107,6 +107,11 @@
     # 4-DoF: estimate and marginalise the odometry scale / drift errors (when the odometry messages carry no
     #   covariance)
     odom_model: true
+    # 4-DoF with odom and the odometry model: learn each UAV's persistent odometry scale error across windows and
+    #   solve the next window under it
+    odom_calibrate: false
+    # odometry calibration: std of a window's scale error about the persistent one (below odom_scale_error)
+    odom_scale_window_std: 0.05
     # 4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/Vector3Stamped)
     dof4_bearings: false
     # who measures the bearing: peer (UAV 2, unit vector UAV 1 -> UAV 2 in UAV 2's odometry axes) or observer (UAV

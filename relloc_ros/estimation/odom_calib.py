@@ -28,15 +28,17 @@ of windows with the same geometry informs only their combination with the pose.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from relloc_ros.estimation.dof4 import OdomPosterior, OdomPrior
+from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.types import Window
+from relloc_ros.estimation.dof4 import Dof4Config, OdomPosterior, OdomPrior, solve_window_4dof, solve_window_4dof_odom
 from relloc_ros.estimation.dof4_walk import excess_steps_m
 from relloc_ros.io.odometry import OdomErrorModel
 
-__all__ = ["OdomCalibConfig", "OdomCalibration", "CHI2_999"]
+__all__ = ["OdomCalibConfig", "OdomCalibration", "CHI2_999", "solve_window_calibrated"]
 
 #: chi^2 99.9 % points by degrees of freedom 1..4.
 CHI2_999 = (10.828, 13.816, 16.266, 18.467)
@@ -147,3 +149,15 @@ class OdomCalibration:
         self.P = 0.5 * (Pn + Pn.T)
         self.updates += 1
         return True
+
+
+def solve_window_calibrated(w: Window, noise: NoiseModel, cfg: Dof4Config, calibration: OdomCalibration | None):
+    """:func:`relloc_ros.estimation.dof4.solve_window_4dof` under the calibration's prior, learning from the window
+    when it is ``ok`` and its odometry glitches are small (:meth:`OdomCalibration.accepts`); without a calibration
+    or an odometry model, the plain solve. Returns the :class:`~relloc_ros.estimation.pipeline.WindowResult`."""
+    if calibration is None or cfg.odom_model is None:
+        return solve_window_4dof(w, noise, cfg)
+    res, post = solve_window_4dof_odom(w, noise, replace(cfg, odom_prior=calibration.prior()))
+    if res.status == "ok" and post is not None and calibration.accepts(w.stamps_s, w.p1_m, w.p2_m):
+        calibration.update(post)
+    return res

@@ -21,15 +21,15 @@ import argparse
 import csv
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_from_quat, yaw_of
-from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof, solve_window_4dof_odom
-from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4
+from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration, solve_window_calibrated
 from relloc_ros.estimation.track import FusedTrack, TrackConfig
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel, OdomWindow
 
@@ -152,17 +152,6 @@ def _row(t_s: float, status: str, yaw: float, t: np.ndarray, cov: np.ndarray, ty
                    float(np.sqrt(cov[1, 1] + cov[2, 2])), message)
 
 
-def solve_calibrated(w: OdomWindow, noise: NoiseModel, cfg: Dof4Config, calibration: OdomCalibration | None):
-    """Solve one window; with a calibration, under its prior, and learn from the window when it is confident and
-    whose odometry glitches are small (:meth:`OdomCalibration.accepts`). Returns the :class:`WindowResult`."""
-    if calibration is None or cfg.odom_model is None:
-        return solve_window_4dof(w, noise, cfg)
-    res, post = solve_window_4dof_odom(w, noise, replace(cfg, odom_prior=calibration.prior()))
-    if res.status == "ok" and post is not None and calibration.accepts(w.stamps_s, w.p1_m, w.p2_m):
-        calibration.update(post)
-    return res
-
-
 def evaluate_run(run: OdomRun, windows: Sequence[OdomWindow], noise: NoiseModel, cfg: Dof4Config,
                  track_cfg: TrackConfig, calibration: OdomCalibration | None = None
                  ) -> tuple[list[EvalRow], list[EvalRow], FusedTrack]:
@@ -172,7 +161,7 @@ def evaluate_run(run: OdomRun, windows: Sequence[OdomWindow], noise: NoiseModel,
     t0 = windows[0].stamps_ns[0] if windows else 0
     rows, fused = [], []
     for w in windows:
-        res = solve_calibrated(w, noise, cfg, calibration)
+        res = solve_window_calibrated(w, noise, cfg, calibration)
         sol = Solution4.of(res)
         mid = int(w.stamps_ns[w.n // 2])
         ty, tt = truth_at(run, mid)

@@ -3,7 +3,8 @@
 With ``motion_source:=odom`` the node subscribes ``uav1/odom`` and ``uav2/odom`` (nav_msgs/Odometry,
 remappable) instead of the twists and takes each UAV's position and attitude from the pose (no
 integration) through :class:`relloc_ros.io.odometry.OdomAssembler`. With ``dof:=4`` windows are solved by
-:func:`relloc_ros.estimation.dof4.solve_window_4dof`. With odometry and 4 DoF the node also keeps a
+:func:`relloc_ros.estimation.dof4.solve_window_4dof` (with ``odom_calibrate`` under the odometry calibration
+learnt across windows, :mod:`relloc_ros.estimation.odom_calib`). With odometry and 4 DoF the node also keeps a
 :class:`relloc_ros.estimation.track.FusedTrack` of the confident windows and publishes it on ``relative_pose_fused``,
 and, on every ``uav2/odom`` message once the track exists, ``peer_pose``: UAV 2's current pose in UAV 1's
 odometry frame (PoseWithCovarianceStamped, the fused transform predicted to the message's stamp and
@@ -22,7 +23,8 @@ from nav_msgs.msg import Odometry
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import matrix_xyzw
 from relloc_ros.core.types import NS_PER_S
-from relloc_ros.estimation.dof4 import Dof4Config, Solution4, solve_window_4dof
+from relloc_ros.estimation.dof4 import Dof4Config, Solution4
+from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration, solve_window_calibrated
 from relloc_ros.estimation.pipeline import WindowResult
 from relloc_ros.estimation.track import FusedTrack, TrackConfig, peer_pose
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
@@ -37,7 +39,8 @@ from relloc_ros.ros.conversions import (
     vec3,
 )
 
-__all__ = ["REALROBOT_PARAMS", "RealRobotIO", "dof4_config_from_params", "track_config_from_params"]
+__all__ = ["REALROBOT_PARAMS", "RealRobotIO", "calibration_from_params", "dof4_config_from_params",
+           "track_config_from_params"]
 
 
 def _dof(v: object) -> str | None:
@@ -73,6 +76,10 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
               "glitches that widen the covariance (0 = no limit)", in_range(0.0)),
     ParamSpec("odom_model", True, "4-DoF: estimate and marginalise the odometry scale / drift errors (when the "
               "odometry messages carry no covariance)", is_bool),
+    ParamSpec("odom_calibrate", False, "4-DoF with odom and the odometry model: learn each UAV's persistent "
+              "odometry scale error across windows and solve the next window under it", is_bool),
+    ParamSpec("odom_scale_window_std", 0.05, "odometry calibration: std of a window's scale error about the "
+              "persistent one (below odom_scale_error)", in_range(0.0, lo_open=True)),
     ParamSpec("dof4_bearings", False, "4-DoF with odom: use bearings (subscribes bearing, geometry_msgs/"
               "Vector3Stamped)", is_bool),
     ParamSpec("bearing_frame_mode", "peer", "who measures the bearing: peer (UAV 2, unit vector UAV 1 -> UAV 2 in "
@@ -111,6 +118,19 @@ def track_config_from_params(p: Mapping[str, object], window_size: int, stride: 
                        odom_walk_std_m_per_sqrt_s=float(p["odom_walk_std_m_per_sqrt_s"]))
 
 
+def calibration_from_params(p: Mapping[str, object], cfg4: Dof4Config, window_size: int,
+                            stride: int) -> OdomCalibration | None:
+    """The odometry calibration across windows (``odom_calibrate``), or None (off, or no odometry model).
+
+    Raises:
+        ValueError: ``odom_scale_window_std`` not below ``odom_scale_error``.
+    """
+    if not bool(p["odom_calibrate"]) or cfg4.odom_model is None:
+        return None
+    return OdomCalibration(cfg4.odom_model, OdomCalibConfig(float(p["odom_scale_window_std"]),
+                                                            information_scale=min(1.0, stride / window_size)))
+
+
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]),
@@ -136,6 +156,7 @@ class RealRobotIO:
             raise ValueError("lever1_m / lever2_m / dof4_bearings need motion_source odom")
         self.frame_id = str(p["global_frame"])
         self.track = FusedTrack(track_config_from_params(p, window_size, stride)) if self.dof == 4 else None
+        self.calibration = calibration_from_params(p, self.cfg4, window_size, stride) if self.dof == 4 else None
         self._on_odom = on_odom
         self._last_p1: np.ndarray | None = None
         self.assembler: OdomAssembler | None = None
@@ -185,7 +206,7 @@ class RealRobotIO:
         """The 4-DoF answer of a window (None when ``dof`` is 6: the node runs the 6-DoF pipeline)."""
         if self.dof != 4:
             return None
-        return solve_window_4dof(w, noise, self.cfg4)
+        return solve_window_calibrated(w, noise, self.cfg4, self.calibration)
 
     def after_window(self, res: WindowResult, w) -> None:
         """Every solved window: the track watches its odometry for glitches; a confident 4-DoF window is fused
@@ -220,6 +241,10 @@ class RealRobotIO:
         if self.track is not None:
             out.update({"track_updates": self.track.updates, "track_gated": self.track.gated,
                         "track_resets": self.track.resets})
+        if self.calibration is not None:
+            c = self.calibration
+            out.update({"odom_calibration_updates": c.updates, "odom_calibration_gated": c.gated,
+                        "odom_scale_uav1": round(float(c.K[0]), 4), "odom_scale_uav2": round(float(c.K[2]), 4)})
         if self.assembler is not None:
             out.update({f"odom_rejected.{k}": v for k, v in self.assembler.rejections.items()})
         return out

@@ -9,8 +9,7 @@ import pytest
 
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.estimation.dof4 import Dof4Config, OdomPosterior, OdomPrior, Solution4, solve_window_4dof_odom
-from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration
-from relloc_ros.experiments.evaluate_odom import solve_calibrated
+from relloc_ros.estimation.odom_calib import OdomCalibConfig, OdomCalibration, solve_window_calibrated
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
@@ -56,7 +55,7 @@ def test_the_calibration_learns_the_persistent_scale_noise_free():
     np.testing.assert_allclose(first.std, [0.1, 0.007, 0.1, 0.007])  # the first window is solved as without
     np.testing.assert_allclose(first.mean, 0.0)
     for w in ws:
-        solve_calibrated(w, NoiseModel(1e-6), EXACT, cal)
+        solve_window_calibrated(w, NoiseModel(1e-6), EXACT, cal)
     assert cal.updates == len(ws) and cal.gated == 0
     np.testing.assert_allclose(cal.K[[0, 2]], TRUE_K, atol=1e-3)
     assert np.all(np.sqrt(np.diag(cal.P))[[0, 2]] < 0.01)
@@ -92,7 +91,7 @@ def _errors(calibrate: bool):
         cfg = Dof4Config(tz_prior_m=0.0, odom_model=model)
         cal = OdomCalibration(model, OdomCalibConfig(0.05, None, 0.5)) if calibrate else None
         for w in ws:
-            res = solve_calibrated(w, NoiseModel(0.01), cfg, cal)
+            res = solve_window_calibrated(w, NoiseModel(0.01), cfg, cal)
             if res.status != "ok":
                 continue
             s = Solution4.of(res)
