@@ -117,3 +117,19 @@ def test_calibration_removes_the_scale_bias_on_the_synthetic_ground_run():
     assert rms(e1) < 0.9 * rms(e0), (rms(e1), rms(e0))
     assert 1.0 <= np.mean(n1) <= 6.5, np.round(n1, 1)
     assert np.mean(n0) > 1.5 * np.mean(n1), (np.mean(n0), np.mean(n1))
+
+
+def test_a_calibrated_prior_a_sigma_off_keeps_the_right_basin():
+    """A window whose odometry prior mean is about one sigma off its true scales (k1 -0.135, k2 -0.002 against
+    -0.09 / -0.07): the yaw profile of the corrected odometry alone leads to a minimum 7 m off that the ambiguity
+    check cannot see, the uncorrected odometry's basins keep the right one."""
+    run = ground_run(GroundConfig(duration_s=150.0, seed=0, odom_walk_std_m_per_sqrt_s=0.02))
+    ws = feed(run, OdomAssembler(OdomAssemblerConfig(window_size=200, window_stride=100)))
+    w = next(w for w in ws if int(np.searchsorted(run.stamps_ns, int(w.stamps_ns[w.n // 2]))) == 1000)
+    cfg = Dof4Config(tz_prior_m=0.0, odom_model=OdomErrorModel(0.1, 0.007, 0.02, 0.0, 0.02),
+                     odom_prior=OdomPrior((-0.135, 0.0, -0.002, 0.0), (0.076, 0.007, 0.078, 0.007)))
+    res, _ = solve_window_4dof_odom(w, NoiseModel(0.01), cfg)
+    s = Solution4.of(res)
+    e = np.r_[_wrap(s.yaw_rad - run.truth_yaw_rad[1000]), s.t_m[:2] - run.truth_t_m[1000, :2]]
+    assert res.status != "ok" or float(e @ np.linalg.solve(s.cov[:3, :3], e)) < 16.3, (res.status, e)
+    assert np.linalg.norm(e[1:]) < 0.6 and abs(e[0]) < 0.15, e
