@@ -321,17 +321,9 @@ class Likelihood4:
         """Range residuals ``d - r(x)`` (N,), their Jacobian ``dr/dx`` (N, p) and the unit directions (N, 3)."""
         c, s = np.cos(x[0]), np.sin(x[0])
         q1, q2 = self.positions(x)
-        Rq2 = np.column_stack([c * q2[:, 0] - s * q2[:, 1], s * q2[:, 0] + c * q2[:, 1], q2[:, 2]])
-        g = Rq2 + x[1:4] - q1
-        r = np.sqrt(np.einsum("ni,ni->n", g, g))
-        gh = g / r[:, None]
-        J = np.empty((r.shape[0], self.p))
-        J[:, 0] = gh[:, 1] * Rq2[:, 0] - gh[:, 0] * Rq2[:, 1]
-        J[:, 1:4] = gh
-        b = 0.0
-        if self.cfg.bias:
-            J[:, 4] = 1.0
-            b = x[4]
+        r, gh, J = _range_rows(x[None], q1, q2, self.p, self.cfg.bias)
+        r, gh, J = r[0], gh[0], J[0]
+        b = x[4] if self.cfg.bias else 0.0
         if self.nuis:
             R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             j = self.cfg.n_pose
@@ -595,22 +587,30 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
     return X, run.f
 
 
-def _evaluate_batch(lik: Likelihood4, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """NLL, gradients and Fisher informations of the pose-only likelihood at K points (priors included)."""
+def _range_rows(X: np.ndarray, q1: np.ndarray, q2: np.ndarray, p: int, bias: bool
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ranges ``r`` (K, N) m, unit directions ``gh`` (K, N, 3) and the pose columns of ``dr/dx`` (K, N, p) at K
+    parameter rows ``X = (yaw, t[, b], ...)``: ``dr/dyaw = gh . (e_z x Rz(yaw) q2)``, ``dr/dt = gh``, ``dr/db = 1``
+    (the remaining columns are left for the odometry terms)."""
     c, s = np.cos(X[:, 0])[:, None], np.sin(X[:, 0])[:, None]
-    q1, q2 = lik.q1, lik.q2
     Rq2 = np.stack([c * q2[:, 0] - s * q2[:, 1], s * q2[:, 0] + c * q2[:, 1],
                     np.broadcast_to(q2[:, 2], c.shape[:1] + q2.shape[:1])], -1)
     g = Rq2 + X[:, None, 1:4] - q1
     r = np.sqrt(np.einsum("kni,kni->kn", g, g))
     gh = g / r[..., None]
-    p = X.shape[1]
     J = np.empty(r.shape + (p,))
     J[..., 0] = gh[..., 1] * Rq2[..., 0] - gh[..., 0] * Rq2[..., 1]
     J[..., 1:4] = gh
+    if bias:
+        J[..., 4] = 1.0
+    return r, gh, J
+
+
+def _evaluate_batch(lik: Likelihood4, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NLL, gradients and Fisher informations of the pose-only likelihood at K points (priors included)."""
+    r, _, J = _range_rows(X, lik.q1, lik.q2, X.shape[1], lik.cfg.bias)
     e = lik.d - r
     if lik.cfg.bias:
-        J[..., 4] = 1.0
         e = e - X[:, 4:5]
     wv = 1.0 / lik.v
     f = 0.5 * np.einsum("kn,n->k", e * e, wv)
