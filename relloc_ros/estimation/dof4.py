@@ -62,6 +62,7 @@ from relloc_ros.estimation.pipeline import UNINFORMATIVE_VAR, WindowResult
 from relloc_ros.estimation.sdr import Estimate
 from relloc_ros.io.odometry import OdomErrorModel
 from relloc_ros.kernels import dof4 as fastdof4
+from relloc_ros.kernels.inputs import lm_stop
 from relloc_ros.solvers.lm import LmRule, LmRun, levenberg_marquardt
 
 __all__ = [
@@ -281,21 +282,19 @@ class Likelihood4:
                 self.prior_mean = np.asarray(cfg.odom_prior.mean, float).copy()
                 self.prior_info = 1.0 / np.asarray(cfg.odom_prior.std, float) ** 2
 
-    def kernel_args(self) -> tuple:
-        """The arrays of :func:`relloc_ros.kernels.dof4.lm4` (after ``x0``), built once."""
-        if getattr(self, "_kargs", None) is None:
-            c = np.ascontiguousarray
+    def kernel_model(self) -> fastdof4.Model4:
+        """The model as :func:`relloc_ros.kernels.dof4.lm4` takes it, built once."""
+        if getattr(self, "_kmodel", None) is None:
             z = np.zeros_like(self.q1)
             D1, E1, D2, E2 = (self.D1, self.E1, self.D2, self.E2) if self.nuis else (z, z, z, z)
             pri = self.pose_priors()
             if self.nuis:
                 j = self.cfg.n_pose
                 pri += [(j + i, self.prior_mean[i], self.prior_info[i]) for i in range(4)]
-            self._kargs = (c(self.q1, dtype=float), c(self.q2, dtype=float), c(D1), c(E1), c(D2), c(E2),
-                           c(self.d, dtype=float), c(1.0 / self.v), bool(self.cfg.bias), bool(self.nuis),
-                           np.array([i for i, _, _ in pri], dtype=np.int64), np.array([m for _, m, _ in pri], float),
-                           np.array([w for _, _, w in pri], float))
-        return self._kargs
+            idx, mean, info = (np.array([e[k] for e in pri], float) for k in range(3))
+            self._kmodel = fastdof4.model4(self.q1, self.q2, D1, E1, D2, E2, self.d, 1.0 / self.v, self.cfg.bias,
+                                           self.nuis, idx.astype(np.int64), mean, info)
+        return self._kmodel
 
     def pose_priors(self) -> list[tuple[int, float, float]]:
         """The Gaussian priors on pose parameters: (index, mean, information)."""
@@ -407,8 +406,8 @@ def lm_4dof(lik: Likelihood4, x0: np.ndarray, max_iter: int = MAX_ITER,
     ``x0[0]`` (profile). Returns ``x``, NLL, Fisher information, converged.
     """
     if kernels.use_compiled() and lik.bear is None:
-        x, f, F, conv = fastdof4.lm4(np.array(x0, float), *lik.kernel_args(), bool(fixed_yaw), int(max_iter),
-                                     DECREMENT_TOL)
+        x, f, F, conv = fastdof4.lm4(np.array(x0, float), lik.kernel_model(), bool(fixed_yaw),
+                                     lm_stop(max_iter, DECREMENT_TOL))
         return x, float(f), F, bool(conv)
     X = np.array(x0, float)[None]
     held = np.zeros(X.shape, dtype=bool)
@@ -551,12 +550,10 @@ def _profile_starts(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.nd
 def profile_starts_nll(lik: Likelihood4, var_m2: np.ndarray, k: int = YAW_STARTS) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_profile_starts` (squared-range weights from ``var_m2``) and their pose-only NLLs under ``lik``
     (compiled when the kernels are on)."""
-    if kernels.use_compiled() and np.array_equal(var_m2, lik.v):
-        a = lik.kernel_args()
+    if kernels.use_compiled() and not lik.nuis and np.array_equal(var_m2, lik.v):
         tz = lik.cfg.tz_prior_m
         yaws = np.linspace(-np.pi, np.pi, k, endpoint=False)
-        return fastdof4.profile_starts4(a[0], a[1], a[6], a[7], yaws, tz is None, 0.0 if tz is None else float(tz),
-                                        bool(lik.cfg.bias), a[10], a[11], a[12])
+        return fastdof4.profile_starts4(lik.kernel_model(), yaws, tz is None, 0.0 if tz is None else float(tz))
     X = _profile_starts(lik.q1, lik.q2, lik.d, var_m2, lik.cfg, k)
     return X, _evaluate_batch(lik, X)[0]
 
@@ -580,7 +577,7 @@ def lm_batch_4dof(lik: Likelihood4, X0: np.ndarray, max_iter: int = 30,
     if lik.nuis or lik.bear is not None:
         raise ValueError("lm_batch_4dof runs the pose-only range likelihood")
     if kernels.use_compiled():  # start by start in the compiled loop (the same iteration as lm_4dof)
-        return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), *lik.kernel_args(), int(max_iter), tol)
+        return fastdof4.lm4_batch(np.ascontiguousarray(X0, dtype=float), lik.kernel_model(), lm_stop(max_iter, tol))
     run = _lm_rows(lik, np.array(X0, float), LmRule(max_iter=max_iter, tol=tol))
     X = run.state[0]
     X[:, 0] = _wrap(X[:, 0])

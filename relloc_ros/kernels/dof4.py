@@ -10,17 +10,43 @@ over the samples. The numpy code stays the reference; :func:`relloc_ros.kernels.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.inputs import lm_stop
 from relloc_ros.kernels.linalg import cho_solve, cholesky
 
-__all__ = ["lm4", "lm4_batch", "profile_starts4", "warm_up"]
+__all__ = ["Model4", "lm4", "lm4_batch", "model4", "profile_starts4", "warm_up"]
+
+
+class Model4(NamedTuple):
+    """The 4-DoF range model of :class:`relloc_ros.estimation.dof4.Likelihood4`: antenna positions ``q1``, ``q2``
+    (N, 3) m, the odometry correction directions ``D1``, ``E1``, ``D2``, ``E2`` (N, 3) (zeros without an odometry
+    model), ranges ``d`` (N,) m, weights ``wv`` = 1 / variance (N,), ``bias`` (a range-bias parameter), ``nuis``
+    (the odometry parameters), the Gaussian priors' parameter indices, means and informations."""
+
+    q1: np.ndarray
+    q2: np.ndarray
+    D1: np.ndarray
+    E1: np.ndarray
+    D2: np.ndarray
+    E2: np.ndarray
+    d: np.ndarray
+    wv: np.ndarray
+    bias: bool
+    nuis: bool
+    pidx: np.ndarray
+    pmean: np.ndarray
+    pinfo: np.ndarray
 
 
 @kernel
-def _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo):  # pragma: no cover - compiled
-    """NLL, gradient and Fisher information of the 4-DoF range model (priors included)."""
+def _eval4(x, m):  # pragma: no cover - compiled
+    """NLL, gradient and Fisher information of the 4-DoF range model ``m`` (:class:`Model4`; priors included)."""
+    q1, q2, D1, E1, D2, E2, d, wv = m.q1, m.q2, m.D1, m.E1, m.D2, m.E2, m.d, m.wv
+    bias, nuis, pidx, pmean, pinfo = m.bias, m.nuis, m.pidx, m.pmean, m.pinfo
     p = x.shape[0]
     c, s = np.cos(x[0]), np.sin(x[0])
     nb = 5 if bias else 4
@@ -84,12 +110,13 @@ def _spd_solve(A, b):  # pragma: no cover - compiled
 
 
 @kernel
-def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed_yaw, max_iter,
-        tol):  # pragma: no cover - compiled
-    """Levenberg-Marquardt from ``x0``: ``x``, NLL, Fisher information, converged (see the module docstring)."""
+def lm4(x0, model, fixed_yaw, stop):  # pragma: no cover - compiled
+    """Levenberg-Marquardt from ``x0`` on ``model`` (:class:`Model4`), ``stop``:
+    :class:`relloc_ros.kernels.inputs.LmStop`: ``x``, NLL, Fisher information, converged (see the module docstring)."""
+    max_iter, tol = stop.max_iter, stop.tol
     x = x0.copy()
     p = x.shape[0]
-    f, g, F = _eval4(x, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo)
+    f, g, F = _eval4(x, model)
     first = 1 if fixed_yaw else 0
     m = p - first
     lam = 1e-6
@@ -118,7 +145,7 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
         xn = x.copy()
         for i in range(m):
             xn[first + i] += step[i]
-        fn, gn, Fn = _eval4(xn, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo)
+        fn, gn, Fn = _eval4(xn, model)
         if fn <= f:
             x, f, g, F = xn, fn, gn, Fn
             lam = max(lam * 0.1, 1e-9)
@@ -131,34 +158,32 @@ def lm4(x0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, fixed
 
 
 @kernel
-def lm4_batch(X0, q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, max_iter,
-              tol):  # pragma: no cover - compiled
+def lm4_batch(X0, model, stop):  # pragma: no cover - compiled
     """:func:`lm4` from every row of ``X0`` (K, p): answers (K, p) and NLLs (K,)."""
     X = np.empty_like(X0)
     f = np.empty(X0.shape[0])
     for k in range(X0.shape[0]):
-        x, fk, _, _ = lm4(X0[k].copy(), q1, q2, D1, E1, D2, E2, d, wv, bias, nuis, pidx, pmean, pinfo, False,
-                          max_iter, tol)
+        x, fk, _, _ = lm4(X0[k].copy(), model, False, stop)
         X[k] = x
         f[k] = fk
     return X, f
 
 
 @kernel
-def profile_starts4(q1, q2, d, wv, yaws, tz_free, tz0, bias, pidx, pmean, pinfo):  # pragma: no cover - compiled
+def profile_starts4(model, yaws, tz_free, tz0):  # pragma: no cover - compiled
     """Starts at each yaw of ``yaws`` from the weighted squared-range least squares, and their pose-only NLLs.
 
     The compiled twin of :func:`relloc_ros.estimation.dof4._profile_starts` followed by the NLL of
     :func:`relloc_ros.estimation.dof4._evaluate_batch`: unknowns ``(tx, ty[, tz], tau[, b])``, weights
-    ``wv / (4 d^2)``, ridge 1e-9. Returns ``X`` (K, 4 or 5) and NLLs (K,).
+    ``wv / (4 d^2)``, ridge 1e-9; ``model`` a pose-only :class:`Model4`. Returns ``X`` (K, 4 or 5) and NLLs (K,).
     """
+    q1, q2, d, wv, bias = model.q1, model.q2, model.d, model.wv, model.bias
     K = yaws.shape[0]
     n = d.shape[0]
     m = 3 + (1 if tz_free else 0) + (1 if bias else 0)
     p = 5 if bias else 4
     X = np.empty((K, p))
     f = np.empty(K)
-    z0 = np.zeros_like(q1)
     row = np.zeros(m)
     for k in range(K):
         c, s = np.cos(yaws[k]), np.sin(yaws[k])
@@ -196,8 +221,18 @@ def profile_starts4(q1, q2, d, wv, yaws, tz_free, tz0, bias, pidx, pmean, pinfo)
         X[k, 3] = z[2] if tz_free else tz0
         if bias:
             X[k, 4] = z[m - 1]
-        f[k] = _eval4(X[k].copy(), q1, q2, z0, z0, z0, z0, d, wv, bias, False, pidx, pmean, pinfo)[0]
+        f[k] = _eval4(X[k].copy(), model)[0]
     return X, f
+
+
+def model4(q1: np.ndarray, q2: np.ndarray, D1: np.ndarray, E1: np.ndarray, D2: np.ndarray, E2: np.ndarray,
+           d: np.ndarray, wv: np.ndarray, bias: bool, nuis: bool, pidx: np.ndarray, pmean: np.ndarray,
+           pinfo: np.ndarray) -> Model4:
+    """:class:`Model4` with C-ordered float64 arrays, int64 prior indices and Python bools."""
+    c = np.ascontiguousarray
+    return Model4(c(q1, dtype=float), c(q2, dtype=float), c(D1, dtype=float), c(E1, dtype=float), c(D2, dtype=float),
+                  c(E2, dtype=float), c(d, dtype=float), c(wv, dtype=float), bool(bias), bool(nuis),
+                  c(pidx, dtype=np.int64), c(pmean, dtype=float), c(pinfo, dtype=float))
 
 
 def warm_up() -> None:
@@ -206,12 +241,12 @@ def warm_up() -> None:
         return
     q = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.5]])
     z = np.zeros_like(q)
+    one = (np.array([3]), np.array([0.0]), np.array([1.0]))
     for bias, nuis, p in ((False, False, 4), (True, True, 9)):
-        lm4(np.r_[0.1, 2.0, 1.0, 0.0, np.zeros(p - 4)], q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), bias, nuis,
-            np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), False, 2, 1e-9)
-    lm4_batch(np.array([[0.1, 2.0, 1.0, 0.0]]), q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), False, False,
-              np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]), 2, 1e-9)
+        lm4(np.r_[0.1, 2.0, 1.0, 0.0, np.zeros(p - 4)], model4(q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), bias,
+            nuis, *one), False, lm_stop(2, 1e-9))
+    m = model4(q, q, z, z, z, z, np.full(4, 2.0), np.ones(4), False, False, *one)
+    lm4_batch(np.array([[0.1, 2.0, 1.0, 0.0]]), m, lm_stop(2, 1e-9))
     for tz_free, bias in ((False, False), (True, True), (False, True), (True, False)):
-        profile_starts4(q, q + np.array([3.0, 0.0, 0.0]), np.full(4, 3.0), np.ones(4), np.array([0.0, 1.0]), tz_free,
-                        0.0, bias,
-                        np.array([3], dtype=np.int64), np.array([0.0]), np.array([1.0]))
+        profile_starts4(model4(q, q + np.array([3.0, 0.0, 0.0]), z, z, z, z, np.full(4, 3.0), np.ones(4), bias, False,
+                               *one), np.array([0.0, 1.0]), tz_free, 0.0)
