@@ -70,8 +70,12 @@ def test_warm_up_compiles_every_signature_the_pipeline_uses() -> None:
     from relloc_ros.estimation.pipeline import PIPELINE_METHODS
 
     assert kernels.warm_up() == "ready"
+    from relloc_ros.estimation.dof4 import Dof4Config, solve_window_4dof
+    from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
+    from relloc_ros.sim.ground import GroundConfig, feed, ground_run
+
     mods = [importlib.import_module(f"relloc_ros.kernels.{m}") for m in ("ipm", "lm", "linalg", "polish", "grid",
-                                                                         "laplace")]
+                                                                         "laplace", "dof4")]
     dispatchers = {f"{m.__name__}.{k}": v for m in mods for k, v in vars(m).items() if hasattr(v, "signatures")}
     before = {k: len(v.signatures) for k, v in dispatchers.items()}
     noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)
@@ -81,5 +85,10 @@ def test_warm_up_compiles_every_signature_the_pipeline_uses() -> None:
             for method in PIPELINE_METHODS:
                 solve_window(method, w, noise)
             solve_window("sdr_toa", Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), noise)  # bearings dropped
+        assembler = OdomAssembler(OdomAssemblerConfig(window_size=100))
+        ground = feed(ground_run(GroundConfig(duration_s=25.0, seed=4)), assembler)
+        for cfg in (Dof4Config(), Dof4Config(bias=True, bias_prior_std_m=0.3, tz_prior_m=0.0,
+                                             odom_model=OdomErrorModel(0.1, 0.01, 0.02))):
+            solve_window_4dof(ground[0], NoiseModel(0.01), cfg)
     after = {k: len(v.signatures) for k, v in dispatchers.items()}
     assert after == before, {k: (before[k], after[k]) for k in after if after[k] != before[k]}
