@@ -37,7 +37,8 @@
     # ranges that may wait for their twists / bearing (a memory bound for a silent stream); beyond, the oldest is
     #   decided with what has arrived
     max_waiting_ranges: 10000
-    # a twist faster than this (m/s) is rejected as implausible
+    # a twist faster than this (m/s) is rejected as implausible; odometry: the speed bound of a pose jump
+    #   (odom_jump_tolerance_m)
     max_speed_mps: 100.0
     # a twist whose velocity changes faster than this (m/s^2) from the previous one is rejected as implausible
     max_accel_mps2: 100.0
@@ -116,6 +117,12 @@
     aoa_fov_deg: 360.0
     # max distance from a range's stamp to the nearer odometry pose (s)
     odom_sync_tolerance_s: 0.06
+    # a gap beyond this (s) between two odometry poses of a UAV breaks its track (no window spans it); a stamp this
+    #   far behind its stream's last one is a clock reset
+    odom_max_gap_s: 1.0
+    # an odometry pose farther than max_speed_mps * dt + this (m) from the previous one is a pose jump: rejected, or
+    #   a track break when the next pose continues from it
+    odom_jump_tolerance_m: 0.5
     # fused track: heading drift of each odometry (rad/sqrt(s))
     track_yaw_rate_std_rad: 0.015
     # fused track: position drift (m/sqrt(s))

@@ -85,6 +85,11 @@ from relloc_ros.core.types import NS_PER_S, Window
 
 __all__ = [
     "RejectionCounter",
+    "StampedStreams",
+    "check_bearing",
+    "check_config",
+    "check_range",
+    "first_of_one_segment",
     "config_from_params",
     "AssemblerConfig",
     "AssemblerError",
@@ -117,6 +122,23 @@ REASONS = (
 
 class AssemblerError(ValueError):
     """An invalid assembler configuration (the message names the value)."""
+
+def check_config(cfg: Any, positive: Sequence[str]) -> None:
+    """The checks both assemblers' configurations share: window size and stride, sync tolerance, waiting bound,
+    and the fields ``positive`` finite and > 0; raises :class:`AssemblerError` naming the value."""
+    if int(cfg.window_size) != cfg.window_size or cfg.window_size < 6:
+        raise AssemblerError(f"window_size must be an integer >= 6, got {cfg.window_size!r}")
+    if int(cfg.window_stride) != cfg.window_stride or cfg.window_stride < 0:
+        raise AssemblerError(f"window_stride must be an integer >= 0 (0 = window_size), got {cfg.window_stride!r}")
+    if not cfg.sync_tolerance_ns >= 0:
+        raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {cfg.sync_tolerance_ns!r}")
+    if int(cfg.max_waiting) != cfg.max_waiting or cfg.max_waiting < 1:
+        raise AssemblerError(f"max_waiting must be an integer >= 1, got {cfg.max_waiting!r}")
+    for name in positive:
+        x = getattr(cfg, name)
+        if not (isinstance(x, (int, float)) and np.isfinite(x) and x > 0):
+            raise AssemblerError(f"{name} must be a finite number > 0, got {x!r}")
+
 
 @dataclass(frozen=True)
 class AssemblerConfig:
@@ -159,28 +181,17 @@ class AssemblerConfig:
     max_stamp_lead_ns: int = 300 * 1_000_000_000
 
     def __post_init__(self) -> None:
-        if int(self.window_size) != self.window_size or self.window_size < 6:
-            raise AssemblerError(f"window_size must be an integer >= 6, got {self.window_size!r}")
-        if int(self.window_stride) != self.window_stride or self.window_stride < 0:
-            raise AssemblerError(f"window_stride must be an integer >= 0 (0 = window_size), got {self.window_stride!r}")
+        check_config(self, ("max_speed_mps", "max_accel_mps2", "max_twist_gap_ns", "max_stamp_lead_ns"))
         for name in ("p1_initial_m", "p2_initial_m"):
             p = np.asarray(getattr(self, name), dtype=float)
             if p.shape != (3,) or not np.all(np.isfinite(p)):
                 raise AssemblerError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
-        if not self.sync_tolerance_ns >= 0:
-            raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {self.sync_tolerance_ns!r}")
         if not self.match_timeout_ns >= 0:
             raise AssemblerError(f"match_timeout_ns must be >= 0 (0 = off), got {self.match_timeout_ns!r}")
-        if int(self.max_waiting) != self.max_waiting or self.max_waiting < 1:
-            raise AssemblerError(f"max_waiting must be an integer >= 1, got {self.max_waiting!r}")
         if not (np.isfinite(self.bearing_unit_tol) and 0 < self.bearing_unit_tol < 1):
             raise AssemblerError(f"bearing_unit_tol must be in (0, 1), got {self.bearing_unit_tol!r}")
         if self.history < 2:
             raise AssemblerError(f"history must be >= 2, got {self.history!r}")
-        for name in ("max_speed_mps", "max_accel_mps2", "max_twist_gap_ns", "max_stamp_lead_ns"):
-            x = getattr(self, name)
-            if not (isinstance(x, (int, float)) and np.isfinite(x) and x > 0):
-                raise AssemblerError(f"{name} must be a finite number > 0, got {x!r}")
 
     @property
     def stride(self) -> int:
@@ -307,7 +318,178 @@ class RejectionCounter:
         return reason
 
 
-class SampleAssembler(RejectionCounter):
+def check_range(d_m: float, min_range_m: float, max_range_m: float) -> tuple[float | None, str, str]:
+    """``(d, "", "")`` for a valid range (m), else ``(None, reason, detail)``: ``nonfinite``, ``range_nonpositive``
+    or ``range_outside_limits`` (limits apply only when ``max_range_m > min_range_m >= 0``, both finite)."""
+    try:
+        d = float(d_m)
+    except (TypeError, ValueError):
+        d = float("nan")
+    if not np.isfinite(d):
+        return None, "nonfinite", f"range {d_m!r} is not finite"
+    if d <= 0:
+        return None, "range_nonpositive", f"range {d:.6g} m <= 0"
+    lo, hi = float(min_range_m), float(max_range_m)
+    if np.isfinite(lo) and np.isfinite(hi) and hi > lo >= 0 and not lo <= d <= hi:
+        return None, "range_outside_limits", f"range {d:.6g} m outside [{lo:.6g}, {hi:.6g}] m"
+    return d, "", ""
+
+
+def check_bearing(u: Sequence[float] | np.ndarray, unit_tol: float) -> tuple[np.ndarray | None, str, str]:
+    """``(unit vector, "", "")`` for a valid bearing (renormalised), else ``(None, reason, detail)``:
+    ``nonfinite`` (not 3 finite numbers) or ``bearing_not_unit`` (| |u| - 1 | > ``unit_tol``)."""
+    a = _vec3(u)
+    if a is None:
+        return None, "nonfinite", f"bearing {u!r} is not 3 finite numbers"
+    norm = float(np.linalg.norm(a))
+    if abs(norm - 1.0) > unit_tol:
+        return None, "bearing_not_unit", f"bearing norm {norm:.6g}, tolerance {unit_tol:.3g}"
+    return a / norm, "", ""
+
+
+def first_of_one_segment(samples: deque, n: int, seg: Callable[[Any], Any]) -> list | None:
+    """The first ``n`` of ``samples`` when they share one segment (``seg(sample)``); samples before a change of
+    segment within them are dropped from ``samples`` (a window never spans a break). None when too few."""
+    while len(samples) >= n:
+        s = [samples[i] for i in range(n)]
+        j = next((i for i in range(1, n) if seg(s[i]) != seg(s[0])), None)
+        if j is None:
+            return s
+        for _ in range(j):
+            samples.popleft()
+    return None
+
+
+class StampedStreams(RejectionCounter):
+    """Counted rejections and the per-stream stamp rules shared by the sample and the odometry assemblers.
+
+    The rules (docs/robustness.md): ``stamp_invalid`` (<= 0); ``stamp_far_future`` (more than ``max_lead_ns``
+    ahead of the median of the other streams' last stamps, unless the stream's next stamp confirms it);
+    ``duplicate_stamp``; ``out_of_order_stamp``; a clock reset: a stamp more than ``max_gap_ns`` behind its
+    stream's last one that agrees (within it) with another stream's last stamp, whose stream's newer entries
+    are discarded (``stamp_jump_back``; ranges start a new clock epoch). Also the segment bookkeeping: a
+    sample of another segment than the previous one is a track break (``track_breaks``).
+
+    Subclasses keep their bearings in ``_bearing_stamps`` / ``_bearings``, their waiting ranges in
+    ``_pending`` and implement :meth:`_discard_track` for their motion streams.
+    """
+
+    def __init__(self, streams: Sequence[str], max_gap_ns: int, max_lead_ns: int,
+                 on_reject: Callable[[Rejection], None] | None = None) -> None:
+        super().__init__(on_reject)
+        self._max_gap_ns, self._max_lead_ns = int(max_gap_ns), int(max_lead_ns)
+        self._last_stamp: dict[str, int | None] = dict.fromkeys(streams, None)
+        self._future_candidate: dict[str, int] = {}
+        self._bearing_stamps: list[int] = []
+        self._bearings: list[np.ndarray] = []
+        self._pending: deque[tuple[int, float]] = deque()
+        self._epoch = 0  # range clock resets
+        self._skip = 0
+        self._last_seg: tuple | None = None
+        self.track_breaks = 0
+
+    def add_range(self, stamp_ns: int, d_m: float, min_range_m: float = 0.0, max_range_m: float = 0.0) -> str | None:
+        """Add a range (m) measured at ``stamp_ns``; returns the rejection reason or None (see :func:`check_range`)."""
+        stamp_ns = int(stamp_ns)
+        d, reason, detail = check_range(d_m, min_range_m, max_range_m)
+        if d is None:
+            return self._reject("range", reason, stamp_ns, detail)
+        bad = self._check_order("range", stamp_ns)
+        if bad:
+            return bad
+        self._pending.append((stamp_ns, d))
+        self._resolve()
+        return None
+
+    def _add_unit_bearing(self, stamp_ns: int, u: np.ndarray) -> str | None:
+        """Keep a checked unit bearing once its stamp passes; returns the rejection reason or None."""
+        bad = self._check_order("bearing", stamp_ns)
+        if bad:
+            return bad
+        self._bearing_stamps.append(stamp_ns)
+        self._bearings.append(u)
+        self._resolve()
+        return None
+
+    def _resolve(self, final: bool = False) -> None:
+        """Decide the waiting ranges that can be decided."""
+        raise NotImplementedError
+
+    def _check_order(self, stream: str, stamp_ns: int) -> str | None:
+        """Stamp checks of one message; commits the stamp when it passes."""
+        bad = self._check_stamp(stream, stamp_ns)
+        if bad is None:
+            self._commit_stamp(stream, stamp_ns)
+        return bad
+
+    def _check_stamp(self, stream: str, stamp_ns: int) -> str | None:
+        """``stamp_invalid``, ``stamp_far_future``, ``duplicate_stamp``, ``out_of_order_stamp`` or None (no commit)."""
+        if stamp_ns <= 0:
+            return self._reject(stream, "stamp_invalid", stamp_ns, f"{stream} stamp {stamp_ns} ns is not positive")
+        others = [v for k, v in self._last_stamp.items() if k != stream and v is not None]
+        lead = stamp_ns - float(np.median(others)) if others else 0  # a glitched stream cannot set the clock
+        if lead > self._max_lead_ns:
+            cand = self._future_candidate.get(stream)
+            self._future_candidate[stream] = stamp_ns
+            if cand is None or not 0 < stamp_ns - cand <= self._max_gap_ns:
+                return self._reject(stream, "stamp_far_future", stamp_ns,
+                                    f"{stream} stamp {lead / NS_PER_S:.6g} s ahead of the other streams")
+        else:
+            self._future_candidate.pop(stream, None)
+        last = self._last_stamp[stream]
+        if last is not None and stamp_ns == last:
+            return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
+        if last is not None and stamp_ns < last and not self._is_reset(stamp_ns, last, others):
+            return self._reject(
+                stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns before previous {last} ns"
+            )
+        return None
+
+    def _is_reset(self, stamp_ns: int, last_ns: int, others: list[int]) -> bool:
+        """A stamp behind its stream's last one is a clock reset of that stream when it jumped back more than
+        the gap tolerance and agrees (within it) with the last stamp of another stream, or no other stream has
+        one: the stream's last stamp was the glitch. A looped bag (every stream behind) is not."""
+        gap = self._max_gap_ns
+        return last_ns - stamp_ns > gap and (not others or any(abs(stamp_ns - o) <= gap for o in others))
+
+    def _commit_stamp(self, stream: str, stamp_ns: int) -> None:
+        """Record the stream's new stamp; a stamp far behind the last one is a clock reset of that stream."""
+        last = self._last_stamp[stream]
+        self._last_stamp[stream] = stamp_ns
+        if last is None or stamp_ns > last:
+            return
+        if stream == "bearing":
+            k = bisect.bisect_left(self._bearing_stamps, stamp_ns)
+            n = len(self._bearing_stamps) - k
+            del self._bearing_stamps[k:], self._bearings[k:]
+        elif stream == "range":
+            n = sum(1 for x, _ in self._pending if x >= stamp_ns)
+            self._pending = deque(x for x in self._pending if x[0] < stamp_ns)
+            self._epoch += 1
+        else:
+            n = self._discard_track(stream, stamp_ns)
+        self._reject(stream, "stamp_jump_back", stamp_ns,
+                     f"{stream} stamp jumped back {(last - stamp_ns) / NS_PER_S:.6g} s: clock reset, "
+                     f"{n} newer entries discarded")
+
+    def _discard_track(self, stream: str, stamp_ns: int) -> int:
+        """Drop the motion stream's entries at or after ``stamp_ns`` (a clock reset); returns how many."""
+        raise NotImplementedError
+
+    def _enter_segment(self, seg: tuple) -> bool:
+        """Note an accepted sample's segment; a change is a track break (counted, the stride restarts).
+        Returns True when the sample is to be skipped by the stride."""
+        if self._last_seg is not None and seg != self._last_seg:
+            self.track_breaks += 1
+            self._skip = 0
+        self._last_seg = seg
+        if self._skip > 0:
+            self._skip -= 1
+            return True
+        return False
+
+
+class SampleAssembler(StampedStreams):
     """Match, check, dead-reckon and window the four input streams (see the module docstring).
 
     Attributes:
@@ -315,25 +497,19 @@ class SampleAssembler(RejectionCounter):
         rejections: count of rejected inputs by reason (only reasons that occurred).
         accepted: number of accepted samples so far.
         received: number of add_* calls per stream.
+        reasons: every rejection reason it can count (:data:`REASONS`).
     """
+
+    reasons = REASONS
 
     def __init__(self, config: AssemblerConfig | None = None, on_reject: Callable[[Rejection], None] | None = None):
         self.config = config or AssemblerConfig()
-        super().__init__(on_reject)
+        super().__init__(STREAMS, self.config.max_twist_gap_ns, self.config.max_stamp_lead_ns, on_reject)
         self.accepted = 0
         self.received: dict[str, int] = dict.fromkeys(STREAMS, 0)
         self._tw1 = _Track(np.asarray(self.config.p1_initial_m, float))
         self._tw2 = _Track(np.asarray(self.config.p2_initial_m, float))
-        self._bearing_stamps: list[int] = []
-        self._bearings: list[np.ndarray] = []
-        self._last_stamp: dict[str, int | None] = dict.fromkeys(STREAMS, None)
-        self._pending: deque[tuple[int, float]] = deque()
         self._samples: deque[_Sample] = deque()
-        self._skip = 0
-        self._last_seg: tuple[int, int, int] | None = None
-        self._future_candidate: dict[str, int] = {}
-        self._epoch = 0  # range clock resets
-        self.track_breaks = 0
 
     # ------------------------------------------------------------------ inputs
     def add_range(
@@ -345,50 +521,19 @@ class SampleAssembler(RejectionCounter):
         ``max_range_m > min_range_m >= 0``, both finite).
         """
         self.received["range"] += 1
-        stamp_ns = int(stamp_ns)
-        try:
-            d = float(d_m)
-        except (TypeError, ValueError):
-            d = float("nan")
-        if not np.isfinite(d):
-            return self._reject("range", "nonfinite", stamp_ns, f"range {d_m!r} is not finite")
-        if d <= 0:
-            return self._reject("range", "range_nonpositive", stamp_ns, f"range {d:.6g} m <= 0")
-        lo, hi = float(min_range_m), float(max_range_m)
-        if np.isfinite(lo) and np.isfinite(hi) and hi > lo >= 0 and not lo <= d <= hi:
-            return self._reject(
-                "range", "range_outside_limits", stamp_ns, f"range {d:.6g} m outside [{lo:.6g}, {hi:.6g}] m"
-            )
-        bad = self._check_order("range", stamp_ns)
-        if bad:
-            return bad
-        self._pending.append((stamp_ns, d))
-        self._resolve()
-        return None
+        return super().add_range(stamp_ns, d_m, min_range_m, max_range_m)
 
     def add_bearing(self, stamp_ns: int, u: Sequence[float] | np.ndarray, frame_id: str | None = None) -> str | None:
         """Add a bearing (unit vector UAV 1 -> UAV 2 in UAV 2's axes); returns the rejection reason or None."""
         self.received["bearing"] += 1
         stamp_ns = int(stamp_ns)
-        a = _vec3(u)
+        a, reason, detail = check_bearing(u, self.config.bearing_unit_tol)
         if a is None:
-            return self._reject("bearing", "nonfinite", stamp_ns, f"bearing {u!r} is not 3 finite numbers")
-        norm = float(np.linalg.norm(a))
-        if abs(norm - 1.0) > self.config.bearing_unit_tol:
-            return self._reject(
-                "bearing", "bearing_not_unit", stamp_ns,
-                f"bearing norm {norm:.6g}, tolerance {self.config.bearing_unit_tol:.3g}",
-            )
+            return self._reject("bearing", reason, stamp_ns, detail)
         want = self.config.expected_bearing_frame
         if want and frame_id is not None and frame_id != want:
             return self._reject("bearing", "bearing_wrong_frame", stamp_ns, f"frame_id {frame_id!r}, expected {want!r}")
-        bad = self._check_order("bearing", stamp_ns)
-        if bad:
-            return bad
-        self._bearing_stamps.append(stamp_ns)
-        self._bearings.append(a / norm)
-        self._resolve()
-        return None
+        return self._add_unit_bearing(stamp_ns, a)
 
     def add_twist1(self, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
         """Add UAV 1's velocity (global frame, m/s); returns the rejection reason or None."""
@@ -402,7 +547,7 @@ class SampleAssembler(RejectionCounter):
     def pop_window(self) -> StampedWindow | None:
         """The next complete window, or None; advances by the stride."""
         n = self.config.window_size
-        s = self._first_samples_of_one_segment(n)
+        s = first_of_one_segment(self._samples, n, lambda x: x.seg)
         if s is None:
             return None
         stamps_ns = np.array([x.stamp_ns for x in s], dtype=np.int64)
@@ -421,17 +566,6 @@ class SampleAssembler(RejectionCounter):
         self._skip = self.config.stride - drop
         return w
 
-    def _first_samples_of_one_segment(self, n: int) -> list[_Sample] | None:
-        """The first ``n`` buffered samples; samples before a break within them are dropped (never windowed)."""
-        while len(self._samples) >= n:
-            s = [self._samples[i] for i in range(n)]
-            j = next((i for i in range(1, n) if s[i].seg != s[0].seg), None)
-            if j is None:
-                return s
-            for _ in range(j):
-                self._samples.popleft()
-        return None
-
     def flush(self) -> None:
         """Decide every waiting range now (end of a recording): match what is there, reject the rest."""
         self._resolve(final=True)
@@ -447,70 +581,8 @@ class SampleAssembler(RejectionCounter):
         return len(self._samples)
 
     # ---------------------------------------------------------------- internal
-    def _check_order(self, stream: str, stamp_ns: int) -> str | None:
-        """Stamp checks of one message (see the module docstring); commits the stamp when it passes."""
-        bad = self._check_stamp(stream, stamp_ns)
-        if bad is None:
-            self._commit_stamp(stream, stamp_ns)
-        return bad
-
-    def _check_stamp(self, stream: str, stamp_ns: int) -> str | None:
-        """``stamp_invalid``, ``stamp_far_future``, ``duplicate_stamp``, ``out_of_order_stamp`` or None (no commit)."""
-        cfg = self.config
-        if stamp_ns <= 0:
-            return self._reject(stream, "stamp_invalid", stamp_ns, f"{stream} stamp {stamp_ns} ns is not positive")
-        others = [v for k, v in self._last_stamp.items() if k != stream and v is not None]
-        lead = stamp_ns - float(np.median(others)) if others else 0  # a glitched stream cannot set the clock
-        if lead > cfg.max_stamp_lead_ns:
-            cand = self._future_candidate.get(stream)
-            self._future_candidate[stream] = stamp_ns
-            if cand is None or not 0 < stamp_ns - cand <= cfg.max_twist_gap_ns:
-                return self._reject(stream, "stamp_far_future", stamp_ns,
-                                    f"{stream} stamp {lead / NS_PER_S:.6g} s ahead of the other streams")
-        else:
-            self._future_candidate.pop(stream, None)
-        last = self._last_stamp[stream]
-        if last is not None and stamp_ns == last:
-            return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
-        if last is not None and stamp_ns < last and not self._is_reset(stamp_ns, last, others):
-            return self._reject(
-                stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns before previous {last} ns"
-            )
-        return None
-
-    def _is_reset(self, stamp_ns: int, last_ns: int, others: list[int]) -> bool:
-        """A stamp behind its stream's last one is a clock reset of that stream when it jumped back more than
-        ``max_twist_gap_ns`` and agrees (within that gap) with the last stamp of another stream, or no other
-        stream has one: the stream's last stamp was the glitch. A looped bag (every stream behind) is not."""
-        gap = self.config.max_twist_gap_ns
-        return last_ns - stamp_ns > gap and (not others or any(abs(stamp_ns - o) <= gap for o in others))
-
-    def _commit_stamp(self, stream: str, stamp_ns: int) -> None:
-        """Record the stream's new stamp; a stamp far behind the last one is a clock reset of that stream."""
-        last = self._last_stamp[stream]
-        self._last_stamp[stream] = stamp_ns
-        if last is None or stamp_ns > last:
-            return
-        if stream == "twist1":
-            n = self._tw1.discard_from(stamp_ns)
-        elif stream == "twist2":
-            n = self._tw2.discard_from(stamp_ns)
-        elif stream == "bearing":
-            k = bisect.bisect_left(self._bearing_stamps, stamp_ns)
-            n = len(self._bearing_stamps) - k
-            del self._bearing_stamps[k:], self._bearings[k:]
-        else:
-            n = sum(1 for x, _ in self._pending if x >= stamp_ns)
-            self._pending = deque(x for x in self._pending if x[0] < stamp_ns)
-            self._epoch += 1
-        self._reject(stream, "stamp_jump_back", stamp_ns,
-                     f"{stream} stamp jumped back {(last - stamp_ns) / NS_PER_S:.6g} s: clock reset, "
-                     f"{n} newer entries discarded")
-
-    def _break(self) -> None:
-        """Count a break and restart the stride; :meth:`pop_window` never lets a window span it."""
-        self.track_breaks += 1
-        self._skip = 0
+    def _discard_track(self, stream: str, stamp_ns: int) -> int:
+        return (self._tw1 if stream == "twist1" else self._tw2).discard_from(stamp_ns)
 
     def _add_twist(self, stream: str, track: _Track, stamp_ns: int, v_mps: Sequence[float] | np.ndarray) -> str | None:
         self.received[stream] += 1
@@ -578,14 +650,9 @@ class SampleAssembler(RejectionCounter):
         self._prune()
 
     def _accept(self, s: _Sample) -> None:
-        if self._last_seg is not None and s.seg != self._last_seg:
-            self._break()
-        self._last_seg = s.seg
         self.accepted += 1
-        if self._skip > 0:
-            self._skip -= 1
-            return
-        self._samples.append(s)
+        if not self._enter_segment(s.seg):
+            self._samples.append(s)
 
     def _prune(self) -> None:
         """Drop entries no range still to come can match (by stamp), then apply the memory cap."""

@@ -7,6 +7,16 @@ quaternion slerp) between the two poses that bracket the stamp, provided the nea
 ``sync_tolerance_ns`` (no extrapolation beyond the ends but for that tolerance).
 :class:`OdomAssembler` pairs ranges with both tracks and cuts windows of :class:`OdomWindow`.
 
+Stream hygiene (docs/robustness.md), the twist path's rules
+(:class:`relloc_ros.io.assembler.StampedStreams`) plus one of its own: stamps ``<= 0`` (``stamp_invalid``)
+or far ahead of the other streams (``stamp_far_future``) are rejected, a stamp far behind its stream's last
+one is a clock reset (``stamp_jump_back``), repeated and older stamps are ``duplicate_stamp`` /
+``out_of_order_stamp``. A pose that moved more than ``max_speed_mps * dt + jump_tolerance_m`` from the
+previous one of its track is a **pose jump**: rejected (``odom_pose_jump``) unless the next pose continues
+from it (then the odometry was reset: a new segment starts there). A stamp gap beyond ``max_gap_ns`` also
+starts a new segment. Poses are never interpolated across segments, and a window never holds samples of two
+segments (``track_breaks``).
+
 Odometry is not exact, and its error within a window is what limits the accuracy on slow ground robots.
 The estimated transform absorbs a constant offset, so what matters is each sample's position error
 *relative to the window's anchor* (its middle sample), and it is correlated from sample to sample (a
@@ -31,7 +41,15 @@ import numpy as np
 
 from relloc_ros.core.so3 import matrix_xyzw, slerp_xyzw
 from relloc_ros.core.types import NS_PER_S
-from relloc_ros.io.assembler import AssemblerError, Rejection, RejectionCounter, StampedWindow
+from relloc_ros.io.assembler import (
+    AssemblerError,
+    Rejection,
+    StampedStreams,
+    StampedWindow,
+    check_bearing,
+    check_config,
+    first_of_one_segment,
+)
 
 __all__ = [
     "OdomErrorModel",
@@ -52,6 +70,10 @@ ODOM_REASONS = (
     "range_without_odom",
     "bearing_not_unit",
     "missing_bearing",
+    "stamp_invalid",
+    "stamp_far_future",
+    "stamp_jump_back",
+    "odom_pose_jump",
 )
 QUAT_UNIT_TOL = 1e-3
 
@@ -109,50 +131,64 @@ class OdomWindow(StampedWindow):
 
 @dataclass
 class OdomTrack:
-    """One UAV's stamped odometry poses (ascending stamps), interpolated at range stamps."""
+    """One UAV's stamped odometry poses (ascending stamps) in segments, interpolated at range stamps."""
 
     stamps: list[int] = field(default_factory=list)
     p_m: list[np.ndarray] = field(default_factory=list)
     q_xyzw: list[np.ndarray] = field(default_factory=list)
     cov_m2: list[np.ndarray | None] = field(default_factory=list)
+    seg: list[int] = field(default_factory=list)
+    segments: int = 0  # segments started after the first (track breaks)
 
-    def append(self, stamp_ns: int, p_m: np.ndarray, q_xyzw: np.ndarray, cov_m2: np.ndarray | None) -> None:
-        """Append a validated pose (the caller checks order, finiteness and the quaternion)."""
+    def append(self, stamp_ns: int, p_m: np.ndarray, q_xyzw: np.ndarray, cov_m2: np.ndarray | None,
+               new_segment: bool = False) -> None:
+        """Append a validated pose (the caller checks order, finiteness and the quaternion), optionally as the
+        first pose of a new segment."""
+        if new_segment and self.stamps:
+            self.segments += 1
         self.stamps.append(int(stamp_ns))
         self.p_m.append(np.asarray(p_m, float))
         self.q_xyzw.append(np.asarray(q_xyzw, float))
         self.cov_m2.append(cov_m2)
+        self.seg.append(self.segments)
 
-    def at(self, stamp_ns: int, tol_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
-        """Position, attitude matrix and position covariance at ``stamp_ns``, or None when not covered.
+    def at(self, stamp_ns: int, tol_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int] | None:
+        """Position, attitude matrix, position covariance and segment at ``stamp_ns``, or None when not covered.
 
-        Interpolated between the bracketing poses when the nearer is within ``tol_ns``; at the ends the
-        nearest pose within ``tol_ns`` is taken as it is.
+        Interpolated between the bracketing poses when the nearer is within ``tol_ns`` and both are of one
+        segment; at the ends the nearest pose within ``tol_ns`` is taken as it is.
         """
         st = self.stamps
         i = bisect.bisect_left(st, stamp_ns)
         if i < len(st) and st[i] == stamp_ns:
-            return self.p_m[i], matrix_xyzw(self.q_xyzw[i]), self.cov_m2[i]
+            return self.p_m[i], matrix_xyzw(self.q_xyzw[i]), self.cov_m2[i], self.seg[i]
         if 0 < i < len(st):
             a, b = i - 1, i
-            if min(stamp_ns - st[a], st[b] - stamp_ns) > tol_ns:
+            if min(stamp_ns - st[a], st[b] - stamp_ns) > tol_ns or self.seg[a] != self.seg[b]:
                 return None
             f = (stamp_ns - st[a]) / (st[b] - st[a])
             p = (1 - f) * self.p_m[a] + f * self.p_m[b]
             q = slerp_xyzw(self.q_xyzw[a], self.q_xyzw[b], f)
             ca, cb = self.cov_m2[a], self.cov_m2[b]
             cov = None if ca is None or cb is None else (1 - f) * ca + f * cb
-            return p, matrix_xyzw(q), cov
+            return p, matrix_xyzw(q), cov, self.seg[a]
         j = 0 if i == 0 else len(st) - 1
         if st and abs(st[j] - stamp_ns) <= tol_ns:
-            return self.p_m[j], matrix_xyzw(self.q_xyzw[j]), self.cov_m2[j]
+            return self.p_m[j], matrix_xyzw(self.q_xyzw[j]), self.cov_m2[j], self.seg[j]
         return None
+
+    def discard_from(self, stamp_ns: int) -> int:
+        """Drop the poses at or after ``stamp_ns`` (a clock reset); returns how many."""
+        k = bisect.bisect_left(self.stamps, stamp_ns)
+        n = len(self.stamps) - k
+        del self.stamps[k:], self.p_m[k:], self.q_xyzw[k:], self.cov_m2[k:], self.seg[k:]
+        return n
 
     def prune(self, keep: int) -> None:
         """Keep the newest ``keep`` poses."""
         if len(self.stamps) > keep:
             k = len(self.stamps) - keep
-            del self.stamps[:k], self.p_m[:k], self.q_xyzw[:k], self.cov_m2[:k]
+            del self.stamps[:k], self.p_m[:k], self.q_xyzw[:k], self.cov_m2[:k], self.seg[:k]
 
 
 @dataclass(frozen=True)
@@ -167,6 +203,12 @@ class OdomAssemblerConfig:
         history: odometry poses kept per track.
         need_bearing: a sample needs a bearing (the nearest within ``sync_tolerance_ns``).
         bearing_unit_tol: max | |u| - 1 | of an accepted bearing.
+        max_speed_mps: a pose farther than ``max_speed_mps * dt + jump_tolerance_m`` from the previous one of its
+            track is a pose jump.
+        jump_tolerance_m: the distance any step may add to the speed bound (jitter of the odometry).
+        max_gap_ns: a gap beyond this between two poses of a track starts a new segment; a stamp this far
+            behind its stream's last one is a clock reset.
+        max_stamp_lead_ns: a stamp this far ahead of the other streams is rejected (unless confirmed).
     """
 
     window_size: int = 200
@@ -176,16 +218,19 @@ class OdomAssemblerConfig:
     history: int = 5000
     need_bearing: bool = False
     bearing_unit_tol: float = 1e-3
+    max_speed_mps: float = 100.0
+    jump_tolerance_m: float = 0.5
+    max_gap_ns: int = 1_000_000_000
+    max_stamp_lead_ns: int = 300 * 1_000_000_000
 
     def __post_init__(self) -> None:
-        if int(self.window_size) != self.window_size or self.window_size < 6:
-            raise AssemblerError(f"window_size must be an integer >= 6, got {self.window_size!r}")
-        if int(self.window_stride) != self.window_stride or self.window_stride < 0:
-            raise AssemblerError(f"window_stride must be an integer >= 0, got {self.window_stride!r}")
-        if not self.sync_tolerance_ns >= 0:
-            raise AssemblerError(f"sync_tolerance_ns must be >= 0, got {self.sync_tolerance_ns!r}")
-        if int(self.max_waiting) != self.max_waiting or self.max_waiting < 1:
-            raise AssemblerError(f"max_waiting must be an integer >= 1, got {self.max_waiting!r}")
+        check_config(self, ("max_speed_mps", "max_gap_ns", "max_stamp_lead_ns"))
+        if not (np.isfinite(self.jump_tolerance_m) and self.jump_tolerance_m >= 0):
+            raise AssemblerError(f"jump_tolerance_m must be finite and >= 0, got {self.jump_tolerance_m!r}")
+
+    def step_bound_m(self, dt_ns: int) -> float:
+        """The largest plausible distance (m) between two poses ``dt_ns`` apart."""
+        return self.max_speed_mps * dt_ns / NS_PER_S + self.jump_tolerance_m
 
     @property
     def stride(self) -> int:
@@ -211,26 +256,27 @@ def _psd(m: np.ndarray) -> np.ndarray:
     return (V * np.maximum(ev, 0.0)) @ V.T
 
 
-class OdomAssembler(RejectionCounter):
+class OdomAssembler(StampedStreams):
     """Match ranges with both UAVs' odometry and window them (see the module docstring).
 
     Attributes:
         rejections: counts by reason (:data:`ODOM_REASONS`).
+        reasons: every reason it can count (:data:`ODOM_REASONS`).
         accepted: samples accepted.
+        track_breaks: samples that start a new segment (a pose jump, a gap, a clock reset).
     """
+
+    reasons = ODOM_REASONS
 
     def __init__(self, config: OdomAssemblerConfig | None = None,
                  on_reject: Callable[[Rejection], None] | None = None) -> None:
         self.config = config or OdomAssemblerConfig()
-        super().__init__(on_reject)
+        super().__init__(("range", "odom1", "odom2", "bearing"), self.config.max_gap_ns,
+                         self.config.max_stamp_lead_ns, on_reject)
         self.accepted = 0
         self.tracks = (OdomTrack(), OdomTrack())
-        self._last: dict[str, int | None] = {"range": None, "odom1": None, "odom2": None, "bearing": None}
-        self._bearing_stamps: list[int] = []
-        self._bearings: list[np.ndarray] = []
-        self._pending: deque[tuple[int, float]] = deque()
         self._samples: deque[tuple] = deque()
-        self._skip = 0
+        self._jump_candidate: dict[int, tuple[int, np.ndarray]] = {}
 
     # ---------------------------------------------------------------- inputs
     def add_odom(self, uav: int, stamp_ns: int, p_m: Sequence[float], q_xyzw: Sequence[float],
@@ -244,30 +290,47 @@ class OdomAssembler(RejectionCounter):
         nq = float(np.linalg.norm(q))
         if abs(nq - 1.0) > QUAT_UNIT_TOL:
             return self._reject(stream, "quaternion_not_unit", stamp_ns, f"|q| = {nq:.6g}")
-        bad = self._order(stream, stamp_ns)
+        bad = self._check_stamp(stream, stamp_ns)
         if bad:
             return bad
-        self.tracks[uav - 1].append(stamp_ns, p, q / nq, _covariance_from_msg(cov36))
+        track = self.tracks[uav - 1]
+        jump = self._pose_jump(track, stamp_ns, p)
+        reset = False
+        if jump:
+            cand = self._jump_candidate.get(uav)
+            self._jump_candidate[uav] = (stamp_ns, p)
+            reset = cand is not None and not self._pose_jump_from(cand, stamp_ns, p)
+            if not reset:
+                return self._reject(stream, "odom_pose_jump", stamp_ns, f"{stream} {jump}")
+        self._jump_candidate.pop(uav, None)
+        self._commit_stamp(stream, stamp_ns)
+        gap = bool(track.stamps) and stamp_ns - track.stamps[-1] > self.config.max_gap_ns
+        track.append(stamp_ns, p, q / nq, _covariance_from_msg(cov36), new_segment=reset or gap)
         self._resolve()
         return None
+
+    def _pose_jump(self, track: OdomTrack, stamp_ns: int, p: np.ndarray) -> str:
+        """Why ``p`` at ``stamp_ns`` cannot follow the track's last pose ("" when it can, or after a gap)."""
+        if not track.stamps or not 0 < stamp_ns - track.stamps[-1] <= self.config.max_gap_ns:
+            return ""
+        return self._pose_jump_from((track.stamps[-1], track.p_m[-1]), stamp_ns, p)
+
+    def _pose_jump_from(self, prev: tuple[int, np.ndarray], stamp_ns: int, p: np.ndarray) -> str:
+        dt_ns = stamp_ns - prev[0]
+        dist = float(np.linalg.norm(p - prev[1]))
+        if 0 < dt_ns and dist <= self.config.step_bound_m(dt_ns):
+            return ""
+        return (f"pose jumped {dist:.6g} m in {dt_ns / NS_PER_S:.6g} s (bound {self.config.max_speed_mps:.6g} m/s"
+                f" + {self.config.jump_tolerance_m:.6g} m)")
 
     def add_bearing(self, stamp_ns: int, u: Sequence[float], frame_id: str | None = None) -> str | None:
         """Add a unit bearing (the frame is given by ``bearing_frame_mode``); returns the rejection reason or None."""
         del frame_id  # accepted for the estimator node's bearing callback; the mode says which axes
         stamp_ns = int(stamp_ns)
-        a = np.asarray(u, float).reshape(-1)
-        if a.shape != (3,) or not np.all(np.isfinite(a)):
-            return self._reject("bearing", "nonfinite", stamp_ns, "bearing is not 3 finite numbers")
-        nu = float(np.linalg.norm(a))
-        if abs(nu - 1.0) > self.config.bearing_unit_tol:
-            return self._reject("bearing", "bearing_not_unit", stamp_ns, f"|u| = {nu:.6g}")
-        bad = self._order("bearing", stamp_ns)
-        if bad:
-            return bad
-        self._bearing_stamps.append(stamp_ns)
-        self._bearings.append(a / nu)
-        self._resolve()
-        return None
+        a, reason, detail = check_bearing(u, self.config.bearing_unit_tol)
+        if a is None:
+            return self._reject("bearing", reason, stamp_ns, detail)
+        return self._add_unit_bearing(stamp_ns, a)
 
     def _bearing_at(self, stamp_ns: int) -> np.ndarray | None:
         st = self._bearing_stamps
@@ -277,24 +340,6 @@ class OdomAssembler(RejectionCounter):
             return None
         return self._bearings[best]
 
-    def add_range(self, stamp_ns: int, d_m: float, min_range_m: float = 0.0, max_range_m: float = 0.0) -> str | None:
-        """Add a range (m); returns the rejection reason or None."""
-        stamp_ns = int(stamp_ns)
-        d = float(d_m) if np.isfinite(d_m) else float("nan")
-        if not np.isfinite(d):
-            return self._reject("range", "nonfinite", stamp_ns, f"range {d_m!r} is not finite")
-        if d <= 0:
-            return self._reject("range", "range_nonpositive", stamp_ns, f"range {d:.6g} m <= 0")
-        lo, hi = float(min_range_m), float(max_range_m)
-        if np.isfinite(lo) and np.isfinite(hi) and hi > lo >= 0 and not lo <= d <= hi:
-            return self._reject("range", "range_outside_limits", stamp_ns, f"range {d:.6g} m outside [{lo}, {hi}]")
-        bad = self._order("range", stamp_ns)
-        if bad:
-            return bad
-        self._pending.append((stamp_ns, d))
-        self._resolve()
-        return None
-
     def flush(self) -> None:
         """Decide every waiting range now (end of a recording)."""
         self._resolve(final=True)
@@ -303,9 +348,9 @@ class OdomAssembler(RejectionCounter):
     def pop_window(self) -> OdomWindow | None:
         """The next complete window (with the odometry covariances relative to its middle sample), or None."""
         n = self.config.window_size
-        if len(self._samples) < n:
+        s = first_of_one_segment(self._samples, n, lambda x: x[9])
+        if s is None:
             return None
-        s = list(self._samples)[:n]
         stamps_ns = np.array([x[0] for x in s], dtype=np.int64)
         stamps_s = (stamps_ns - stamps_ns[0]).astype(float) / NS_PER_S + stamps_ns[0] / NS_PER_S
         p1, p2 = np.array([x[1] for x in s]), np.array([x[2] for x in s])
@@ -335,14 +380,9 @@ class OdomAssembler(RejectionCounter):
         return len(self._pending)
 
     # -------------------------------------------------------------- internal
-    def _order(self, stream: str, stamp_ns: int) -> str | None:
-        last = self._last[stream]
-        if last is not None and stamp_ns == last:
-            return self._reject(stream, "duplicate_stamp", stamp_ns, f"{stream} stamp {stamp_ns} ns repeated")
-        if last is not None and stamp_ns < last:
-            return self._reject(stream, "out_of_order_stamp", stamp_ns, f"{stream} stamp before {last} ns")
-        self._last[stream] = stamp_ns
-        return None
+    def _discard_track(self, stream: str, stamp_ns: int) -> int:
+        self._jump_candidate.pop(int(stream[-1]), None)
+        return self.tracks[int(stream[-1]) - 1].discard_from(stamp_ns)
 
     def _resolve(self, final: bool = False) -> None:
         tol = self.config.sync_tolerance_ns
@@ -365,10 +405,9 @@ class OdomAssembler(RejectionCounter):
                 self._reject("range", "missing_bearing", stamp_ns, f"range at {stamp_ns} ns has no bearing")
                 continue
             self.accepted += 1
-            if self._skip > 0:
-                self._skip -= 1
-                continue
-            self._samples.append((stamp_ns, a[0], b[0], a[1], b[1], a[2], b[2], d, u))
+            seg = (a[3], b[3], self._epoch)
+            if not self._enter_segment(seg):
+                self._samples.append((stamp_ns, a[0], b[0], a[1], b[1], a[2], b[2], d, u, seg))
         for t in self.tracks:
             t.prune(self.config.history)
         if len(self._bearing_stamps) > self.config.history:

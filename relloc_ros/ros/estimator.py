@@ -37,7 +37,7 @@ from sensor_msgs.msg import Range
 from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.estimation import pipeline
-from relloc_ros.io.assembler import REASONS, Rejection, SampleAssembler, StampedWindow, config_from_params
+from relloc_ros.io.assembler import Rejection, SampleAssembler, StampedWindow, config_from_params
 from relloc_ros.ros.conversions import (
     declare_validated,
     noise_from_params,
@@ -286,7 +286,8 @@ class EstimatorNode(Node):
             st = dict(self.stats)
             rej = dict(self.assembler.rejections)
             accepted, pending = self.assembler.accepted, self.assembler.pending
-            breaks = getattr(self.assembler, "track_breaks", 0)  # the twist track; odometry has no breaks
+            breaks = self.assembler.track_breaks  # twist or odometry: segments no window spans
+            reasons = self.assembler.reasons
             n_rej = self.assembler.rejected_total
             new_rej = n_rej - self._reported["rejected"]
             new_drop = st["windows_dropped"] - self._reported["dropped"]
@@ -303,7 +304,7 @@ class EstimatorNode(Node):
             "samples_accepted": accepted,
             "samples_waiting": pending,
             "rejected_total": n_rej,
-            **{f"rejected.{r}": rej.get(r, 0) for r in REASONS},
+            **{f"rejected.{r}": rej.get(r, 0) for r in reasons},
             "windows_solved": st["windows_solved"],
             "windows_published": st["windows_published"],
             "windows_not_confident": st["windows_not_confident"],

@@ -55,7 +55,8 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "(stamp time) arrived; 0 = off (safe for fast bag replay)", in_range(0.0, 3600.0)),
     ParamSpec("max_waiting_ranges", 10_000, "ranges that may wait for their twists / bearing (a memory bound for a "
               "silent stream); beyond, the oldest is decided with what has arrived", int_at_least(1)),
-    ParamSpec("max_speed_mps", 100.0, "a twist faster than this (m/s) is rejected as implausible",
+    ParamSpec("max_speed_mps", 100.0, "a twist faster than this (m/s) is rejected as implausible; odometry: the "
+              "speed bound of a pose jump (odom_jump_tolerance_m)",
               in_range(0.0, lo_open=True)),
     ParamSpec("max_accel_mps2", 100.0, "a twist whose velocity changes faster than this (m/s^2) from the previous "
               "one is rejected as implausible", in_range(0.0, lo_open=True)),

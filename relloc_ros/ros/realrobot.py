@@ -37,7 +37,8 @@ from relloc_ros.ros.conversions import (
     vec3,
 )
 
-__all__ = ["REALROBOT_PARAMS", "RealRobotIO", "dof4_config_from_params", "track_config_from_params"]
+__all__ = ["REALROBOT_PARAMS", "RealRobotIO", "dof4_config_from_params", "odom_hygiene_from_params",
+           "track_config_from_params"]
 
 
 def _dof(v: object) -> str | None:
@@ -81,6 +82,12 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
               "outside are dropped", in_range(0.0, 360.0, lo_open=True)),
     ParamSpec("odom_sync_tolerance_s", 0.06, "max distance from a range's stamp to the nearer odometry pose (s)",
               in_range(0.0, 10.0)),
+    ParamSpec("odom_max_gap_s", 1.0, "a gap beyond this (s) between two odometry poses of a UAV breaks its track (no "
+              "window spans it); a stamp this far behind its stream's last one is a clock reset",
+              in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("odom_jump_tolerance_m", 0.5, "an odometry pose farther than max_speed_mps * dt + this (m) from the "
+              "previous one is a pose jump: rejected, or a track break when the next pose continues from it",
+              in_range(0.0)),
     ParamSpec("track_yaw_rate_std_rad", 0.015, "fused track: heading drift of each odometry (rad/sqrt(s))",
               in_range(0.0)),
     ParamSpec("track_t_rate_std_m", 0.02, "fused track: position drift (m/sqrt(s))", in_range(0.0)),
@@ -109,6 +116,13 @@ def track_config_from_params(p: Mapping[str, object], window_size: int, stride: 
                        information_scale=min(1.0, stride / window_size), reset_after=int(p["track_reset_after"]),
                        max_speed_mps=float(p["odom_max_speed_mps"]),
                        odom_walk_std_m_per_sqrt_s=float(p["odom_walk_std_m_per_sqrt_s"]))
+
+
+def odom_hygiene_from_params(p: Mapping[str, object]) -> dict[str, float | int]:
+    """The odometry assembler's stream-hygiene fields from the node's parameter names (s, m, m/s)."""
+    return {"max_speed_mps": float(p["max_speed_mps"]), "jump_tolerance_m": float(p["odom_jump_tolerance_m"]),
+            "max_gap_ns": int(round(float(p["odom_max_gap_s"]) * NS_PER_S)),
+            "max_stamp_lead_ns": int(round(float(p["max_stamp_lead_s"]) * NS_PER_S))}
 
 
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -145,7 +159,8 @@ class RealRobotIO:
                                       max_waiting=int(p["max_waiting_ranges"]),
                                       need_bearing=(self.cfg4.bearings and self.dof == 4)
                                       or (self.dof == 6 and node._need_bearing),
-                                      bearing_unit_tol=float(p["bearing_unit_tolerance"]))
+                                      bearing_unit_tol=float(p["bearing_unit_tolerance"]),
+                                      **odom_hygiene_from_params(p))
             self.assembler = OdomAssembler(cfg, on_reject=node._on_reject)
             if cfg.need_bearing and not node._need_bearing:
                 node.create_subscription(Vector3Stamped, "bearing", node._on_bearing, qos)

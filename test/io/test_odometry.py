@@ -23,7 +23,7 @@ def test_track_interpolates_position_and_attitude_within_tolerance():
     tr = OdomTrack()
     tr.append(10 * S, np.array([0.0, 0.0, 0.0]), yaw_quat(0.0), None)
     tr.append(11 * S, np.array([1.0, 2.0, 0.0]), yaw_quat(0.4), None)
-    p, R, _ = tr.at(10 * S + S // 4, tol_ns=S)
+    p, R, _, _ = tr.at(10 * S + S // 4, tol_ns=S)
     np.testing.assert_allclose(p, [0.25, 0.5, 0.0])
     assert abs(yaw_of(R) - 0.1) < 1e-12
     assert tr.at(10 * S + S // 2, tol_ns=S // 10) is None  # both neighbours 0.5 s away
@@ -34,17 +34,17 @@ def test_track_interpolates_position_and_attitude_within_tolerance():
 def test_assembler_counts_rejections_and_keeps_good_samples():
     asm = OdomAssembler(OdomAssemblerConfig(window_size=6, sync_tolerance_ns=S // 20))
     for k in range(10):
-        s = k * S // 10
+        s = S + k * S // 10
         for uav in (1, 2):
             asm.add_odom(uav, s, [0.1 * k, 0.0, 0.0], yaw_quat(0.01 * k))
         asm.add_range(s, 3.0 + 0.01 * k)
     assert asm.add_odom(1, 5 * S, [np.nan, 0, 0], yaw_quat(0)) == "nonfinite"
     assert asm.add_odom(2, 5 * S, [0, 0, 0], [0, 0, 0.5, 0.5]) == "quaternion_not_unit"
-    assert asm.add_odom(1, 0, [0, 0, 0], yaw_quat(0)) == "out_of_order_stamp"
-    assert asm.add_range(9 * S // 10, 3.0) == "duplicate_stamp"
-    assert asm.add_range(2 * S, -1.0) == "range_nonpositive"
-    assert asm.add_range(2 * S, 300.0, 0.1, 100.0) == "range_outside_limits"
-    asm.add_range(3 * S, 4.0)  # long after the last odometry: no pose within tolerance
+    assert asm.add_odom(1, S, [0, 0, 0], yaw_quat(0)) == "out_of_order_stamp"
+    assert asm.add_range(S + 9 * S // 10, 3.0) == "duplicate_stamp"
+    assert asm.add_range(3 * S, -1.0) == "range_nonpositive"
+    assert asm.add_range(3 * S, 300.0, 0.1, 100.0) == "range_outside_limits"
+    asm.add_range(4 * S, 4.0)  # long after the last odometry: no pose within tolerance
     asm.flush()
     assert asm.rejections == {"nonfinite": 1, "quaternion_not_unit": 1, "out_of_order_stamp": 1,
                               "duplicate_stamp": 1, "range_nonpositive": 1, "range_outside_limits": 1,
@@ -61,8 +61,8 @@ def test_message_covariances_enter_relative_to_the_anchor():
         cov = np.zeros(36)
         cov[0] = cov[7] = cov[14] = 0.01 * (k + 1)  # grows along the track (all-zero = not filled)
         for uav in (1, 2):
-            asm.add_odom(uav, k * S, [0.2 * k, 0.1 * k * uav, 0.0], yaw_quat(0.0), cov)
-        asm.add_range(k * S, 3.0)
+            asm.add_odom(uav, (k + 1) * S, [0.2 * k, 0.1 * k * uav, 0.0], yaw_quat(0.0), cov)
+        asm.add_range((k + 1) * S, 3.0)
     w = asm.pop_window()
     np.testing.assert_allclose(np.diagonal(w.cov1_m2, axis1=1, axis2=2)[:, 0], 0.01 * np.abs(np.arange(7) - 3))
 
