@@ -23,17 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc_ros.core.so3 import hat, so3_log_batch
+from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
 
-
-def exp_left_batch(w_rad: np.ndarray) -> np.ndarray:
-    """Rodrigues of the rows (K, 3) -> (K, 3, 3) (the refinement's batch exponential)."""
-    from relloc_ros.core.so3 import exp_left_batch as batch
-
-    return batch(w_rad)
-
-__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "left_cov_back", "left_fisher_back"]
+__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact", "left_cov_back",
+           "left_fisher_back", "lever_bend_negligible"]
 
 #: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
 STRAIGHT_REL = 1e-9
@@ -137,36 +131,72 @@ def left_fisher_back(F_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
     return 0.5 * (F + F.T)
 
 
-def ros_cov_back_unscented(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray:
+#: Gauss-Hermite nodes per rotation axis of :func:`ros_cov_back_exact` (5: exact for polynomials of degree 9).
+GH_NODES = 5
+
+
+def _gauss_hermite_3d(k: int = GH_NODES) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (k^3, 3) and weights (k^3,) of the tensor Gauss-Hermite rule for a standard normal in 3-D."""
+    x, wx = np.polynomial.hermite_e.hermegauss(k)
+    wx = wx / wx.sum()
+    g = np.stack(np.meshgrid(x, x, x, indexing="ij"), axis=-1).reshape(-1, 3)
+    wg = np.einsum("i,j,k->ijk", wx, wx, wx).reshape(-1)
+    return g, wg
+
+
+_GH = _gauss_hermite_3d()
+
+
+def _sqrt_psd(c: np.ndarray) -> np.ndarray:
+    ev, V = np.linalg.eigh(0.5 * (c + c.T))
+    return V * np.sqrt(np.clip(ev, 0.0, None))[None, :]
+
+
+def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray:
     """A canonical ROS-order covariance mapped to the original frames through the exact (nonlinear) map.
 
-    The 12 symmetric sigma points ``+-sqrt(6)`` along the columns of a square root of ``cov_c``, each pose
-    mapped with :func:`pose_back`, their spread about the mapped estimate. Equal to :func:`ros_cov_back` for a
-    linear map; beyond it, it carries the second-order term of a rotation about a far origin: a rotation error
-    ``theta`` moves ``t`` by ``|R m2| theta^2 / 2`` along the lever arm, where the linear map claims nothing.
+    The second moment, about the mapped estimate, of the published error when the canonical error is Gaussian
+    with covariance ``cov_c``. The map is exact and linear in the canonical translation error and in the rotation
+    error (``dtheta = A1^T dtheta_c``); only the lever arm ``a = R m2`` bends it: the published translation error
+    is ``A1^T dt_c - (exp(dtheta) - I) a``. So the translation error is split into its regression on the
+    rotation error and an independent rest, and the rotation error is integrated with a tensor Gauss-Hermite rule
+    (:data:`GH_NODES`^3 points; it carries every product of rotation components, e.g. the ``L theta_par theta_perp``
+    term across the lever arm that a sigma-point rule along the axes misses). Equal to :func:`ros_cov_back` for
+    ``m2 = 0``; beyond it, it carries a rotation error ``theta`` about a far origin moving ``t`` by
+    ``|R m2| theta^2 / 2`` along the lever arm (and by higher orders), where the linear map claims nothing.
     """
     if not np.all(np.isfinite(cov_c)):
         return np.full((6, 6), np.inf)
-    ev, V = np.linalg.eigh(0.5 * (cov_c + cov_c.T))
-    S = V * np.sqrt(np.clip(ev, 0.0, None))[None, :] * np.sqrt(6.0)
-    D = np.concatenate([S.T, -S.T])  # (12, 6) sigma offsets in ROS order (t, dtheta)
-    p0 = pose_back(pose_c, f)
-    Rs = exp_left_batch(D[:, 3:]) @ pose_c.R  # canonical rotations of the points
-    R_o = np.einsum("ij,kjl,lm->kim", f.A1.T, Rs, f.A2)  # A1^T R_c A2
-    t_o = (pose_c.t_m + D[:, :3]) @ f.A1 + f.m1_m - R_o @ f.m2_m
-    Y = np.concatenate([t_o - p0.t_m, so3_log_batch(R_o @ p0.R.T)], axis=1)
-    c = Y.T @ Y / Y.shape[0]
-    return 0.5 * (c + c.T)
+    c = 0.5 * (cov_c + cov_c.T)
+    C_tt, C_tr, C_rr = c[:3, :3], c[:3, 3:], c[3:, 3:]
+    K = C_tr @ np.linalg.pinv(C_rr, rcond=1e-12, hermitian=True)
+    rest = C_tt - K @ C_tr.T  # translation covariance given the rotation (canonical axes)
+    z, wts = _GH
+    th_c = z @ _sqrt_psd(C_rr).T  # (k^3, 3) canonical rotation errors
+    th = th_c @ f.A1  # the same errors about the original axes (A1^T dtheta_c, as rows)
+    a = pose_back(pose_c, f).R @ f.m2_m
+    Rs = exp_left_batch(th)
+    h_t = (th_c @ K.T) @ f.A1 - (Rs @ a - a)
+    H = np.concatenate([h_t, th], axis=1)
+    M = (H * wts[:, None]).T @ H
+    M[:3, :3] += f.A1.T @ _psd_part(rest) @ f.A1
+    return 0.5 * (M + M.T)
+
+
+def _psd_part(c: np.ndarray) -> np.ndarray:
+    S = _sqrt_psd(c)
+    return S @ S.T
 
 
 def lever_bend_negligible(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> bool:
-    """The exact map's second-order term ``|R m2| theta^2`` is below a fifth of the linear sd along the lever arm
-    (its variance then adds < 4 %: :func:`ros_cov_back_unscented` would equal the linear map to that)."""
-    a = R @ f.m2_m
-    L = float(np.linalg.norm(a))
+    """The exact map's second-order terms, ``|R m2| theta^2`` along the lever arm and ``|R m2| theta_par theta_perp``
+    across it, stay below a fifth of the smallest translation sd the rotation does not explain (their variance then
+    adds < 4 % in every direction: :func:`ros_cov_back_exact` would equal the linear map to that)."""
+    L = float(np.linalg.norm(R @ f.m2_m))
     if L == 0.0 or not np.all(np.isfinite(cov_c)):
         return True
-    lin = ros_cov_back(cov_c, R, f)
-    var_a = float(a @ lin[:3, :3] @ a) / (L * L)
-    sag = L * float(np.trace(cov_c[3:, 3:]))
-    return sag * sag < 0.04 * var_a
+    c = 0.5 * (cov_c + cov_c.T)
+    rest = c[:3, :3] - c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True) @ c[3:, :3]
+    floor = float(np.linalg.eigvalsh(0.5 * (rest + rest.T))[0])
+    sag = L * float(np.trace(c[3:, 3:]))
+    return sag * sag < 0.04 * max(floor, 0.0)

@@ -58,7 +58,7 @@ import numpy as np
 from relloc_ros.core.crlb import Crlb, left_jacobian
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import hat, so3_log
+from relloc_ros.core.so3 import so3_log
 from relloc_ros.core.types import Pose, Window, validate_window
 from relloc_ros.estimation.ambiguity import (
     AMBIGUITY_NATS,
@@ -77,7 +77,7 @@ from relloc_ros.estimation.canonical import (
     lever_bend_negligible,
     pose_back,
     ros_cov_back,
-    ros_cov_back_unscented,
+    ros_cov_back_exact,
     to_canonical,
 )
 from relloc_ros.estimation.joint import JOINT_METHOD, certified_sdr, joint_cwls, linear_aoa_start
@@ -99,7 +99,6 @@ from relloc_ros.estimation.robust import (
     remove_outliers,
 )
 from relloc_ros.estimation.sdr import METHODS, Estimate, estimate, length_scale_m
-from relloc_ros.solvers.lm import Refined
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
@@ -239,60 +238,9 @@ def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable
     return Crlb(F, 0.5 * (cov + cov.T), cov_left, 6, cond)
 
 
-#: A published pose is ``ambiguous`` when the map to the original frames bends its Gaussian (the exact map's
-#: covariance exceeds the linear one by more than :data:`LEVER_BEND_RATIO` in some direction) and the rotation
-#: is this uncertain (rad, sqrt of the trace of its block): the pose is then a banana of the lever arm's radius.
-LEVER_ROTATION_SD_RAD = 0.1
-LEVER_BEND_RATIO = 2.0
 #: The exact map's covariance is published instead of the linearly mapped one when it is this much larger in
 #: some direction (below, the CRLB is published unchanged: the map is linear to well within its precision).
 UT_GATE = 1.1
-#: The Laplace check also probes along the published axes when UAV 2's origin is this many length scales
-#: or more from its track's centroid (the scenarios' own windows sit at 0.25-0.6: the two checks then agree).
-PUBLISHED_PROBE_MIN = 0.7
-
-
-def _published_laplace(lik: Likelihood, best: Refined, frames: Frames, L_m: float,
-                       toa_only: bool) -> tuple[LaplaceCheck, Likelihood, Refined, np.ndarray] | None:
-    """The Laplace check in the published parametrisation (None when UAV 2's origin is near the window).
-
-    The published ``(R, t)`` perturbs the rotation about UAV 2's own origin; when that origin is away from the
-    track's centroid (more than :data:`PUBLISHED_PROBE_MIN` length scales), a valley the canonical probes
-    (about the centroid) miss can show along the published axes, where the CRLB would then be dishonest. The
-    probes run on the canonical window with UAV 2's positions shifted back to its origin (axes stay canonical:
-    turning either frame does not change them). Returns the check (flat points in the canonical
-    parametrisation), its likelihood, the estimate and ``J = d(published) / d(canonical)`` (left, (dtheta, t)).
-    """
-    s = frames.A2 @ frames.m2_m
-    if float(np.linalg.norm(s)) <= PUBLISHED_PROBE_MIN * L_m:
-        return None
-    lp = Likelihood(Window(lik.p1, lik.p2 + s, lik.d, lik.u), lik.noise, lik.with_bearings)
-    if lik.bw is not None:
-        lp.bw = lik.bw
-    J = np.eye(6)
-    J[3:, :3] = hat(best.R @ s)
-    Ji = np.eye(6)
-    Ji[3:, :3] = -J[3:, :3]
-    ref = Refined(best.R, best.t_m - best.R @ s, best.nll, best.iterations, best.converged, best.decrement,
-                  Ji.T @ best.fisher_left @ Ji)
-    check = laplace_check(lp, ref, k_outer=LAPLACE_K_OUTER if toa_only else None)
-    flat = []
-    for f in check.flat:  # back to the canonical parametrisation (for the mixture covariance)
-        Jf = np.eye(6)
-        Jf[3:, :3] = hat(f.R @ s)
-        flat.append(Refined(f.R, f.t_m + f.R @ s, f.nll, f.iterations, f.converged, f.decrement,
-                            Jf.T @ f.fisher_left @ Jf))
-    return dataclasses.replace(check, flat=tuple(flat)), lp, ref, J
-
-
-def _published_profile(pub: tuple[LaplaceCheck, Likelihood, Refined, np.ndarray]) -> tuple[np.ndarray, float]:
-    """The profile-likelihood covariance from the published-axes probes, in the canonical parametrisation."""
-    check, lp, ref, J = pub
-    cov_pub, inflation = profile_covariance(lp, ref, check)
-    Ji = np.eye(6)
-    Ji[3:, :3] = -J[3:, :3]
-    c = Ji @ cov_pub @ Ji.T
-    return 0.5 * (c + c.T), inflation
 
 
 def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
@@ -302,16 +250,6 @@ def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
     except np.linalg.LinAlgError:
         return float("inf")
     return float(np.linalg.eigvalsh(Li @ ut @ Li.T)[-1])
-
-
-def _bent_by_lever(cov_c: np.ndarray, bend: float, pose: Pose, frames: Frames) -> str:
-    """Why the published Gaussian would be dishonest in the original frames ("" when it is not)."""
-    sd_rot = float(np.sqrt(max(np.trace(cov_c[3:, 3:]), 0.0)))
-    if sd_rot <= LEVER_ROTATION_SD_RAD or bend <= LEVER_BEND_RATIO:
-        return ""
-    lever = float(np.linalg.norm(pose.R @ frames.m2_m))
-    return (f"pose not Gaussian in the published frames: rotation sd {sd_rot:.3f} rad about UAV 2's origin"
-            f" {lever:.0f} m from its track bends the covariance {bend:.1f}x")
 
 
 def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
@@ -451,15 +389,10 @@ def solve_window(
         # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
         toa_only = not lik.with_bearings or not np.any(lik.bw)
         laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
-        pub = _published_laplace(lik, best, frames, L_m, toa_only) if laplace.valid else None
-        if pub is not None and (not pub[0].valid or pub[0].ratio < laplace.ratio):
-            laplace = pub[0]  # the published axes see a flatter profile than the canonical ones
-        else:
-            pub = None
     prof = None
     if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance
-        prof = profile_covariance(lik, best, laplace) if pub is None else _published_profile(pub)
+        prof = profile_covariance(lik, best, laplace)
     return _finish(method, best.pose, best.fisher_left, e, cert, path, cands, L_m, t0, best.nll, refined=True,
                    obs=obs, laplace=laplace, prof=prof, frames=frames, check=check, fit=fit, stamps=_stamps_ns(w))
 
@@ -544,14 +477,11 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
             if lever_bend_negligible(c_ok, pose.R, frames):
                 ut, bend = lin, 1.0
             else:
-                ut = ros_cov_back_unscented(c_ok, canonical_pose, frames)
+                ut = ros_cov_back_exact(c_ok, canonical_pose, frames)
                 bend = _bend(lin, ut)
             cov = lin if bend <= UT_GATE else ut
             if bend > UT_GATE:
                 inflation = max(inflation, bend)
-            bent = _bent_by_lever(c_ok, bend, pose, frames)
-            if bent:
-                status, message, candidates, inflation = "ambiguous", bent, (pose,), float("nan")
         else:
             cov = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
         candidates = tuple(pose_back(c, frames) for c in candidates)

@@ -12,7 +12,7 @@ import pytest
 from relloc_ros.core.crlb import crlb
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.so3 import rotation_angle_rad, so3_exp, so3_log
-from relloc_ros.core.types import Window
+from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation.ambiguity import (
     dual_certificate,
     mirror_poses,
@@ -391,25 +391,28 @@ def _long_s3_window(k: int, draw: int):
 
 
 def test_outer_laplace_ring_flags_the_confident_wrong_long_run_window() -> None:
-    """Long s3 run, window 7 (~90 m apart), draw 13: the ML estimate is the truth basin's minimum, no second
-    minimum within 6 nats, the 3-sigma ring is Gaussian (ratio ~0.8), yet NEES 270 under the CRLB (the truth is
-    6.5 nats up, the Gaussian says 135). The 4-sigma profile ring sees the valley (ratio ~0.14)."""
+    """Long s3 run, window 10 (~120 m apart), draw 9: the ML estimate is the truth basin's minimum, no second
+    minimum, the 3-sigma ring is Gaussian (ratio ~0.82), yet NEES 55 under the CRLB. The 4-sigma profile ring
+    sees the valley (ratio ~0.20)."""
     from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.estimation.canonical import frames_of, to_canonical
     from relloc_ros.solvers.lm import refine_batch
 
-    sub, w = _long_s3_window(7, 13)
+    sub, w = _long_s3_window(10, 9)
     r = solve_window("sdr_toa", w, NOISE)
     assert r.ambiguity_gap_nats > 6.0
     assert r.laplace_ratio >= LAPLACE_RATIO > r.laplace_ratio_outer  # only the outer ring fails
     assert r.status == "ambiguous" and r.message.startswith("Laplace check failed: a 4-sigma profile probe")
     assert np.allclose(r.candidates[0].R, r.pose.R) and len(r.candidates) >= 2
-    lik = Likelihood(w, NOISE, False)
-    best = refine_batch(lik, [r.pose], 0)[0]
-    assert laplace_check(lik, best, k_outer=None).valid  # without the outer ring: `ok`, NEES 270
+    f = frames_of(w)  # the check runs in the window's own frames
+    lik = Likelihood(to_canonical(w, f), NOISE, False)
+    Rc = f.A1 @ r.pose.R @ f.A2.T
+    best = refine_batch(lik, [Pose(Rc, f.A1 @ (r.pose.R @ f.m2_m + r.pose.t_m - f.m1_m))], 0)[0]
+    assert laplace_check(lik, best, k_outer=None).valid  # without the outer ring: `ok`, NEES 55
     from relloc_ros.estimation.pipeline import ros_covariance
 
     e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
-    assert e @ np.linalg.solve(ros_covariance(r.bound), e) > 100.0  # the CRLB it would have published
+    assert e @ np.linalg.solve(ros_covariance(r.bound), e) > 25.0  # the CRLB it would have published
     c = laplace_check(lik, best)
     W, _, _ = sigma_points(best.fisher_left, LAPLACE_K_OUTER)
     for p in c.flat:  # real poses 4 sigma out along their probe axis, within 0.5 * 8 nats of the best
@@ -487,30 +490,21 @@ def test_gaussian_window_publishes_exactly_the_crlb() -> None:
     assert np.all(np.linalg.eigvalsh(np.linalg.solve(W, np.linalg.solve(W, C).T)) >= 1.0 - 1e-9)  # C >= CRLB
 
 
-def test_far_s2_banana_window_gets_the_profile_covariance(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Long s2 run, window 5 (~264 m apart), TOA-AOA draw 4: `ok` (3-sigma ratio 0.54, just above 0.5), the
-    ML estimate is the truth basin's minimum, NEES 170 under the CRLB (the truth 12 CRLB sigmas out along the
-    stiffest axis, 3.7 nats up: a curved valley). The profile covariance (ratio < 0.8) covers it: NEES ~15,
-    never below the CRLB, status still `ok`."""
-    from relloc_ros.estimation import pipeline
+def test_far_s2_window_publishes_the_exact_map_of_its_covariance() -> None:
+    """Long s2 run, window 5 (~264 m apart), TOA-AOA draw 4: `ok` in the window's own frames (3-sigma ratio 0.80).
+    UAV 2's origin sits ~260 m from its track and the rotation sd is 0.116 rad, so the published ``t`` (that
+    origin in UAV 1's frame) lies on a banana: the CRLB mapped linearly has NEES 170 at the truth, the exact map
+    of the same Gaussian (Gauss-Hermite over the rotation) NEES ~16."""
     from relloc_ros.estimation.pipeline import ros_covariance
 
     sub, w = _long_window("s2", 5, 4, 605)
     r = solve_window("sdr_toa_aoa", w, NOISE)
-    # the rotation sd 0.116 rad about UAV 2's origin ~260 m away bends the published Gaussian: withheld
-    assert r.status == "ambiguous" and r.message.startswith("pose not Gaussian in the published frames")
-    assert _nees(r, sub.pose) < 25.0
-    monkeypatch.setattr(pipeline, "LEVER_ROTATION_SD_RAD", 1.0)  # without that rule: `ok`, profile covariance
-    r = solve_window("sdr_toa_aoa", w, NOISE)
-    assert r.status == "ok" and LAPLACE_RATIO <= r.laplace_ratio < PROFILE_COV_GATE
+    assert r.status == "ok" and r.laplace_ratio >= LAPLACE_RATIO
     crlb_ros = ros_covariance(r.bound)
     e = np.concatenate([sub.pose.t_m - r.pose.t_m, so3_log(sub.pose.R @ r.pose.R.T)])
-    nees_crlb, nees = e @ np.linalg.solve(crlb_ros, e), _nees(r, sub.pose)
-    assert nees_crlb > 100.0 and nees < 25.0
-    assert r.covariance_inflation > 5.0
-    # never below the CRLB (to the second-order terms of the exact map to the published frames)
-    assert np.linalg.eigvalsh(r.cov_ros - crlb_ros).min() > -1e-6 * np.abs(crlb_ros).max()
-    assert np.allclose(r.bound.cov_left[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])], crlb_ros)  # bound unchanged
+    assert e @ np.linalg.solve(crlb_ros, e) > 100.0 and _nees(r, sub.pose) < 25.0
+    assert r.covariance_inflation > 5.0  # along the lever arm: the L theta^2 / 2 the linear map puts at 0
+    np.testing.assert_allclose(r.cov_ros[3:, 3:], crlb_ros[3:, 3:], rtol=1e-9)  # the rotation block is exact
 
 
 def test_profile_covariance_numpy_path_equals_the_compiled_one() -> None:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import rotation_angle_rad, so3_exp
-from relloc_ros.core.types import Window
+from relloc_ros.core.so3 import hat, rotation_angle_rad, so3_exp, so3_log
+from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation.pipeline import solve_window
 from relloc_ros.sim.scenario import make_scenario, simulate
 
@@ -16,6 +18,9 @@ Q1 = so3_exp(np.array([0.7, -1.9, 0.4]))
 Q2 = so3_exp(np.array([-2.1, 0.3, 1.2]))
 I3 = np.eye(3)
 MOVES = {  # (Q1, b1_m, Q2, b2_m): new coordinates p1' = Q1 p1 + b1, p2' = Q2 p2 + b2
+    "uav2 origin 1e3 m": (I3, np.zeros(3), I3, 1e3 * np.array([0.6, -0.8, 0.0])),
+    "uav2 origin 1e4 m": (I3, np.zeros(3), I3, 1e4 * np.array([0.0, 0.6, 0.8])),
+    "uav2 origin 1e5 m": (I3, np.zeros(3), I3, 1e5 * np.array([-0.8, 0.0, 0.6])),
     "uav2 origin 1e6 m": (I3, np.zeros(3), I3, 1e6 * np.array([0.6, -0.8, 0.0])),
     "uav1 origin 1e6 m": (I3, 1e6 * np.array([0.0, 0.28, 0.96]), I3, np.zeros(3)),
     "uav2 axes turned": (I3, np.zeros(3), Q2, np.zeros(3)),
@@ -37,13 +42,7 @@ def test_moved_or_turned_frames_give_the_same_status_and_pose(name, method, move
     r0 = solve_window(method, w, NOISE)
     r = solve_window(method, _moved(w, Q1m, b1, Q2m, b2), NOISE)
     assert r0.status == "ok"
-    if method == "sdr_toa" and np.linalg.norm(b2) > 0:
-        # TOA-only, UAV 2's origin 1e6 m from its track: the rotation sd (~0.06 rad) bends the published pose into a
-        # banana 1e6 m in radius; the Laplace check along the published axes withholds it (published anyway, its
-        # mean NEES would be 120: docs/robustness.md). The best candidate is still the same pose.
-        assert r.status == "ambiguous" and r.message.startswith("Laplace check failed")
-    else:
-        assert r.status == r0.status
+    assert r.status == r0.status and r.message == r0.message  # decided in the window's own frames
     R_back = Q1m.T @ r.pose.R @ Q2m  # the estimate expressed back in the original frames
     t_back = Q1m.T @ (r.pose.t_m - b1) + R_back @ Q2m.T @ b2
     scale = 1.0 + np.linalg.norm(b1) + np.linalg.norm(b2)
@@ -68,3 +67,37 @@ def test_the_translation_covariance_carries_the_lever_arm_of_a_far_origin():
     sd_rot = np.sqrt(np.trace(r0.cov_ros[3:, 3:]))
     sd_t = np.sqrt(np.trace(r.cov_ros[:3, :3]))
     assert 0.3 * lever * sd_rot < sd_t < 3 * lever * sd_rot
+
+
+def _nees(res, truth) -> float:
+    e = np.concatenate([res.pose.t_m - truth.t_m, so3_log(res.pose.R @ truth.R.T)])
+    return float(e @ np.linalg.solve(res.cov_ros, e))
+
+
+def test_the_published_covariance_stays_honest_far_from_the_origin():
+    """s3 TOA-only (rotation sd ~0.06 rad), 20 seeded windows, UAV 2's origin moved by 1e4 and 1e6 m: every window
+    keeps its status and the mean NEES of the published covariance stays near 6 (measured 6.0 / 6.3 / 6.3 at
+    0 / 1e4 / 1e6 m), where the linear map of the covariance gives NEES ~5e5 and ~5e9 (the lever arm's second- and
+    higher-order terms: the truth sits L theta^2 / 2 off along the lever arm, which a linear map puts at 0)."""
+    sc = make_scenario("s3")
+    for L in (1e4, 1e6):
+        b2 = L * np.array([0.0, 0.6, 0.8])
+        truth_R = sc.pose.R
+        truth_t = sc.pose.t_m - truth_R @ b2
+        pub, lin = [], []
+        for seed in range(20):
+            w = simulate(sc, NOISE, np.random.default_rng([17, seed])).head(25)
+            w = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+            r0 = solve_window("sdr_toa", w, NOISE)
+            r = solve_window("sdr_toa", _moved(w, I3, np.zeros(3), I3, b2), NOISE)
+            assert r.status == r0.status
+            if r.status != "ok":
+                continue
+            truth = Pose(truth_R, truth_t)
+            pub.append(_nees(r, truth))
+            J = np.eye(6)
+            J[:3, 3:] = hat(r.pose.R @ b2)
+            lin.append(_nees(dataclasses.replace(r, cov_ros=J @ r0.cov_ros @ J.T), truth))
+        assert len(pub) >= 15
+        assert 3.0 < np.mean(pub) < 10.0, (L, np.mean(pub))
+        assert np.mean(lin) > 1e3 * np.mean(pub), (L, np.mean(lin))
