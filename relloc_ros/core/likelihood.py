@@ -113,6 +113,27 @@ class Likelihood:
         ang = np.arctan2(np.linalg.norm(_cross(gh, ug), axis=1), np.einsum("ni,ni->n", gh, ug))
         return z2, np.where(self.bw > 0, ang * ang / (self.eta2 * v), 0.0)
 
+    def range_leverages(self, R: np.ndarray, t: np.ndarray, fisher: np.ndarray | None = None) -> np.ndarray:
+        """Leverage of each range at ``(R, t)`` (N,): ``h_n = w_n J_n F^-1 J_n^T``.
+
+        With ``F`` this window's Fisher information (the default; bearings of weight ``bw`` included), ``h_n`` in
+        [0, 1] is the fraction of a bias on range n that the ML fit absorbs: its normalised residual has variance
+        ``1 - h_n`` (``sum h = 6`` for ranges alone). With ``fisher`` the information of a fit that left range n
+        out, ``h_n`` is the variance the fit's error adds to range n's prediction (its predictive variance is
+        ``1 + h_n``)."""
+        _, g, r = self._rows(R[None], t[None])
+        Rp2 = g - (t - self.p1)
+        gh = g / r[:, None]
+        v, rel = self._var(r)
+        Jd = np.concatenate([_cross(Rp2, gh), gh], axis=1)
+        wd = 1.0 / v + 0.5 * rel * rel
+        if self.with_bearings:
+            wd = wd + self.bw * rel * rel
+        F = self.evaluate(R, t)[2] if fisher is None else fisher
+        X = np.linalg.lstsq(F, Jd.T, rcond=None)[0]
+        h = wd * np.einsum("ni,in->n", Jd, X)
+        return np.clip(h, 0.0, 1.0) if fisher is None else np.maximum(h, 0.0)
+
     def evaluate(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """NLL, its gradient (6,) and the Fisher information (6, 6) over ``(dtheta left, t)``."""
         f, g, F = self.evaluate_batch(R[None], t[None])

@@ -15,11 +15,21 @@ does not have. :func:`relloc_ros.estimation.pipeline.solve_window` therefore tes
    (a bearing: the same tail probability for its 2 dof) and, once a sample was left out, the test passes on
    the rest (a TOA-only fit absorbs part of a 0.5-1 m bias: its residual falls below 4 sigma while the
    window's chi-square stays high). Samples left out are then re-admitted, most plausible first, when they
-   fit the final estimate within the threshold and the window stays consistent with them (the contaminated
-   first fit can push a good sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
+   fit the final estimate within the threshold (a range also passes the NLOS test, by its predictive residual
+   ``z / sqrt(1 + h)``) and the window stays consistent with them (the contaminated first fit can push a good
+   sample out). A range outlier leaves out its whole sample (its bearing too: the refinement
    kernels weight bearings per sample, ranges not); a bearing outlier only its bearing.
    One at a time, because a least-squares fit spreads a large outlier over the good samples: 2-3 NLOS
    ranges of 1-3 m at 0.1 m noise put several good ranges above 4 sigma in the first fit.
+   **NLOS test** (once the window had an outlier and the rest fits at :data:`CLEANED_P`): a range at the end of
+   a track has a leverage ``h`` of 0.65-0.9 in a TOA-only window (:meth:`relloc_ros.core.likelihood.Likelihood
+   .range_leverages`): the fit absorbs that share of its bias, and a 0.5-0.9 m NLOS bias leaves a residual of 1-2
+   sigma that no 4-sigma test sees while it moves the pose by 5-8 sigma. So each range left is also tested by
+   its studentised residual ``z / sqrt(1 - h)``, one-sided (an NLOS range is only ever too long; a range the fit
+   bends towards an absorbed neighbour comes out too short), at the family-wise level ``1 - CLEANED_P`` over the
+   ranges left (Bonferroni: 2.9 sigma for 24 ranges); the most significant is left out and the elimination goes
+   on. A window whose rest does not fit at :data:`CLEANED_P` is not cleaned further (it is ``inconsistent``: more
+   removals could always make it look consistent).
 3. The window is then solved on its inliers (candidate search, Laplace check: the covariance is the
    inliers' CRLB), and tested again: at :data:`CLEANED_P` = 0.95 when outliers were left out (the rest must
    fit well), at :data:`INCONSISTENT_P` = 1 - 1e-6 when none was (a clean window whose residuals are merely in
@@ -147,6 +157,28 @@ def inlier_likelihood(w: Window, noise: NoiseModel, with_bearings: bool, range_i
     return sub, lik
 
 
+def _nlos_logsf(w: Window, full: Likelihood, lik: Likelihood, pose: Pose, r_in: np.ndarray) -> np.ndarray:
+    """One-sided log tail probabilities of the ranges' studentised residuals at ``pose`` (the fit of ``lik``, the
+    inliers), towards too long: an NLOS range is only ever longer than the true distance.
+
+    Each residual is standardised by its leverage (:meth:`~relloc_ros.core.likelihood.Likelihood.range_leverages`):
+    an inlier's by its variance ``1 - h`` (studentised: the fit absorbs ``h`` of a bias on it, most at the ends of
+    a track, where ``h`` reaches 0.7-0.9 in TOA-only windows), a left-out range's by its predictive variance
+    ``1 + h``. A range the fit bends towards an absorbed NLOS neighbour comes out too short, not too long."""
+    r = np.linalg.norm(w.p2_m @ pose.R.T + pose.t_m - w.p1_m, axis=1)
+    z2, _ = full.residuals(pose.R, pose.t_m)
+    z = np.sign(np.asarray(w.d_m) - r) * np.sqrt(z2)
+    h = full.range_leverages(pose.R, pose.t_m, fisher=lik.evaluate(pose.R, pose.t_m)[2])
+    t = np.where(r_in, z / np.sqrt(np.maximum(1.0 - h, 1e-3)), z / np.sqrt(1.0 + h))
+    return log_ndtr(-t)
+
+
+def _family_logsf(removed: int, tested: int) -> float:
+    """The family-wise threshold (log tail probability) of the NLOS test once a window had an outlier: level
+    ``1 - CLEANED_P`` over the ``tested`` ranges left (Bonferroni: 2.9 sigma one-sided for 24 ranges)."""
+    return float(np.log((1.0 - CLEANED_P) / tested)) if removed and tested else -np.inf
+
+
 def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Pose,
                     outlier_sigma: float = OUTLIER_SIGMA) -> OutlierFit:
     """Backward elimination from ``start`` (see the module docstring); never removes beyond the caps."""
@@ -170,9 +202,19 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
         worst_b = int(np.argmin(lb)) if lb is not None else -1
         take_bearing = lb is not None and lb[worst_b] < lr[worst_r]
         worst = lb[worst_b] if take_bearing else lr[worst_r]
-        removed = n - int(np.count_nonzero(r_in)) + nb0 - int(np.count_nonzero(b_in & r_in) if b_in is not None else 0)
-        if worst >= limit_lr and (removed == 0 or consistency(lik, pose).passed):
-            break  # nothing beyond the threshold is left, and a window with outliers is consistent again
+        n_b = int(np.count_nonzero(b_in & r_in)) if b_in is not None else 0
+        removed = n - int(np.count_nonzero(r_in)) + nb0 - n_b
+        if worst >= limit_lr and removed > 0 and consistency(lik, pose).passed:
+            if not consistency(lik, pose, CLEANED_P).passed:
+                break  # the inliers do not fit well: the window will be inconsistent, nothing more to clean
+            # the window had outliers and the rest fits: no range left may be too long for the rest (NLOS test)
+            family = _family_logsf(removed, int(np.count_nonzero(r_in)))
+            ls = np.where(r_in, _nlos_logsf(w, full, lik, pose, r_in), 0.0)
+            worst_r, take_bearing = int(np.argmin(ls)), False
+            if ls[worst_r] >= family:
+                break
+        elif worst >= limit_lr and removed == 0:
+            break  # nothing beyond the threshold: the window keeps every sample
         if take_bearing and nb0 - int(np.count_nonzero(b_in & r_in)) < max_b:
             b_in[worst_b] = False
         elif not take_bearing and n - int(np.count_nonzero(r_in)) < max_r:
@@ -183,7 +225,10 @@ def remove_outliers(w: Window, noise: NoiseModel, with_bearings: bool, start: Po
         _, lik = inlier_likelihood(w, noise, with_bearings, r_in, b_in)
     # re-admit, most plausible first, what fits the final estimate and keeps the window consistent
     lr, lb = _logsf(*full.residuals(pose.R, pose.t_m))
-    cands = [(lr[i], "r", i) for i in np.flatnonzero(~r_in & (lr >= limit_lr))]
+    removed = n - int(np.count_nonzero(r_in)) + (nb0 - int(np.count_nonzero(b_in & r_in)) if b_in is not None else 0)
+    ln = _nlos_logsf(w, full, lik, pose, r_in)
+    family = _family_logsf(removed, int(np.count_nonzero(r_in)) + 1)
+    cands = [(lr[i], "r", i) for i in np.flatnonzero(~r_in & (lr >= limit_lr) & (ln >= family))]
     if b_in is not None:
         cands += [(lb[i], "b", i) for i in np.flatnonzero(~b_in & r_in & (full.bw > 0) & (lb >= limit_lr))]
     changed = False

@@ -114,3 +114,48 @@ def test_inconsistent_windows_are_a_warning_in_diagnostics():
 
     level, text = diagnostic_level("inconsistent", "residual chi-square 900 above 90", 0, 0, 0)
     assert level == DiagnosticStatus.WARN and "pose not published" in text
+
+
+def _draw(seed, name: str = "s3") -> tuple[Window, object]:
+    sc = make_scenario(name)
+    w = simulate(sc, NOISE, np.random.default_rng(seed)).head(25)
+    return Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s), sc
+
+
+@pytest.mark.parametrize(("seed", "idx", "bias_m"), [((7, 69), (10, 24), (2.73, 0.89)),
+                                                     ((7, 84), (14, 24), (2.58, 0.67))])
+def test_an_nlos_range_the_toa_only_fit_absorbs_is_found_once_the_window_had_an_outlier(seed, idx, bias_m):
+    """s3 TOA-only: a 2.6-2.7 m NLOS range and a 0.7-0.9 m one on the track's last sample (leverage ~0.65-0.86: the
+    fit absorbs most of its bias, its residual is 1.3-1.8 sigma). After the large one is removed, the one-sided
+    studentised test at the family level finds it: both removed, `ok` and honest (the 4-sigma residual test alone
+    published these `ok` with NEES 73 and 33)."""
+    w, sc = _draw(seed)
+    r = solve_window("sdr_toa", _nlos(w, idx, np.array(bias_m)), NOISE)
+    assert r.range_outliers == idx
+    assert r.status == "ok" and _nees(r, sc) < 25.0
+
+
+def test_range_leverages_are_the_share_of_a_bias_the_fit_absorbs():
+    """Noise-free s3 TOA-only window at the truth: leverages in [0, 1] summing to 6 (ranges only), the ends of the
+    track the highest; a small bias b on range k moves the ML fit so that range k's residual is (1 - h_k) b."""
+    from relloc_ros.solvers.lm import refine_batch
+
+    sc = make_scenario("s3")
+    w = simulate(sc, NoiseModel.from_db(-120), np.random.default_rng(0)).head(25)
+    w = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+    fine = NoiseModel.from_db(-60)  # 1 mm: the fit resolves a 1 mm bias
+    lik = Likelihood(w, fine, False)
+    h = lik.range_leverages(sc.pose.R, sc.pose.t_m)
+    assert np.all((h >= 0) & (h <= 1)) and abs(h.sum() - 6.0) < 1e-9
+    assert h[-1] > 0.5 and h[-1] > np.median(h) * 2
+    for k in (0, 12, 24):
+        b = 1e-3
+        wb = _nlos(w, [k], b)
+        fit = refine_batch(Likelihood(wb, fine, False), [sc.pose], max_iter=50)[0]
+        r_k = np.linalg.norm(fit.R @ w.p2_m[k] + fit.t_m - w.p1_m[k])
+        assert abs((wb.d_m[k] - r_k) - (1 - h[k]) * b) < 1e-2 * b
+    F = lik.evaluate(sc.pose.R, sc.pose.t_m)[2]
+    sub = Likelihood(Window(w.p1_m[:-1], w.p2_m[:-1], w.d_m[:-1], None, None), fine, False)
+    g = lik.range_leverages(sc.pose.R, sc.pose.t_m, fisher=sub.evaluate(sc.pose.R, sc.pose.t_m)[2])
+    assert abs(g[-1] - h[-1] / (1 - h[-1])) < 1e-6 * g[-1]  # a left-out range's predictive variance: 1 + h / (1 - h)
+    assert np.allclose(F, F.T)
