@@ -9,7 +9,7 @@ relative to ``L``), and the NEES of the ``ok`` windows against the truth (mean, 
 chi-square has 0.034 % above 25) under
 
 * ``published``: ``cov_ros`` as published (the exact map of the canonical covariance when the lever arm bends
-  it, :func:`relloc_ros.estimation.canonical.ros_cov_back_unscented`; else the linear map);
+  it, :func:`relloc_ros.estimation.canonical.ros_cov_back_exact`; else the linear map);
 * ``linear``: the offset-0 covariance carried by the first-order map of the origin move
   (``dt' = dt + [R' o]x dtheta``, rotation block unchanged).
 
