@@ -144,3 +144,83 @@ def test_noise_free_windows_are_recovered_exactly_anywhere(name, start, n, b2):
     assert r.status in ("ok", "ambiguous") and (r.status == "ok" or n < 25 or np.linalg.norm(b2) > 10.0)
     np.testing.assert_allclose(r.pose.R, sc.pose.R, atol=1e-7)
     np.testing.assert_allclose(r.pose.t_m, t_true, atol=1e-6 * (1 + np.linalg.norm(b2)))
+
+
+# ------------------------------------------------------------------ the odometry assembler
+from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig  # noqa: E402
+from relloc_ros.sim.ground import GroundConfig, ground_run, yaw_quat  # noqa: E402
+
+N_ODOM = 60
+GROUND = ground_run(GroundConfig(duration_s=N_ODOM / 10.0, seed=5, range_std_m=0.0, scale_error=(0.0, 0.0),
+                                 heading_drift_rad_per_s=(0.0, 0.0)))
+ODOM_STREAMS = ("odom1", "odom2", "range")
+ODOM_BAD = ("replay", "zero_stamp", "far_future", "spike", "nan", "quaternion", "older_stamp", "negative_range")
+
+
+def _good_odom(asm: OdomAssembler, stream: str, k: int) -> None:
+    s = int(GROUND.stamps_ns[k])
+    if stream == "range":
+        asm.add_range(s, float(GROUND.d_m[k]), 0.1, 500.0)
+    else:
+        u = int(stream[-1])
+        asm.add_odom(u, s, GROUND.odom_p_m[u - 1][k], yaw_quat(GROUND.odom_yaw_rad[u - 1][k]))
+
+
+def _bad_odom(asm: OdomAssembler, kind: str, stream: str, k: int, j: int) -> None:
+    """The ``j``-th bad message near sample ``k`` (never at a good message's stamp)."""
+    if kind == "replay":
+        if k > 0:
+            _good_odom(asm, stream, k - 1)
+        return
+    s = int(GROUND.stamps_ns[k])
+    stamp = {"zero_stamp": 0, "far_future": s + 86_400 * NS_PER_S,
+             "older_stamp": int(GROUND.stamps_ns[max(k - 1, 0)]) - 30_000_000}.get(kind, s + 50_000_000)
+    if stream == "range":  # a well-formed range is bad only by its stamp
+        asm.add_range(stamp, 5.0 if kind in ("zero_stamp", "far_future", "older_stamp") else
+                      (np.nan if kind == "nan" else -1.0))
+        return
+    u = int(stream[-1])
+    # 1 km off (scattered: no bad pose continues another); a plausible pose between the samples would be a good one
+    p = np.array(GROUND.odom_p_m[u - 1][k], float) + 1000.0 * np.array([np.cos(j + k), np.sin(j + k), 0.0])
+    q = yaw_quat(0.3)
+    if kind == "nan":
+        p = p + np.array([np.nan, 0.0, 0.0])
+    elif kind == "quaternion":
+        q = 2.0 * q
+    asm.add_odom(u, stamp, p, q)
+
+
+odom_events = st.lists(st.tuples(st.integers(1, N_ODOM - 1), st.sampled_from(ODOM_BAD),
+                                 st.sampled_from(ODOM_STREAMS)), max_size=25)
+odom_orders = st.lists(st.permutations(ODOM_STREAMS), min_size=N_ODOM, max_size=N_ODOM)
+
+
+@settings(max_examples=40, deadline=None)
+@given(bad=odom_events, order=odom_orders, stride=st.sampled_from([0, 1, 4]))
+def test_odometry_assembler_keeps_every_good_sample_exact_whatever_comes_between(bad, order, stride):
+    """Random bad odometry and ranges (replays, zero / far-future / older stamps, poses 1 km off, NaN, non-unit
+    quaternions, negative ranges) between the samples of a clean run, any arrival order: every good sample is
+    accepted, nothing breaks the track, every window holds the odometry poses."""
+    # a well-formed range between the samples matches no pose within 20 ms: it is rejected, not a sample
+    asm = OdomAssembler(OdomAssemblerConfig(window_size=15, window_stride=stride, sync_tolerance_ns=20_000_000))
+    wins = []
+    by_k: dict[int, list] = {}
+    for k, kind, stream in bad:
+        by_k.setdefault(k, []).append((kind, stream))
+    for k in range(N_ODOM):
+        for j, (kind, stream) in enumerate(by_k.get(k, [])):
+            _bad_odom(asm, kind, stream, k, j)
+        for stream in order[k]:
+            _good_odom(asm, stream, k)
+            while (x := asm.pop_window()) is not None:
+                wins.append(x)
+    asm.flush()
+    while (x := asm.pop_window()) is not None:
+        wins.append(x)
+    assert asm.accepted == N_ODOM and asm.track_breaks == 0
+    assert wins
+    for x in wins:
+        k = np.searchsorted(GROUND.stamps_ns, x.stamps_ns)
+        assert list(k) == list(range(k[0], k[0] + 15))
+        np.testing.assert_allclose(x.p1_m, GROUND.odom_p_m[0][k], atol=1e-12)
+        np.testing.assert_allclose(x.p2_m, GROUND.odom_p_m[1][k], atol=1e-12)
