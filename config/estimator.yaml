@@ -123,6 +123,9 @@
     # an odometry pose farther than max_speed_mps * dt + this (m) from the previous one is a pose jump: rejected, or
     #   a track break when the next pose continues from it
     odom_jump_tolerance_m: 0.5
+    # an odometry pose turned more than this (rad/s) * dt + 0.05 rad from the previous one is a pose jump (as
+    #   odom_jump_tolerance_m)
+    odom_max_rate_rad_s: 30.0
     # fused track: heading drift of each odometry (rad/sqrt(s))
     track_yaw_rate_std_rad: 0.015
     # fused track: position drift (m/sqrt(s))

@@ -12,10 +12,10 @@ Stream hygiene (docs/robustness.md), the twist path's rules
 or far ahead of the other streams (``stamp_far_future``) are rejected, a stamp far behind its stream's last
 one is a clock reset (``stamp_jump_back``), repeated and older stamps are ``duplicate_stamp`` /
 ``out_of_order_stamp``. A pose that moved more than ``max_speed_mps * dt + jump_tolerance_m`` from the
-previous one of its track is a **pose jump**: rejected (``odom_pose_jump``) unless the next pose continues
-from it (then the odometry was reset: a new segment starts there). A stamp gap beyond ``max_gap_ns`` also
-starts a new segment. Poses are never interpolated across segments, and a window never holds samples of two
-segments (``track_breaks``).
+previous one of its track, or turned more than ``max_rate_rad_s * dt + ATTITUDE_JITTER_RAD``, is a **pose
+jump**: rejected (``odom_pose_jump``) unless the next pose continues from it (then the odometry was reset: a
+new segment starts there). A stamp gap beyond ``max_gap_ns`` also starts a new segment. Poses are never
+interpolated across segments, and a window never holds samples of two segments (``track_breaks``).
 
 Odometry is not exact, and its error within a window is what limits the accuracy on slow ground robots.
 The estimated transform absorbs a constant offset, so what matters is each sample's position error
@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relloc_ros.core.so3 import matrix_xyzw, slerp_xyzw
+from relloc_ros.core.so3 import matrix_xyzw, rotation_angle_rad, slerp_xyzw
 from relloc_ros.core.types import NS_PER_S
 from relloc_ros.io.assembler import (
     AssemblerError,
@@ -76,6 +76,8 @@ ODOM_REASONS = (
     "odom_pose_jump",
 )
 QUAT_UNIT_TOL = 1e-3
+#: The turn (rad) any odometry step may add to the rate bound of a pose jump (attitude jitter).
+ATTITUDE_JITTER_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -206,6 +208,8 @@ class OdomAssemblerConfig:
         max_speed_mps: a pose farther than ``max_speed_mps * dt + jump_tolerance_m`` from the previous one of its
             track is a pose jump.
         jump_tolerance_m: the distance any step may add to the speed bound (jitter of the odometry).
+        max_rate_rad_s: a pose turned more than ``max_rate_rad_s * dt + ATTITUDE_JITTER_RAD`` from the previous one
+            of its track is a pose jump.
         max_gap_ns: a gap beyond this between two poses of a track starts a new segment; a stamp this far
             behind its stream's last one is a clock reset.
         max_stamp_lead_ns: a stamp this far ahead of the other streams is rejected (unless confirmed).
@@ -220,17 +224,22 @@ class OdomAssemblerConfig:
     bearing_unit_tol: float = 1e-3
     max_speed_mps: float = 100.0
     jump_tolerance_m: float = 0.5
+    max_rate_rad_s: float = 30.0
     max_gap_ns: int = 1_000_000_000
     max_stamp_lead_ns: int = 300 * 1_000_000_000
 
     def __post_init__(self) -> None:
-        check_config(self, ("max_speed_mps", "max_gap_ns", "max_stamp_lead_ns"))
+        check_config(self, ("max_speed_mps", "max_rate_rad_s", "max_gap_ns", "max_stamp_lead_ns"))
         if not (np.isfinite(self.jump_tolerance_m) and self.jump_tolerance_m >= 0):
             raise AssemblerError(f"jump_tolerance_m must be finite and >= 0, got {self.jump_tolerance_m!r}")
 
     def step_bound_m(self, dt_ns: int) -> float:
         """The largest plausible distance (m) between two poses ``dt_ns`` apart."""
         return self.max_speed_mps * dt_ns / NS_PER_S + self.jump_tolerance_m
+
+    def turn_bound_rad(self, dt_ns: int) -> float:
+        """The largest plausible turn (rad) between two poses ``dt_ns`` apart."""
+        return self.max_rate_rad_s * dt_ns / NS_PER_S + ATTITUDE_JITTER_RAD
 
     @property
     def stride(self) -> int:
@@ -276,7 +285,7 @@ class OdomAssembler(StampedStreams):
         self.accepted = 0
         self.tracks = (OdomTrack(), OdomTrack())
         self._samples: deque[tuple] = deque()
-        self._jump_candidate: dict[int, tuple[int, np.ndarray]] = {}
+        self._jump_candidate: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
 
     # ---------------------------------------------------------------- inputs
     def add_odom(self, uav: int, stamp_ns: int, p_m: Sequence[float], q_xyzw: Sequence[float],
@@ -294,34 +303,42 @@ class OdomAssembler(StampedStreams):
         if bad:
             return bad
         track = self.tracks[uav - 1]
-        jump = self._pose_jump(track, stamp_ns, p)
+        q = q / nq
+        jump = self._pose_jump(track, stamp_ns, p, q)
         reset = False
         if jump:
             cand = self._jump_candidate.get(uav)
-            self._jump_candidate[uav] = (stamp_ns, p)
-            reset = cand is not None and not self._pose_jump_from(cand, stamp_ns, p)
+            self._jump_candidate[uav] = (stamp_ns, p, q)
+            reset = cand is not None and not self._pose_jump_from(cand, stamp_ns, p, q)
             if not reset:
                 return self._reject(stream, "odom_pose_jump", stamp_ns, f"{stream} {jump}")
         self._jump_candidate.pop(uav, None)
         self._commit_stamp(stream, stamp_ns)
         gap = bool(track.stamps) and stamp_ns - track.stamps[-1] > self.config.max_gap_ns
-        track.append(stamp_ns, p, q / nq, _covariance_from_msg(cov36), new_segment=reset or gap)
+        track.append(stamp_ns, p, q, _covariance_from_msg(cov36), new_segment=reset or gap)
         self._resolve()
         return None
 
-    def _pose_jump(self, track: OdomTrack, stamp_ns: int, p: np.ndarray) -> str:
-        """Why ``p`` at ``stamp_ns`` cannot follow the track's last pose ("" when it can, or after a gap)."""
+    def _pose_jump(self, track: OdomTrack, stamp_ns: int, p: np.ndarray, q: np.ndarray) -> str:
+        """Why the pose ``(p, q)`` at ``stamp_ns`` cannot follow the track's last one ("" when it can, or after a
+        gap)."""
         if not track.stamps or not 0 < stamp_ns - track.stamps[-1] <= self.config.max_gap_ns:
             return ""
-        return self._pose_jump_from((track.stamps[-1], track.p_m[-1]), stamp_ns, p)
+        return self._pose_jump_from((track.stamps[-1], track.p_m[-1], track.q_xyzw[-1]), stamp_ns, p, q)
 
-    def _pose_jump_from(self, prev: tuple[int, np.ndarray], stamp_ns: int, p: np.ndarray) -> str:
+    def _pose_jump_from(self, prev: tuple[int, np.ndarray, np.ndarray], stamp_ns: int, p: np.ndarray,
+                        q: np.ndarray) -> str:
+        cfg = self.config
         dt_ns = stamp_ns - prev[0]
         dist = float(np.linalg.norm(p - prev[1]))
-        if 0 < dt_ns and dist <= self.config.step_bound_m(dt_ns):
-            return ""
-        return (f"pose jumped {dist:.6g} m in {dt_ns / NS_PER_S:.6g} s (bound {self.config.max_speed_mps:.6g} m/s"
-                f" + {self.config.jump_tolerance_m:.6g} m)")
+        if not 0 < dt_ns or dist > cfg.step_bound_m(dt_ns):
+            return (f"pose jumped {dist:.6g} m in {dt_ns / NS_PER_S:.6g} s (bound {cfg.max_speed_mps:.6g} m/s"
+                    f" + {cfg.jump_tolerance_m:.6g} m)")
+        turn = rotation_angle_rad(matrix_xyzw(prev[2]), matrix_xyzw(q))
+        if turn > cfg.turn_bound_rad(dt_ns):
+            return (f"pose turned {turn:.6g} rad in {dt_ns / NS_PER_S:.6g} s (bound {cfg.max_rate_rad_s:.6g} rad/s"
+                    f" + {ATTITUDE_JITTER_RAD:g} rad)")
+        return ""
 
     def add_bearing(self, stamp_ns: int, u: Sequence[float], frame_id: str | None = None) -> str | None:
         """Add a unit bearing (the frame is given by ``bearing_frame_mode``); returns the rejection reason or None."""

@@ -88,6 +88,8 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_jump_tolerance_m", 0.5, "an odometry pose farther than max_speed_mps * dt + this (m) from the "
               "previous one is a pose jump: rejected, or a track break when the next pose continues from it",
               in_range(0.0)),
+    ParamSpec("odom_max_rate_rad_s", 30.0, "an odometry pose turned more than this (rad/s) * dt + 0.05 rad from the "
+              "previous one is a pose jump (as odom_jump_tolerance_m)", in_range(0.0, lo_open=True)),
     ParamSpec("track_yaw_rate_std_rad", 0.015, "fused track: heading drift of each odometry (rad/sqrt(s))",
               in_range(0.0)),
     ParamSpec("track_t_rate_std_m", 0.02, "fused track: position drift (m/sqrt(s))", in_range(0.0)),
@@ -121,6 +123,7 @@ def track_config_from_params(p: Mapping[str, object], window_size: int, stride: 
 def odom_hygiene_from_params(p: Mapping[str, object]) -> dict[str, float | int]:
     """The odometry assembler's stream-hygiene fields from the node's parameter names (s, m, m/s)."""
     return {"max_speed_mps": float(p["max_speed_mps"]), "jump_tolerance_m": float(p["odom_jump_tolerance_m"]),
+            "max_rate_rad_s": float(p["odom_max_rate_rad_s"]),
             "max_gap_ns": int(round(float(p["odom_max_gap_s"]) * NS_PER_S)),
             "max_stamp_lead_ns": int(round(float(p["max_stamp_lead_s"]) * NS_PER_S))}
 

@@ -260,3 +260,16 @@ def test_estimator_node_counts_odometry_glitches_in_diagnostics(ros_context, run
         assert est.stats["windows_queued"] == 5  # 0-19, 20-39, 40-59, 60-79, and 81-100 after the reset
     finally:
         est.destroy_node()
+
+
+@pytest.mark.parametrize("uav", [1, 2])
+def test_an_attitude_flip_is_a_pose_jump(run, uav):
+    """A pose at its real position but turned by pi (a quaternion glitch), then the real pose of that stamp: the
+    flip is rejected and every window holds the odometry attitudes."""
+    def glitch(asm, i):
+        yaw = run.odom_yaw_rad[uav - 1][i] + np.pi
+        asm.add_odom(uav, int(run.stamps_ns[i]), run.odom_p_m[uav - 1][i], yaw_quat(yaw))
+
+    asm, wins = _feed(run, glitch, at=47)
+    assert asm.rejections == {"odom_pose_jump": 1} and asm.track_breaks == 0
+    _assert_exact(run, wins)
