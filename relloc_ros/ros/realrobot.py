@@ -40,6 +40,7 @@ from relloc_ros.ros.conversions import (
 )
 
 __all__ = ["REALROBOT_PARAMS", "RealRobotIO", "calibration_from_params", "dof4_config_from_params",
+           "odom_hygiene_from_params",
            "track_config_from_params"]
 
 
@@ -88,6 +89,14 @@ REALROBOT_PARAMS: tuple[ParamSpec, ...] = (
               "outside are dropped", in_range(0.0, 360.0, lo_open=True)),
     ParamSpec("odom_sync_tolerance_s", 0.06, "max distance from a range's stamp to the nearer odometry pose (s)",
               in_range(0.0, 10.0)),
+    ParamSpec("odom_max_gap_s", 1.0, "a gap beyond this (s) between two odometry poses of a UAV breaks its track (no "
+              "window spans it); a stamp this far behind its stream's last one is a clock reset",
+              in_range(0.0, 3600.0, lo_open=True)),
+    ParamSpec("odom_jump_tolerance_m", 0.5, "an odometry pose farther than max_speed_mps * dt + this (m) from the "
+              "previous one is a pose jump: rejected, or a track break when the next pose continues from it",
+              in_range(0.0)),
+    ParamSpec("odom_max_rate_rad_s", 30.0, "an odometry pose turned more than this (rad/s) * dt + 0.05 rad from the "
+              "previous one is a pose jump (as odom_jump_tolerance_m)", in_range(0.0, lo_open=True)),
     ParamSpec("track_yaw_rate_std_rad", 0.015, "fused track: heading drift of each odometry (rad/sqrt(s))",
               in_range(0.0)),
     ParamSpec("track_t_rate_std_m", 0.02, "fused track: position drift (m/sqrt(s))", in_range(0.0)),
@@ -131,6 +140,14 @@ def calibration_from_params(p: Mapping[str, object], cfg4: Dof4Config, window_si
                                                             information_scale=min(1.0, stride / window_size)))
 
 
+def odom_hygiene_from_params(p: Mapping[str, object]) -> dict[str, float | int]:
+    """The odometry assembler's stream-hygiene fields from the node's parameter names (s, m, m/s)."""
+    return {"max_speed_mps": float(p["max_speed_mps"]), "jump_tolerance_m": float(p["odom_jump_tolerance_m"]),
+            "max_rate_rad_s": float(p["odom_max_rate_rad_s"]),
+            "max_gap_ns": int(round(float(p["odom_max_gap_s"]) * NS_PER_S)),
+            "max_stamp_lead_ns": int(round(float(p["max_stamp_lead_s"]) * NS_PER_S))}
+
+
 def _odom_arrays(msg: Odometry) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]),
@@ -166,7 +183,8 @@ class RealRobotIO:
                                       max_waiting=int(p["max_waiting_ranges"]),
                                       need_bearing=(self.cfg4.bearings and self.dof == 4)
                                       or (self.dof == 6 and node._need_bearing),
-                                      bearing_unit_tol=float(p["bearing_unit_tolerance"]))
+                                      bearing_unit_tol=float(p["bearing_unit_tolerance"]),
+                                      **odom_hygiene_from_params(p))
             self.assembler = OdomAssembler(cfg, on_reject=node._on_reject)
             if cfg.need_bearing and not node._need_bearing:
                 node.create_subscription(Vector3Stamped, "bearing", node._on_bearing, qos)
