@@ -85,26 +85,9 @@ def pose_back(p: Pose, f: Frames) -> Pose:
     return Pose(R, f.A1.T @ p.t_m + f.m1_m - R @ f.m2_m)
 
 
-def _jacobian_ros(R: np.ndarray, f: Frames) -> np.ndarray:
-    """d(t, dtheta) / d(t_c, dtheta_c) at the original-frame rotation ``R`` (ROS order)."""
-    J = np.zeros((6, 6))
-    J[:3, :3] = f.A1.T
-    J[:3, 3:] = hat(R @ f.m2_m) @ f.A1.T
-    J[3:, 3:] = f.A1.T
-    return J
-
-
-def ros_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
-    """A ROS-order covariance ``(t, dtheta)`` from the canonical frames to the original ones (symmetrised)."""
-    if not np.all(np.isfinite(cov_c)):
-        return np.full((6, 6), np.inf)
-    J = _jacobian_ros(R, f)
-    c = J @ cov_c @ J.T
-    return 0.5 * (c + c.T)
-
-
 def _jacobian_left(R: np.ndarray, f: Frames) -> np.ndarray:
-    """d(dtheta, t) / d(dtheta_c, t_c) (the left-perturbation order of :mod:`relloc_ros.core.crlb`)."""
+    """d(dtheta, t) / d(dtheta_c, t_c) at the original-frame rotation ``R`` (the left-perturbation order of
+    :mod:`relloc_ros.core.crlb`)."""
     J = np.zeros((6, 6))
     J[:3, :3] = f.A1.T
     J[3:, :3] = hat(R @ f.m2_m) @ f.A1.T
@@ -112,13 +95,26 @@ def _jacobian_left(R: np.ndarray, f: Frames) -> np.ndarray:
     return J
 
 
+#: ``(dtheta, t)`` <-> ``(t, dtheta)`` (ROS order): the two blocks swapped.
+_SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
+
+
+def _congruence(J: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``J cov J^T`` symmetrised; all-infinite when ``cov`` is not finite."""
+    if not np.all(np.isfinite(cov)):
+        return np.full((6, 6), np.inf)
+    c = J @ cov @ J.T
+    return 0.5 * (c + c.T)
+
+
+def ros_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """A ROS-order covariance ``(t, dtheta)`` from the canonical frames to the original ones (symmetrised)."""
+    return _congruence(_SWAP @ _jacobian_left(R, f) @ _SWAP, cov_c)
+
+
 def left_cov_back(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
     """A left-perturbation covariance ``(dtheta, t)`` to the original frames."""
-    if not np.all(np.isfinite(cov_c)):
-        return np.full((6, 6), np.inf)
-    J = _jacobian_left(R, f)
-    c = J @ cov_c @ J.T
-    return 0.5 * (c + c.T)
+    return _congruence(_jacobian_left(R, f), cov_c)
 
 
 def left_fisher_back(F_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
