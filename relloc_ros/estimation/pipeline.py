@@ -100,6 +100,7 @@ from relloc_ros.estimation.robust import (
     remove_outliers,
 )
 from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
+from relloc_ros.solvers.lm import Refined, refine_batch
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
 
@@ -326,6 +327,28 @@ def _convex_answer(method: str, w: Window, noise: NoiseModel, constraints: str,
     return e, cert, "sdp", extra
 
 
+#: The published minimum is refined on until its Newton decrement is below this (nats; the float64 floor of a
+#: window's NLL is ~1e-20): the candidate search stops at 1e-6 (~1e-3 standard deviations), which is where
+#: two frames of the same data could stop one step apart; at 1e-18 they agree to ~1e-9 of a standard deviation.
+FLOOR_TOL = 1e-20
+#: Below ~1e-14 nats a window's NLL changes less than its own float64 rounding, so the polish also accepts a step
+#: that raises it by at most this much relative to ``|NLL|`` (a Fisher-scoring step there is a Newton step into
+#: the minimum; the slack only keeps rounding from rejecting it).
+FLOOR_SLACK = 1e-14
+#: At most this many extra iterations (2-4 reach the floor: Fisher scoring converges about 1e-4 per step here).
+FLOOR_ITER = 40
+
+
+def _to_rounding_floor(lik: Likelihood, best: Refined) -> Refined:
+    """``best`` refined to :data:`FLOOR_TOL`, so the published pose does not depend on where the search stopped."""
+    slack = FLOOR_SLACK * max(1.0, abs(best.nll))
+    r = refine_batch(lik, [best.pose], FLOOR_ITER, FLOOR_TOL, slack)[0]
+    if not (np.isfinite(r.nll) and r.nll <= best.nll + 1e-9):  # the NLLs of the two back ends differ in rounding
+        return best
+    return Refined(r.R, r.t_m, r.nll, best.iterations + r.iterations, best.converged or r.converged, r.decrement,
+                   r.fisher_left)
+
+
 def solve_window(
     method: str, w: Window, noise: NoiseModel, constraints: str = "tight", refine: bool = True,
     robust: bool = True, outlier_sigma: float = OUTLIER_SIGMA,
@@ -383,6 +406,8 @@ def solve_window(
             best = cands.best
             cleaned = bool(fit.range_outliers or fit.bearing_outliers)
             check = consistency(lik, best.pose, CLEANED_P if cleaned else INCONSISTENT_P)
+    best = _to_rounding_floor(lik, best)
+    cands = Candidates((best, *cands.minima[1:]))
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:

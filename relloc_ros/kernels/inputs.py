@@ -38,10 +38,12 @@ class NoiseParams(NamedTuple):
 
 
 class LmStop(NamedTuple):
-    """A Levenberg-Marquardt stop rule: at most ``max_iter`` iterations, Newton decrement below ``tol`` (nats)."""
+    """A Levenberg-Marquardt stop rule: at most ``max_iter`` iterations, Newton decrement below ``tol`` (nats);
+    a step is accepted when it raises the cost by at most ``slack`` (nats; 0: only steps that do not raise it)."""
 
     max_iter: int
     tol: float
+    slack: float
 
 
 def samples(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray, u: np.ndarray | None = None,
@@ -59,6 +61,6 @@ def noise_params(kappa_m2: float, mu: float, d_ref_m: float, eta2: float = 1.0) 
     return NoiseParams(float(kappa_m2), float(mu), float(d_ref_m), float(eta2))
 
 
-def lm_stop(max_iter: int, tol: float) -> LmStop:
-    """:class:`LmStop` of a Python int and float."""
-    return LmStop(int(max_iter), float(tol))
+def lm_stop(max_iter: int, tol: float, slack: float = 0.0) -> LmStop:
+    """:class:`LmStop` of a Python int and floats."""
+    return LmStop(int(max_iter), float(tol), float(slack))

@@ -151,7 +151,7 @@ def lm_batch(Rs, ts, smp, nz, bearings, full, stop):  # pragma: no cover - compi
     ``stop``: :class:`relloc_ros.kernels.inputs.LmStop`. Returns ``(Rs, ts, nll, decrement, accepted,
     fisher_left)``.
     """
-    max_iter, tol = stop.max_iter, stop.tol
+    max_iter, tol, slack = stop.max_iter, stop.tol, stop.slack
     k = Rs.shape[0]
     R_out, t_out = Rs.copy(), ts.copy()
     f_out, dec_out = np.zeros(k), np.zeros(k)
@@ -183,7 +183,7 @@ def lm_batch(Rs, ts, smp, nz, bearings, full, stop):  # pragma: no cover - compi
                 R_new = _exp_left(step[:3]) @ R
                 t_new = t + step[3:]
                 f_new, g_new, F_new = _evaluate_any(full, R_new, t_new, smp, nz, bearings)
-                ok = f_new <= f
+                ok = f_new <= f + slack
             if ok:
                 R, t, f, g, F = R_new, t_new, f_new, g_new, F_new
                 accepted += 1

@@ -68,7 +68,7 @@ class Refined:
         t_m: translation (m).
         nll: negative log-likelihood at the answer (nats, constants dropped).
         iterations: accepted LM steps.
-        converged: the Newton decrement fell below :data:`DECREMENT_TOL`.
+        converged: the Newton decrement fell below the stop tolerance (:data:`DECREMENT_TOL` unless asked).
         decrement: final Newton decrement ``g^T F^-1 g``.
         fisher_left: Fisher information at the answer over ``(dtheta left, t)``.
     """
@@ -130,6 +130,8 @@ class LmRule:
         ridge: relative ridge of the decrement's system.
         floor: the damped system is ``H + lam (diag H + floor max(max diag H, 1)) I``.
         strict: accept a step only if it lowers the cost strictly (else: no higher).
+        slack: accept a step that raises the cost by at most this (nats): the cost's own rounding, for a polish
+            to the floor whose true decreases are smaller than the rounding of the cost (0: never).
         lam_max: a row stops when a rejected step raises its damping above this.
     """
 
@@ -140,6 +142,7 @@ class LmRule:
     floor: float = 1e-12
     strict: bool = False
     lam_max: float = 1e8
+    slack: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -197,7 +200,7 @@ def levenberg_marquardt(state: State, model: Model, retract: Callable[[State, np
         finite = np.all(np.isfinite(step), axis=1)
         new = retract(state, np.where(finite[:, None], step, 0.0))
         f_new, g_new, H_new = _inert(model(new), held)
-        ok = active & finite & ((f_new < f) if rule.strict else (f_new <= f))  # nan costs are rejected
+        ok = active & finite & ((f_new < f) if rule.strict else (f_new <= f + rule.slack))  # nan: rejected
         state = tuple(_pick(ok, a, b) for a, b in zip(new, state, strict=True))
         f, g, H = _pick(ok, f_new, f), _pick(ok, g_new, g), _pick(ok, H_new, H)
         accepted += ok
@@ -254,30 +257,33 @@ def kernel_inputs(lik: Likelihood) -> tuple[RangeSamples, NoiseParams]:
     return samples(lik.p1, lik.p2, lik.d), noise_params(nz.kappa_m2, nz.mu, nz.d_ref_m)
 
 
-def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int) -> list[Refined]:
+def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_iter: int,
+                           tol: float = DECREMENT_TOL, slack: float = 0.0) -> list[Refined]:
     """:func:`refine_batch` through the compiled kernel :func:`relloc_ros.kernels.lm.lm_batch`.
 
     TOA-only likelihoods use its ranges-only evaluation,
     likelihoods with bearings :func:`relloc_ros.kernels.lm.evaluate_full`.
     """
     smp, nz = kernel_inputs(lik)
-    stop = lm_stop(max_iter, DECREMENT_TOL)
+    stop = lm_stop(max_iter, tol, slack)
     c = np.ascontiguousarray
     if lik.with_bearings:
         R, t, f, dec, acc, F = lm_batch(c(Rs), c(ts), smp, nz, True, True, stop)
     else:
         R, t, f, dec, acc, F = lm_toa_batch(c(Rs), c(ts), smp, nz, stop)
-    return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
+    return [Refined(R[i], t[i], float(f[i]), int(acc[i]), bool(dec[i] < tol), float(dec[i]), F[i])
             for i in range(R.shape[0])]
 
-def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) -> list[Refined]:
+def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER,
+                 tol: float = DECREMENT_TOL, slack: float = 0.0) -> list[Refined]:
     """Levenberg-Marquardt (Fisher scoring) on the exact NLL from several starts at once.
 
     The iteration is :func:`levenberg_marquardt` with :class:`LmRule` defaults on the left
     perturbation ``R <- exp([dtheta]x) R``, ``t <- t + dt``: every start has its own damping
-    and stops when its Newton decrement falls below :data:`DECREMENT_TOL`, its damping exceeds
-    1e8, or after ``max_iter``. With the compiled kernels on, every likelihood runs through the
-    twin :func:`relloc_ros.kernels.lm.lm_batch` (the same iteration; TOA-only ~9x faster).
+    and stops when its Newton decrement falls below ``tol`` (nats; default :data:`DECREMENT_TOL`), its damping
+    exceeds 1e8, or after ``max_iter``; ``slack`` (nats) as in :class:`LmRule`. With the compiled kernels on,
+    every likelihood runs through the twin :func:`relloc_ros.kernels.lm.lm_batch` (the same iteration; TOA-only
+    ~9x faster).
 
     The optimiser is part of the ambiguity test: which minimum a far start reaches depends on
     it, and the ambiguity threshold was calibrated with this one (steps about UAV 2's centroid
@@ -287,12 +293,12 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER) 
     Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     if kernels.use_compiled():
-        return _refine_batch_compiled(lik, Rs, ts, max_iter)
+        return _refine_batch_compiled(lik, Rs, ts, max_iter, tol, slack)
     run = levenberg_marquardt((Rs, ts), lambda st: lik.evaluate_batch(*st), _retract_left,
-                              LmRule(max_iter=max_iter))
+                              LmRule(max_iter=max_iter, tol=tol, slack=slack))
     (Rs, ts), f, F, dec, accepted = run.state, run.f, run.H, run.decrement, run.accepted
     k = Rs.shape[0]
     return [
-        Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < DECREMENT_TOL), float(dec[i]), F[i])
+        Refined(Rs[i], ts[i], float(f[i]), int(accepted[i]), bool(dec[i] < tol), float(dec[i]), F[i])
         for i in range(k)
     ]

@@ -57,6 +57,21 @@ def test_moved_or_turned_frames_give_the_same_status_and_pose(name, method, move
     assert np.linalg.eigvalsh(r.cov_ros).min() > -1e-9 * np.abs(r.cov_ros).max()
 
 
+@pytest.mark.parametrize("offset_m", [100.0, 1e6])
+def test_the_published_pose_does_not_depend_on_where_the_search_stopped(offset_m):
+    """A window whose refinement stops (decrement 1e-6) one step apart in the moved frames: the published pose is
+    refined to the rounding floor, so both agree to ~1e-11 (2e-8 rad apart when stopped at the search's tolerance)."""
+    w = simulate(make_scenario("s3"), NOISE, np.random.default_rng([11, 65])).head(25)
+    w = Window(w.p1_m, w.p2_m, w.d_m, None, w.stamps_s)
+    b2, turn = offset_m * np.array([0.6, -0.48, 0.64]), so3_exp(np.array([0.3, -1.1, 0.7]))
+    r0 = solve_window("sdr_toa", w, NOISE)
+    r = solve_window("sdr_toa", _moved(w, I3, np.zeros(3), turn, b2), NOISE)
+    assert r0.status == r.status == "ok"
+    R_back = r.pose.R @ turn
+    assert rotation_angle_rad(R_back, r0.pose.R) <= 1e-9
+    assert np.linalg.norm(r.pose.t_m + r.pose.R @ b2 - r0.pose.t_m) <= 1e-9 * (offset_m + 100.0)
+
+
 def test_the_translation_covariance_carries_the_lever_arm_of_a_far_origin():
     # t is where UAV 2's origin sits in UAV 1's frame: 1e6 m away, a rotation error moves it by 1e6 m per rad
     w = simulate(make_scenario("s3"), NOISE, np.random.default_rng(3)).head(25)
