@@ -53,9 +53,8 @@ def _simulator(k: int, aoa: bool, samples: int) -> subprocess.Popen:
 
 def _children_cpu_s(est: SwarmEstimatorNode) -> float:
     """CPU time (s) of the estimator's solver worker processes so far (Linux /proc)."""
-    pool = getattr(est, "_pool", None)
     total = 0.0
-    for pid in (pool._processes if pool is not None else {}):
+    for pid in (wk.pid for wk in est.solver_workers):
         try:
             fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
             total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

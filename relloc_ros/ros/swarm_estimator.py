@@ -17,13 +17,14 @@ pays the middleware once per message.
 
 Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
 oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
-thread (or, with ``solver_processes:=n``, n dispatcher threads each handing its window to one of n worker
-processes: the same ``solve_window``, past the GIL), so a pair that produces windows fast cannot starve
-the others.
+thread (or, with ``solver_processes:=n``, n dispatcher threads each feeding one worker process over a pipe,
+:mod:`relloc_ros.swarm.pool`: the same ``solve_window``, past the GIL, with the next window already queued
+in the pipe while the worker solves), so a pair that produces windows fast cannot starve the others.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 import threading
 import time
@@ -63,10 +64,14 @@ from relloc_ros.ros.conversions import (
 from relloc_ros.ros.params import ESTIMATOR_PARAMS, diagnostic_level
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
+from relloc_ros.swarm.pool import SolverWorker, WorkerDied
 from relloc_ros.swarm.scenario import directed_edges
-from relloc_ros.swarm.solver import solve_timed, start_kernels
+from relloc_ros.swarm.solver import SolveOutcome, solve_outcome, start_kernels
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
+
+#: Windows a dispatcher keeps in its worker's pipe: the one being solved and the next.
+PIPELINE_DEPTH = 2
 
 _SHARED = ("method", "window_size", "window_stride", "noise_db", "kappa_m2", "mu", "d_ref_m", "eta",
            "sync_tolerance_s", "match_timeout_s", "max_waiting_ranges", "bearing_unit_tolerance", "constraints",
@@ -116,8 +121,8 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_positions_m", [0.0], "each UAV's position in its own local frame at its first twist, "
               "3 per UAV; [0.0] = all at their origin", lambda v: None if len(v) == 1 and float(v[0]) == 0.0
               or (len(v) % 3 == 0 and np.all(np.isfinite(np.asarray(v, float)))) else "3 finite numbers per UAV"),
-    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (and n "
-              "dispatcher threads) solve, past the GIL, same solve_window", int_at_least(0)),
+    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (each fed "
+              "by a dispatcher thread over a pipe) solve, past the GIL, same solve_window", int_at_least(0)),
     ParamSpec("queue_per_pair", 1, "complete windows a pair may hold for the solver; when full the oldest is "
               "dropped and counted", int_at_least(1)),
     ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
@@ -190,6 +195,10 @@ class SwarmEstimatorNode(Node):
         self._stop = False
         self.ready = threading.Event()
         self._ready: deque[tuple[int, int]] = deque()
+        self._in_line: set[tuple[int, int]] = set()
+        self._job_ids = itertools.count()
+        self._settings: tuple | None = None
+        self._started = 0
         self._last_warn_s: dict[str, float] = {}
         self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
         self.book: dict[tuple[int, int], PoseEstimate] = {}
@@ -208,10 +217,14 @@ class SwarmEstimatorNode(Node):
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if float(p["markers_period_s"]) > 0:
             self.create_timer(float(p["markers_period_s"]), self.publish_markers)
+        self.add_post_set_parameters_callback(self._settings_changed)
         n_proc = int(p["solver_processes"])
-        self._pool = _solver_pool(n_proc) if n_proc else None
-        self._workers = [threading.Thread(target=self._work, args=(k == 0,), name=f"{node_name}_solver{k}",
-                                          daemon=True) for k in range(max(1, n_proc))]
+        self.solver_workers = [SolverWorker(f"{node_name}_solver{k}") for k in range(n_proc)]
+        if n_proc:
+            self._workers = [threading.Thread(target=self._dispatch, args=(wk,), name=f"{node_name}_dispatch{k}",
+                                              daemon=True) for k, wk in enumerate(self.solver_workers)]
+        else:
+            self._workers = [threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)]
         for t in self._workers:
             t.start()
         egos = sorted({e[0] for e in self._edges})
@@ -321,7 +334,8 @@ class SwarmEstimatorNode(Node):
                 self._warn(f"{st.key}:dropped", f"uav_{st.ego} -> uav_{st.nbr}: solver busy, dropped the window "
                                                 f"ending at {old.last_stamp_ns} ns")
             st.pending.append((w, time.perf_counter()))
-            if st.key not in self._ready:
+            if st.key not in self._in_line:
+                self._in_line.add(st.key)
                 self._ready.append(st.key)
             self._wake.notify()
 
@@ -334,52 +348,116 @@ class SwarmEstimatorNode(Node):
         self.get_logger().warning(text)
 
     # ----------------------------------------------------------------- solver
-    def _noise(self) -> NoiseModel:
-        g = self.get_parameter
-        return noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
-                                 float(g("d_ref_m").value), float(g("eta").value))
+    def _settings_changed(self, _params) -> None:
+        with self._lock:
+            self._settings = None
 
-    def _work(self, first: bool) -> None:
-        if first:
-            if self._pool is None:
-                start_kernels()
-            else:
-                for f in [self._pool.submit(start_kernels) for _ in self._workers]:
-                    f.result()
-            self.ready.set()
-        self.ready.wait()
+    def _solve_settings(self) -> tuple[NoiseModel, str, bool]:
+        """The noise model, constraint set and refine flag (read again after a parameter change)."""
+        settings = self._settings
+        if settings is None:
+            g = self.get_parameter
+            noise = noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
+                                      float(g("d_ref_m").value), float(g("eta").value))
+            settings = self._settings = (noise, str(g("constraints").value), bool(g("refine").value))
+        return settings
+
+    def _solve_args(self, w: StampedWindow) -> tuple:
+        noise, constraints, refine = self._solve_settings()
+        return self._method, w, noise, constraints, refine
+
+    def _next_job(self) -> tuple[PairState, StampedWindow, float]:
+        """The first pair of the line's oldest window (lock held); the pair goes to the back if it has more."""
+        key = self._ready.popleft()
+        st = self.pairs[key]
+        w, arrival = st.pending.popleft()
+        if st.pending:
+            self._ready.append(key)  # round robin: back of the line
+        else:
+            self._in_line.discard(key)
+        return st, w, arrival
+
+    def _wait_for_work(self, busy: bool) -> bool:
+        """Wait (lock held) until a window is in line or the node stops; False when stopping."""
+        while not busy and not self._ready and not self._stop:
+            t_idle = time.perf_counter()
+            self._wake.wait(0.5)
+            self.solver_idle_s += time.perf_counter() - t_idle
+        return not self._stop
+
+    def _work(self) -> None:
+        """The solver thread (``solver_processes:=0``): solve the line's windows here."""
+        start_kernels()
+        self.ready.set()
         while True:
             with self._wake:
-                while not self._ready and not self._stop:
-                    t_idle = time.perf_counter()
-                    self._wake.wait(0.5)
-                    self.solver_idle_s += time.perf_counter() - t_idle
+                if not self._wait_for_work(False):
+                    return
+                st, w, arrival = self._next_job()
+            try:
+                out = solve_outcome(*self._solve_args(w))
+            except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
+                self._solver_error(st, f"{type(exc).__name__}: {exc}")
+                continue
+            self._finish(st, w, arrival, out)
+
+    def _dispatch(self, worker: SolverWorker) -> None:
+        """A dispatcher thread: keep ``worker``'s pipe fed with the line's windows, publish what comes back."""
+        if not self._worker_started(worker):
+            return
+        inflight: dict[int, tuple[PairState, StampedWindow, float]] = {}
+        while True:
+            jobs = []
+            with self._wake:
+                if not self._wait_for_work(bool(inflight)):
+                    return
+                while len(inflight) + len(jobs) < PIPELINE_DEPTH and self._ready:
+                    jobs.append((next(self._job_ids), *self._next_job()))
+            try:
+                for jid, st, w, arrival in jobs:
+                    inflight[jid] = (st, w, arrival)
+                    worker.send(jid, self._solve_args(w))
+                jid, out = worker.recv()
+            except WorkerDied as exc:
+                for st, _, _ in inflight.values():
+                    self._solver_error(st, str(exc))
+                inflight.clear()
                 if self._stop:
                     return
-                key = self._ready.popleft()
-                st = self.pairs[key]
-                w, arrival = st.pending.popleft()
-                if st.pending:
-                    self._ready.append(key)  # round robin: back of the line
-            self._solve(st, w, arrival)
-
-    def _solve(self, st: PairState, w: StampedWindow, arrival_s: float) -> None:
-        args = (self._method, w, self._noise(), str(self.get_parameter("constraints").value),
-                bool(self.get_parameter("refine").value))
-        try:
-            if self._pool is None:
-                res, cpu = solve_timed(*args)
+                worker.restart()
+                if not self._worker_started(worker):
+                    return
+                continue
+            st, w, arrival = inflight.pop(jid)
+            if isinstance(out, str):
+                self._solver_error(st, out)
             else:
-                res, cpu = self._pool.submit(solve_timed, *args).result()
-        except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
-            with self._lock:
-                st.stats["solver_errors"] += 1
-                st.stats["last_status"], st.stats["last_message"] = "error", f"{type(exc).__name__}: {exc}"
-            self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {type(exc).__name__}: {exc}")
-            return
+                self._finish(st, w, arrival, out)
+
+    def _worker_started(self, worker: SolverWorker) -> bool:
+        """Wait for ``worker``'s first answer (it has imported the core and started its kernels); sets ``ready``
+        once every worker has. False when the worker died at start."""
+        try:
+            worker.wait_started()
+        except WorkerDied as exc:
+            self.get_logger().error(f"solver process failed to start: {exc}")
+            return False
+        with self._lock:
+            self._started += 1
+            if self._started >= len(self.solver_workers):
+                self.ready.set()
+        return True
+
+    def _solver_error(self, st: PairState, text: str) -> None:
+        with self._lock:
+            st.stats["solver_errors"] += 1
+            st.stats["last_status"], st.stats["last_message"] = "error", text
+        self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {text}")
+
+    def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome) -> None:
+        """Publish a confident answer, count the window, keep the pair's newest estimate."""
         published = False
-        cov_ok = bool(np.all(np.isfinite(res.cov_ros)))
-        if res.confident and cov_ok:
+        if res.confident:
             frame = self.topics.name("frame", st.ego)
             try:
                 self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns))
@@ -391,7 +469,7 @@ class SwarmEstimatorNode(Node):
             s = st.stats
             s["windows_solved"] += 1
             s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
-            self.solve_log.append((st.key, res.solve_time_s, cpu, latency))
+            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency))
             if published:
                 s["windows_published"] += 1
                 s["latency_s"] = latency
@@ -513,17 +591,9 @@ class SwarmEstimatorNode(Node):
         for t in self._workers:
             if t.is_alive() and threading.current_thread() is not t:
                 t.join(timeout=30.0)
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        for wk in self.solver_workers:
+            wk.close()
         super().destroy_node()
-
-
-def _solver_pool(n: int):
-    """``n`` spawned worker processes (no rclpy in them: they import the core only)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _odom_velocity(msg: Odometry) -> np.ndarray:
