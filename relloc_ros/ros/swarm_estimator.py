@@ -64,14 +64,17 @@ from relloc_ros.ros.conversions import (
 from relloc_ros.ros.params import ESTIMATOR_PARAMS, diagnostic_level
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
+from relloc_ros.swarm.consistency import DenseBook
 from relloc_ros.swarm.pool import SolverWorker, WorkerDied
 from relloc_ros.swarm.scenario import directed_edges
-from relloc_ros.swarm.solver import SolveOutcome, solve_outcome, start_kernels
+from relloc_ros.swarm.solver import SolveOutcome, SwarmCheck, solve_outcome, start_kernels
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
 
 #: Windows a dispatcher keeps in its worker's pipe: the one being solved and the next.
 PIPELINE_DEPTH = 2
+#: Statuses of confident answers the swarm gate withholds (``swarm_gate``).
+GATE_STATUSES = ("contradicted", "unchecked")
 
 _SHARED = ("method", "window_size", "window_stride", "noise_db", "kappa_m2", "mu", "d_ref_m", "eta",
            "sync_tolerance_s", "match_timeout_s", "max_waiting_ranges", "bearing_unit_tolerance", "constraints",
@@ -127,6 +130,9 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "dropped and counted", int_at_least(1)),
     ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
               in_range(0.0, lo_open=True), read_only=False),
+    ParamSpec("swarm_gate", True, "withhold a confident answer that the swarm's other routes to the neighbour "
+              "contradict (route test above cycle_threshold_chi2: contradicted), or that no route can check while "
+              "its own residuals needed outliers removed or exceed their 99.9 % point (unchecked)", is_bool),
     ParamSpec("subscribe_peer_poses", False, "also subscribe to the other UAVs' relative_pose outputs for the "
               "cycle tests (per-ego nodes in a swarm)", is_bool),
     ParamSpec("markers_period_s", 1.0, "period of relative_pose_markers (s); 0 = off", in_range(0.0, 3600.0)),
@@ -145,7 +151,9 @@ class PairState:
     pending: deque = field(default_factory=deque)
     stats: dict = field(default_factory=lambda: {
         "windows_solved": 0, "windows_published": 0, "windows_not_confident": 0, "windows_dropped": 0,
-        "solver_errors": 0, "last_status": "waiting", "last_message": "no window yet", "samples_used": 0,
+        "solver_errors": 0, "windows_contradicted": 0, "windows_unchecked": 0,
+        "route_chi2": float("nan"), "routes": 0, "last_status": "waiting", "last_message": "no window yet",
+        "samples_used": 0,
         "solve_time_s": float("nan"), "latency_s": float("nan")})
     estimate: PoseEstimate | None = None
     last_positions_m: tuple[np.ndarray, np.ndarray] | None = None
@@ -202,6 +210,7 @@ class SwarmEstimatorNode(Node):
         self._last_warn_s: dict[str, float] = {}
         self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
         self.book: dict[tuple[int, int], PoseEstimate] = {}
+        self._dense = DenseBook.empty(k)
         self.cycle_tests: list = []
         self.reverse_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
@@ -324,6 +333,7 @@ class SwarmEstimatorNode(Node):
             return
         with self._lock:
             self.book[e] = est
+            self._dense.set(e, est)
 
     def _collect(self, st: PairState) -> None:
         """Move the pair's complete windows to its pending list (lock held); line the pair up for the solver."""
@@ -362,9 +372,14 @@ class SwarmEstimatorNode(Node):
             settings = self._settings = (noise, str(g("constraints").value), bool(g("refine").value))
         return settings
 
-    def _solve_args(self, w: StampedWindow) -> tuple:
+    def _solve_args(self, st: PairState, w: StampedWindow) -> tuple:
         noise, constraints, refine = self._solve_settings()
-        return self._method, w, noise, constraints, refine
+        check = None
+        if self._p["swarm_gate"]:
+            with self._lock:
+                book = self._dense.copy()
+            check = SwarmCheck(st.key, book, float(self.get_parameter("cycle_threshold_chi2").value))
+        return self._method, w, noise, constraints, refine, check
 
     def _next_job(self) -> tuple[PairState, StampedWindow, float]:
         """The first pair of the line's oldest window (lock held); the pair goes to the back if it has more."""
@@ -395,7 +410,7 @@ class SwarmEstimatorNode(Node):
                     return
                 st, w, arrival = self._next_job()
             try:
-                out = solve_outcome(*self._solve_args(w))
+                out = solve_outcome(*self._solve_args(st, w))
             except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
                 self._solver_error(st, f"{type(exc).__name__}: {exc}")
                 continue
@@ -416,7 +431,7 @@ class SwarmEstimatorNode(Node):
             try:
                 for jid, st, w, arrival in jobs:
                     inflight[jid] = (st, w, arrival)
-                    worker.send(jid, self._solve_args(w))
+                    worker.send(jid, self._solve_args(st, w))
                 jid, out = worker.recv()
             except WorkerDied as exc:
                 for st, _, _ in inflight.values():
@@ -454,10 +469,25 @@ class SwarmEstimatorNode(Node):
             st.stats["last_status"], st.stats["last_message"] = "error", text
         self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {text}")
 
+    @staticmethod
+    def _gate(res: SolveOutcome, threshold: float) -> tuple[str, str] | None:
+        """(status, message) when the swarm gate withholds a confident answer, else None."""
+        if res.routes and not res.route_chi2 <= threshold:
+            return "contradicted", (f"route test chi2 {res.route_chi2:.3g} > {threshold:.3g} against {res.routes} "
+                                    f"other routes to the neighbour")
+        if not res.routes and not res.residuals_clean:
+            return "unchecked", "no other route to check it and its residuals needed outliers removed or are in " \
+                                "the 0.1 % tail"
+        return None
+
     def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome) -> None:
-        """Publish a confident answer, count the window, keep the pair's newest estimate."""
+        """Publish a confident answer the swarm gate lets through, count the window, keep the pair's newest
+        estimate."""
         published = False
-        if res.confident:
+        gated = None
+        if res.confident and self._p["swarm_gate"]:
+            gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value))
+        if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
             try:
                 self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns))
@@ -469,6 +499,7 @@ class SwarmEstimatorNode(Node):
             s = st.stats
             s["windows_solved"] += 1
             s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
+            s["route_chi2"], s["routes"] = res.route_chi2, res.routes
             self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency))
             if published:
                 s["windows_published"] += 1
@@ -479,7 +510,12 @@ class SwarmEstimatorNode(Node):
                     st.estimate = PoseEstimate(res.pose, res.cov_ros, w.last_stamp_ns)  # out of order: newest wins
                     st.last_positions_m = (w.p1_m[-1].copy(), w.p2_m[-1].copy())
                     self.book[st.key] = st.estimate
+                    self._dense.set(st.key, st.estimate)
                 s["last_status"], s["last_message"] = res.status, res.message
+            elif gated is not None:
+                s["windows_not_confident"] += 1
+                s[f"windows_{gated[0]}"] += 1
+                s["last_status"], s["last_message"] = gated
             else:
                 s["windows_not_confident"] += 1
                 s["last_status"] = res.status if res.status != "ok" else "failed"
@@ -517,6 +553,8 @@ class SwarmEstimatorNode(Node):
                 accepted, waiting = asm.accepted, asm.pending
             level, text = diagnostic_level(s["last_status"], s["last_message"], new["rejected"], new["dropped"],
                                            new["errors"])
+            if s["last_status"] in GATE_STATUSES:
+                level, text = DiagnosticStatus.WARN, f"{s['last_status']}: {s['last_message']} (pose not published)"
             if (failed or (rev is not None and not rev.consistent)) and level == DiagnosticStatus.OK:
                 level = DiagnosticStatus.WARN
                 text = f"{len(failed)} of {len(mine)} triangles inconsistent" + (
@@ -529,7 +567,9 @@ class SwarmEstimatorNode(Node):
                 "samples_accepted": accepted, "samples_waiting": waiting, "rejected_total": n_rej,
                 **{f"rejected.{r}": rej.get(r, 0) for r in REASONS},
                 **{k: s[k] for k in ("windows_solved", "windows_published", "windows_not_confident",
-                                     "windows_dropped", "solver_errors")},
+                                     "windows_contradicted", "windows_unchecked", "windows_dropped",
+                                     "solver_errors")},
+                "route_chi2": f"{s['route_chi2']:.3g}", "routes": s["routes"],
                 "solve_time_s": f"{s['solve_time_s']:.6f}", "latency_s": f"{s['latency_s']:.6f}",
                 "cycle_tests": len(mine), "cycle_failures": len(failed),
                 "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",

@@ -16,10 +16,12 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
+from relloc_ros.core.so3 import hat_batch, project_to_so3_batch, so3_log_batch
 from relloc_ros.core.types import Pose
 from relloc_ros.swarm.frames import PoseEstimate, compose, invert, pose_error
 
-__all__ = ["CycleTest", "cycle_test", "triangle_tests", "reverse_tests", "edge_estimate", "CHI2_999_6DOF"]
+__all__ = ["CycleTest", "cycle_test", "triangle_tests", "reverse_tests", "edge_estimate", "CHI2_999_6DOF",
+           "RouteTest", "routes", "route_test"]
 
 #: 99.9 % quantile of chi-square with 6 degrees of freedom (22.46).
 CHI2_999_6DOF = float(chi2.ppf(0.999, 6))
@@ -89,3 +91,142 @@ def reverse_tests(book: Mapping[tuple[int, int], PoseEstimate],
     identity = PoseEstimate(Pose(np.eye(3), np.zeros(3)), np.zeros((6, 6)))
     return [cycle_test(book[(i, j)], book[(j, i)], identity, (i, j, i), threshold)
             for i, j in sorted(book) if i < j and (j, i) in book]
+
+
+@dataclass(frozen=True)
+class RouteTest:
+    """An estimate of (i, j) against every other route the swarm knows from i to j (:func:`route_test`)."""
+
+    pair: tuple[int, int]
+    chi2: float
+    threshold: float
+    routes: int
+
+    @property
+    def consistent(self) -> bool:
+        """The statistic is finite and below the threshold."""
+        return bool(np.isfinite(self.chi2) and self.chi2 <= self.threshold)
+
+
+def routes(book: Mapping[tuple[int, int], PoseEstimate], i: int, j: int) -> list[PoseEstimate]:
+    """Every estimate of frame j in frame i that does not use the edge i-j's own estimate: the inverse of
+    (j, i), and ``T_ik T_kj`` through every UAV k with both edges known (directly or inverted)."""
+    out = [invert(book[(j, i)])] if (j, i) in book else []
+    for k in sorted({u for e in book for u in e} - {i, j}):
+        a, b = edge_estimate(book, i, k), edge_estimate(book, k, j)
+        if a is not None and b is not None:
+            out.append(compose(a, b))
+    return out
+
+
+@dataclass
+class DenseBook:
+    """The estimates of a K-UAV swarm as arrays (cheap to copy and to send to a worker process).
+
+    Attributes:
+        known: (K, K) bool, estimate of (i, j) present; R: (K, K, 3, 3); t_m: (K, K, 3); cov_ros: (K, K, 6, 6).
+    """
+
+    known: np.ndarray
+    R: np.ndarray
+    t_m: np.ndarray
+    cov_ros: np.ndarray
+
+    @classmethod
+    def empty(cls, num_uavs: int) -> DenseBook:
+        """No estimate of a ``num_uavs`` swarm."""
+        k = int(num_uavs)
+        return cls(np.zeros((k, k), bool), np.zeros((k, k, 3, 3)), np.zeros((k, k, 3)), np.zeros((k, k, 6, 6)))
+
+    @classmethod
+    def of(cls, book: Mapping[tuple[int, int], PoseEstimate], num_uavs: int | None = None) -> DenseBook:
+        """The arrays of ``book`` (ids below ``num_uavs``, default the largest id + 1)."""
+        k = num_uavs if num_uavs is not None else 1 + max((u for e in book for u in e), default=0)
+        out = cls.empty(k)
+        for e, z in book.items():
+            out.set(e, z)
+        return out
+
+    def set(self, e: tuple[int, int], z: PoseEstimate) -> None:
+        """Store the estimate of ``e``."""
+        self.known[e], self.R[e], self.t_m[e], self.cov_ros[e] = True, z.pose.R, z.pose.t_m, z.cov_ros
+
+    def copy(self) -> DenseBook:
+        """An independent copy."""
+        return DenseBook(self.known.copy(), self.R.copy(), self.t_m.copy(), self.cov_ros.copy())
+
+    def edges(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Edges (a_n, b_n): the direct estimate, or the inverse of (b_n, a_n) where only that one is known
+        (first order, as :func:`relloc_ros.swarm.frames.invert`); (n, 3, 3), (n, 3), (n, 6, 6)."""
+        R, t, C = self.R[a, b].copy(), self.t_m[a, b].copy(), self.cov_ros[a, b].copy()
+        inv = ~self.known[a, b]
+        if inv.any():
+            R[inv], t[inv], C[inv] = _invert_batch(self.R[b[inv], a[inv]], self.t_m[b[inv], a[inv]],
+                                                   self.cov_ros[b[inv], a[inv]])
+        return R, t, C
+
+    def route_test(self, i: int, j: int, estimate: PoseEstimate,
+                   threshold: float = CHI2_999_6DOF) -> RouteTest | None:
+        """:func:`route_test` on these arrays."""
+        k_all = np.arange(len(self.known))
+        either = self.known | self.known.T
+        ks = k_all[either[i] & either[:, j] & (k_all != i) & (k_all != j)]
+        parts = []
+        if self.known[j, i]:  # the reverse direction, inverted (never the pair's own estimate)
+            parts.append(_invert_batch(self.R[j, i][None], self.t_m[j, i][None], self.cov_ros[j, i][None]))
+        if len(ks):
+            ii, jj = np.full(len(ks), i), np.full(len(ks), j)
+            Ra, ta, Ca = self.edges(ii, ks)
+            Rb, tb, Cb = self.edges(ks, jj)
+            Ja = np.broadcast_to(np.eye(6), (len(ks), 6, 6)).copy()
+            rtb = np.einsum("nij,nj->ni", Ra, tb)
+            Ja[:, :3, 3:] = -hat_batch(rtb)
+            Jb = np.zeros((len(ks), 6, 6))
+            Jb[:, :3, :3] = Jb[:, 3:, 3:] = Ra
+            C = Ja @ Ca @ Ja.transpose(0, 2, 1) + Jb @ Cb @ Jb.transpose(0, 2, 1)
+            parts.append((Ra @ Rb, rtb + ta, 0.5 * (C + C.transpose(0, 2, 1))))
+        if not parts:
+            return None
+        R = np.concatenate([q[0] for q in parts])
+        t = np.concatenate([q[1] for q in parts])
+        C = np.concatenate([q[2] for q in parts])
+        r = np.concatenate([t - np.asarray(estimate.pose.t_m, float),
+                            so3_log_batch(project_to_so3_batch(R @ estimate.pose.R.T))], axis=1)
+        try:
+            W = np.linalg.inv(C)
+            m_cov = np.linalg.inv(W.sum(axis=0))
+            m = m_cov @ np.einsum("nij,nj->i", W, r)
+            cov = m_cov + estimate.cov_ros
+            stat = float(m @ np.linalg.solve(cov, m)) if np.all(np.isfinite(cov)) else float("inf")
+        except np.linalg.LinAlgError:
+            stat = float("inf")
+        return RouteTest((int(i), int(j)), stat if np.isfinite(stat) else float("inf"), float(threshold), len(R))
+
+
+def _invert_batch(R: np.ndarray, t: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`relloc_ros.swarm.frames.invert` of (n, 3, 3), (n, 3), (n, 6, 6) arrays."""
+    Ri = R.transpose(0, 2, 1)
+    J = np.zeros((len(Ri), 6, 6))
+    J[:, :3, :3] = J[:, 3:, 3:] = -Ri
+    J[:, :3, 3:] = -Ri @ hat_batch(t)
+    C = J @ C @ J.transpose(0, 2, 1)
+    return Ri, -np.einsum("nij,nj->ni", Ri, t), 0.5 * (C + C.transpose(0, 2, 1))
+
+
+def route_test(book: Mapping[tuple[int, int], PoseEstimate], i: int, j: int, estimate: PoseEstimate,
+               threshold: float = CHI2_999_6DOF) -> RouteTest | None:
+    """``estimate`` of (i, j) against the information-weighted mean of its other routes (:func:`routes`).
+
+    Each route ``z_k`` gives the residual ``r_k = err(z_k, estimate)`` (ROS order, left perturbation at the
+    estimate) with covariance ``C_k``; their weighted mean ``m = (sum C_k^-1)^-1 sum C_k^-1 r_k`` has
+    covariance ``M = (sum C_k^-1)^-1``, and ``m^T (M + C)^-1 m`` is chi-square with 6 dof when the routes
+    and the estimate are consistent and independent. One route through two far pairs rarely shows a
+    4-sigma error of the estimate; the mean of several does. The reverse direction shares the pair's
+    ranges (the statistic treats it as independent). None when no other route is known. The routes are
+    composed in one batch (:class:`DenseBook`; the same first-order propagation as :func:`routes`).
+    """
+    book = {e: z for e, z in book.items() if e != (i, j)}
+    if not book:
+        return None
+    k = 1 + max(max(u for e in book for u in e), i, j)
+    return DenseBook.of(book, k).route_test(i, j, estimate, threshold)

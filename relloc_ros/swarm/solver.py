@@ -10,15 +10,29 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from scipy.stats import chi2
 
 from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation import pipeline
+from relloc_ros.estimation.robust import CONSISTENCY_P
+from relloc_ros.swarm.consistency import DenseBook
+from relloc_ros.swarm.frames import PoseEstimate
 
-__all__ = ["SolveOutcome", "start_kernels", "solve_outcome"]
+__all__ = ["SolveOutcome", "SwarmCheck", "start_kernels", "solve_outcome"]
+
+
+@dataclass(frozen=True)
+class SwarmCheck:
+    """What a solve is checked against: the pair (i, j), the swarm's other estimates, the gate (chi-square)."""
+
+    pair: tuple[int, int]
+    book: DenseBook
+    threshold: float
 
 
 @dataclass(frozen=True)
@@ -29,7 +43,13 @@ class SolveOutcome:
         pose: the estimate (neighbour's local frame -> ego's); for a withheld window the best candidate.
         cov_ros: 6 x 6 covariance in ROS order.
         status: the pipeline's status (``ok``, ``ambiguous``, ...); message: its explanation.
-        solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread (s).
+        solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread (s), the route
+            test included.
+        residuals_clean: the window passed the residual chi-square test at ``CONSISTENCY_P`` (99.9 %) with no
+            sample left out as an outlier.
+        route_chi2, routes: the route test of a confident answer against the swarm's other estimates
+            (:meth:`relloc_ros.swarm.consistency.DenseBook.route_test`); ``routes = 0`` (chi2 NaN) when no other
+            route was known or no check was asked.
     """
 
     pose: Pose
@@ -38,6 +58,9 @@ class SolveOutcome:
     message: str
     solve_time_s: float
     cpu_s: float
+    residuals_clean: bool = True
+    route_chi2: float = float("nan")
+    routes: int = 0
 
     @property
     def confident(self) -> bool:
@@ -51,10 +74,31 @@ def start_kernels() -> str:
     return kernels.state()
 
 
-def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, refine: bool) -> SolveOutcome:
-    """``pipeline.solve_window(method, w, noise, constraints, refine)`` as a :class:`SolveOutcome`."""
+def residuals_clean(res: pipeline.WindowResult) -> bool:
+    """No sample was left out as an outlier and the residual chi-square is below its ``CONSISTENCY_P`` point."""
+    if res.range_outliers or res.bearing_outliers:
+        return False
+    dof = int(res.consistency_dof)
+    return not (dof > 0 and np.isfinite(res.consistency_chi2)) or res.consistency_chi2 <= _chi2_point(dof)
+
+
+@lru_cache(maxsize=512)
+def _chi2_point(dof: int) -> float:
+    return float(chi2.isf(1.0 - CONSISTENCY_P, dof))
+
+
+def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, refine: bool,
+                  check: SwarmCheck | None = None) -> SolveOutcome:
+    """``pipeline.solve_window(method, w, noise, constraints, refine)`` as a :class:`SolveOutcome`; with
+    ``check``, a confident answer is route-tested against the swarm's other estimates."""
     cpu0 = time.thread_time()
     res = pipeline.solve_window(method, w, noise, constraints=constraints, refine=refine)
+    cov = np.asarray(res.cov_ros, float)
+    route_chi2, n_routes = float("nan"), 0
+    if check is not None and res.confident and np.all(np.isfinite(cov)):
+        test = check.book.route_test(*check.pair, PoseEstimate(res.pose, cov), check.threshold)
+        if test is not None:
+            route_chi2, n_routes = test.chi2, test.routes
     cpu = time.thread_time() - cpu0
-    return SolveOutcome(res.pose, np.asarray(res.cov_ros, float), res.status, res.message, float(res.solve_time_s),
-                        cpu)
+    return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu,
+                        residuals_clean(res), route_chi2, n_routes)
