@@ -152,7 +152,8 @@ class PairState:
     stats: dict = field(default_factory=lambda: {
         "windows_solved": 0, "windows_published": 0, "windows_not_confident": 0, "windows_dropped": 0,
         "solver_errors": 0, "windows_contradicted": 0, "windows_unchecked": 0,
-        "route_chi2": float("nan"), "routes": 0, "last_status": "waiting", "last_message": "no window yet",
+        "route_chi2": float("nan"), "routes": 0, "residual_chi2": float("nan"), "residual_dof": 0,
+        "last_stamp_ns": 0, "last_status": "waiting", "last_message": "no window yet",
         "samples_used": 0,
         "solve_time_s": float("nan"), "latency_s": float("nan")})
     estimate: PoseEstimate | None = None
@@ -470,15 +471,42 @@ class SwarmEstimatorNode(Node):
         self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {text}")
 
     @staticmethod
-    def _gate(res: SolveOutcome, threshold: float) -> tuple[str, str] | None:
-        """(status, message) when the swarm gate withholds a confident answer, else None."""
+    def _gate(res: SolveOutcome, threshold: float, reverse_inconsistent: bool = False) -> tuple[str, str] | None:
+        """(status, message) when the swarm gate withholds a confident answer, else None.
+
+        ``contradicted``: the route test against the swarm's other routes fails. ``unchecked``: no route can
+        check it, and its own residuals needed outliers removed or are in the 0.1 % tail, or its reverse
+        direction's latest window (the same ranges, the other UAV's bearings) is ``inconsistent``.
+        """
         if res.routes and not res.route_chi2 <= threshold:
             return "contradicted", (f"route test chi2 {res.route_chi2:.3g} > {threshold:.3g} against {res.routes} "
                                     f"other routes to the neighbour")
         if not res.routes and not res.residuals_clean:
             return "unchecked", "no other route to check it and its residuals needed outliers removed or are in " \
                                 "the 0.1 % tail"
+        if not res.routes and reverse_inconsistent:
+            return "unchecked", "no other route to check it and its reverse direction (the same ranges) is inconsistent"
         return None
+
+    def _reverse_inconsistent(self, st: PairState, stamp_ns: int) -> bool:
+        """The pair's reverse direction, estimated here, found its window ending at ``stamp_ns`` or later
+        ``inconsistent`` (lock held)."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        return rev is not None and rev.stats["last_status"] == "inconsistent" and rev.stats["last_stamp_ns"] >= stamp_ns
+
+    def _withdraw_unchecked_reverse(self, st: PairState, stamp_ns: int) -> None:
+        """``st``'s window ending at ``stamp_ns`` is ``inconsistent``: a reverse estimate of the same window that was
+        published with no route to check it is withdrawn from the book and marked ``unchecked`` (lock held)."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        if rev is None or rev.estimate is None or rev.estimate.stamp_ns != stamp_ns or rev.stats["routes"]:
+            return
+        rev.estimate = None
+        self.book.pop(rev.key, None)
+        self._dense.known[rev.key] = False
+        rev.stats["windows_unchecked"] += 1
+        rev.stats["last_status"] = "unchecked"
+        rev.stats["last_message"] = ("withdrawn: no other route checked it and its reverse direction (the same ranges) "
+                                     "is inconsistent")
 
     def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome) -> None:
         """Publish a confident answer the swarm gate lets through, count the window, keep the pair's newest
@@ -486,7 +514,9 @@ class SwarmEstimatorNode(Node):
         published = False
         gated = None
         if res.confident and self._p["swarm_gate"]:
-            gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value))
+            with self._lock:
+                rev_bad = self._reverse_inconsistent(st, w.last_stamp_ns)
+            gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value), rev_bad)
         if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
             try:
@@ -500,6 +530,8 @@ class SwarmEstimatorNode(Node):
             s["windows_solved"] += 1
             s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
             s["route_chi2"], s["routes"] = res.route_chi2, res.routes
+            s["residual_chi2"], s["residual_dof"] = res.residual_chi2, res.residual_dof
+            s["last_stamp_ns"] = max(s["last_stamp_ns"], w.last_stamp_ns)
             self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency))
             if published:
                 s["windows_published"] += 1
@@ -520,6 +552,8 @@ class SwarmEstimatorNode(Node):
                 s["windows_not_confident"] += 1
                 s["last_status"] = res.status if res.status != "ok" else "failed"
                 s["last_message"] = res.message or "covariance not finite"
+                if res.status == "inconsistent" and self._p["swarm_gate"]:
+                    self._withdraw_unchecked_reverse(st, w.last_stamp_ns)
 
     # ------------------------------------------------------------ diagnostics
     def run_cycle_tests(self) -> list:
@@ -570,6 +604,7 @@ class SwarmEstimatorNode(Node):
                                      "windows_contradicted", "windows_unchecked", "windows_dropped",
                                      "solver_errors")},
                 "route_chi2": f"{s['route_chi2']:.3g}", "routes": s["routes"],
+                "residual_chi2": f"{s['residual_chi2']:.3g}", "residual_dof": s["residual_dof"],
                 "solve_time_s": f"{s['solve_time_s']:.6f}", "latency_s": f"{s['latency_s']:.6f}",
                 "cycle_tests": len(mine), "cycle_failures": len(failed),
                 "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",

@@ -45,6 +45,7 @@ class SolveOutcome:
         status: the pipeline's status (``ok``, ``ambiguous``, ...); message: its explanation.
         solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread (s), the route
             test included.
+        residual_chi2, residual_dof: the window's residual chi-square and its dof (``WindowResult.consistency_*``).
         residuals_clean: the window passed the residual chi-square test at ``CONSISTENCY_P`` (99.9 %) with no
             sample left out as an outlier.
         route_chi2, routes: the route test of a confident answer against the swarm's other estimates
@@ -59,6 +60,8 @@ class SolveOutcome:
     solve_time_s: float
     cpu_s: float
     residuals_clean: bool = True
+    residual_chi2: float = float("nan")
+    residual_dof: int = 0
     route_chi2: float = float("nan")
     routes: int = 0
 
@@ -101,4 +104,5 @@ def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, r
             route_chi2, n_routes = test.chi2, test.routes
     cpu = time.thread_time() - cpu0
     return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu,
-                        residuals_clean(res), route_chi2, n_routes)
+                        residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof), route_chi2,
+                        n_routes)

@@ -261,3 +261,47 @@ def test_reverse_test_flags_one_wrong_direction_of_a_pair():
     bad[(2, 1)] = _rotated(book[(2, 1)], 0.3)
     verdict = {t.triangle: t.consistent for t in reverse_tests(bad)}
     assert len(verdict) == 6 and verdict.pop((1, 2, 1)) is False and all(verdict.values())
+
+
+def _route_test_one_by_one(book: dict, i: int, j: int, est: PoseEstimate) -> float:
+    """The route statistic from :func:`relloc_ros.swarm.consistency.routes`, composed one route at a time."""
+    from relloc_ros.swarm.consistency import routes
+
+    zs = routes({e: z for e, z in book.items() if e != (i, j)}, i, j)
+    info = sum(np.linalg.inv(z.cov_ros) for z in zs)
+    vec = sum(np.linalg.inv(z.cov_ros) @ pose_error(z.pose, est.pose) for z in zs)
+    m_cov = np.linalg.inv(info)
+    m = m_cov @ vec
+    return float(m @ np.linalg.solve(m_cov + est.cov_ros, m))
+
+
+def test_route_test_in_one_batch_equals_the_routes_composed_one_by_one():
+    from relloc_ros.swarm.consistency import DenseBook, route_test
+
+    sw, book = _noisy_book(6, seed=4)
+    for e in ((0, 3), (4, 1), (5, 2)):  # some edges known in one direction only: inverted
+        book.pop(e, None)
+    dense = DenseBook.of(book, 6)
+    for (i, j), est in book.items():
+        got = dense.route_test(i, j, est)
+        assert got.routes == int((j, i) in book) + sum(
+            1 for k in range(6) if k not in (i, j) and {(i, k), (k, i)} & set(book) and {(k, j), (j, k)} & set(book))
+        assert got.chi2 == pytest.approx(_route_test_one_by_one(book, i, j, est), rel=1e-9)
+        assert route_test(book, i, j, est).chi2 == pytest.approx(got.chi2, rel=1e-12)
+    assert route_test({(0, 1): book[(0, 1)]}, 0, 1, book[(0, 1)]) is None  # no other route
+
+
+def test_route_test_catches_an_error_most_triangles_miss():
+    from relloc_ros.swarm.consistency import route_test
+
+    sw, book = _noisy_book(8, seed=6)
+    assert len(book) == len(sw.edges)
+    assert all(route_test(book, *e, z).consistent for e, z in book.items())  # no false alarm on 56 pairs
+    # (0, 1), its reverse direction unknown, moved by 5.5 standard deviations along its least certain direction
+    w, v = np.linalg.eigh(book[(0, 1)].cov_ros)
+    moved = PoseEstimate(perturb(book[(0, 1)].pose, 5.5 * np.sqrt(w[-1]) * v[:, -1]), book[(0, 1)].cov_ros)
+    bad = {**{e: z for e, z in book.items() if e != (1, 0)}, (0, 1): moved}
+    triangles = [t for t in triangle_tests(bad) if {0, 1} <= set(t.triangle)]
+    test = route_test(bad, 0, 1, moved)
+    assert len(triangles) == 6 and sum(t.consistent for t in triangles) >= 4, [t.chi2 for t in triangles]
+    assert test.routes == 6 and not test.consistent, test  # a majority vote of the triangles would miss it

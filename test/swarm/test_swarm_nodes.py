@@ -10,7 +10,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
 from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -21,11 +21,13 @@ from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from relloc_ros.core.noise import NoiseModel  # noqa: E402
 from relloc_ros.core.so3 import rotation_angle_rad, so3_log  # noqa: E402
+from relloc_ros.core.types import Pose  # noqa: E402
 from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
 from relloc_ros.ros.conversions import qos_profile  # noqa: E402
 from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode  # noqa: E402
 from relloc_ros.ros.swarm_simulator import SwarmRun, SwarmSimulatorNode  # noqa: E402
 from relloc_ros.swarm import SwarmTopics  # noqa: E402
+from relloc_ros.swarm.solver import SolveOutcome  # noqa: E402
 
 pytestmark = pytest.mark.ros
 RELIABLE = qos_profile("reliable", "keep_all", 1000)
@@ -155,19 +157,49 @@ def test_one_corrupt_uav_does_not_harm_the_other_pairs(rig, spin_until, ros_cont
     statuses = {s.name.rsplit(": ", 1)[1]: s for s in est.diagnostic_statuses()}
     tests = est.cycle_tests
     assert all(t.consistent for t in tests if 3 not in t.triangle)
-    # scaled ranges: the pairs of UAV 3 are withheld as inconsistent (their residuals cannot be explained) and the
-    # triangles through a published one fail. Known gap: a corrupt pair left with no published partner (no
-    # triangle, no reverse direction) has nothing to be checked against (docs/swarm.md)
-    with_3 = [t for t in tests if 3 in t.triangle]
-    assert not any(t.consistent for t in with_3)
+    # scaled ranges: a pair of UAV 3 is withheld as inconsistent (its residuals cannot be explained), contradicted
+    # (the swarm's other routes to the neighbour disagree) or unchecked (no route to check it, and its residuals
+    # needed outliers removed or its reverse direction, the same ranges, is inconsistent); a pose published before
+    # its reverse direction's verdict is withdrawn from the book. None is left standing wrong.
     corrupt = [k for k in est.pairs if 3 in k]
-    withheld = [k for k in corrupt if est.pairs[k].stats["last_status"] in ("inconsistent", "ambiguous")]
-    assert len(withheld) >= len(corrupt) - 1, [(k, est.pairs[k].stats["last_status"]) for k in corrupt]
-    for key in (k for k in corrupt if est.pairs[k].estimate is not None and any(3 in t.triangle for t in tests)):
-        rot, t = _error(sim, est, key)
-        if rot > 1e-2 or t > 0.5:  # a confident wrong pose is flagged by the triangles it belongs to
-            values = {kv.key: kv.value for kv in statuses[f"uav_{key[0]}/uav_{key[1]} relative pose"].values}
-            assert int(values["cycle_failures"]) > 0, (key, rot, t, values)
+    for key in corrupt:
+        st = est.pairs[key]
+        assert st.estimate is None and key not in est.book, (key, st.stats)
+        assert st.stats["last_status"] in ("inconsistent", "ambiguous", "contradicted", "unchecked"), (key, st.stats)
+    assert not any(t.consistent for t in tests if 3 in t.triangle)
+    level = {k: statuses[f"uav_{k[0]}/uav_{k[1]} relative pose"].level for k in corrupt}
+    assert all(v == DiagnosticStatus.WARN for v in level.values()), level
+
+
+def _outcome(**kw) -> SolveOutcome:
+    base = dict(pose=Pose(np.eye(3), np.zeros(3)), cov_ros=np.eye(6), status="ok", message="", solve_time_s=0.0,
+                cpu_s=0.0)
+    return SolveOutcome(**{**base, **kw})
+
+
+def test_swarm_gate_withholds_a_contradicted_or_unchecked_suspect_answer():
+    gate = SwarmEstimatorNode._gate
+    assert gate(_outcome(routes=3, route_chi2=5.0), 22.46) is None
+    assert gate(_outcome(routes=3, route_chi2=40.0), 22.46)[0] == "contradicted"
+    assert gate(_outcome(routes=3, route_chi2=float("inf"), residuals_clean=False), 22.46)[0] == "contradicted"
+    assert gate(_outcome(routes=2, route_chi2=5.0, residuals_clean=False), 22.46) is None  # checked, and it agrees
+    assert gate(_outcome(routes=0, residuals_clean=False), 22.46)[0] == "unchecked"
+    assert gate(_outcome(routes=0), 22.46) is None  # nothing to check against, clean residuals: published
+
+
+def test_residuals_clean_needs_no_outlier_and_a_chi2_below_its_999_point():
+    from relloc_ros.estimation.pipeline import WindowResult
+    from relloc_ros.swarm.solver import residuals_clean
+
+    def res(**kw):
+        return WindowResult(method="sdr_toa_aoa", pose=Pose(np.eye(3), np.zeros(3)), cov_ros=np.eye(6),
+                            bound=None, sdr=None, status="ok", **kw)
+
+    assert residuals_clean(res(consistency_chi2=69.0, consistency_dof=69))
+    assert not residuals_clean(res(consistency_chi2=112.0, consistency_dof=69))  # 99.9 % point: 111.1
+    assert residuals_clean(res(consistency_chi2=110.0, consistency_dof=69))
+    assert not residuals_clean(res(consistency_chi2=50.0, consistency_dof=63, range_outliers=(2, 7)))
+    assert not residuals_clean(res(consistency_chi2=50.0, consistency_dof=67, bearing_outliers=(4,)))
 
 
 def test_per_ego_nodes_with_odometry_exchange_poses_for_the_cycle_test(rig, spin_until):
