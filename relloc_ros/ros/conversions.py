@@ -94,9 +94,10 @@ def array_to_vector3(a: Sequence[float] | np.ndarray) -> Vector3:
     return Vector3(x=x, y=y, z=z)
 
 
-def pose_to_msg(pose: Pose) -> PoseMsg:
-    """:class:`~relloc_ros.core.types.Pose` -> ``geometry_msgs/Pose`` (position = t, orientation = R)."""
-    q = quat_from_matrix(pose.R)
+def pose_to_msg(pose: Pose, quat_xyzw: np.ndarray | None = None) -> PoseMsg:
+    """:class:`~relloc_ros.core.types.Pose` -> ``geometry_msgs/Pose`` (position = t, orientation = R, or
+    ``quat_xyzw`` when the caller has it: ``quat_from_matrix(pose.R)`` computed elsewhere)."""
+    q = quat_from_matrix(pose.R) if quat_xyzw is None else quat_xyzw
     t = np.asarray(pose.t_m, dtype=float)
     return PoseMsg(
         position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
@@ -130,13 +131,13 @@ def covariance_from_msg(cov: Sequence[float]) -> np.ndarray:
 
 
 def pose_with_covariance_msg(
-    pose: Pose, cov_ros: np.ndarray, frame_id: str, stamp_ns: int
+    pose: Pose, cov_ros: np.ndarray, frame_id: str, stamp_ns: int, quat_xyzw: np.ndarray | None = None
 ) -> PoseWithCovarianceStamped:
-    """The estimator's output message."""
+    """The estimator's output message (``quat_xyzw``: as :func:`pose_to_msg`)."""
     msg = PoseWithCovarianceStamped()
     msg.header.frame_id = frame_id
     msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.pose.pose = pose_to_msg(pose)
+    msg.pose.pose = pose_to_msg(pose, quat_xyzw)
     msg.pose.covariance = covariance_to_msg(cov_ros)
     return msg
 

@@ -520,7 +520,8 @@ class SwarmEstimatorNode(Node):
         if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
             try:
-                self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns))
+                self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns,
+                                                                         res.quat_xyzw))
                 published = True
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")

@@ -17,6 +17,7 @@ from scipy.stats import chi2
 
 from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
+from relloc_ros.core.so3 import quat_from_matrix
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation import pipeline
 from relloc_ros.estimation.robust import CONSISTENCY_P
@@ -51,6 +52,8 @@ class SolveOutcome:
         route_chi2, routes: the route test of a confident answer against the swarm's other estimates
             (:meth:`relloc_ros.swarm.consistency.DenseBook.route_test`); ``routes = 0`` (chi2 NaN) when no other
             route was known or no check was asked.
+        quat_xyzw: ``quat_from_matrix(pose.R)`` of a confident answer, for its message (computed where it was
+            solved).
     """
 
     pose: Pose
@@ -64,6 +67,7 @@ class SolveOutcome:
     residual_dof: int = 0
     route_chi2: float = float("nan")
     routes: int = 0
+    quat_xyzw: np.ndarray | None = None
 
     @property
     def confident(self) -> bool:
@@ -102,7 +106,8 @@ def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, r
         test = check.book.route_test(*check.pair, PoseEstimate(res.pose, cov), check.threshold)
         if test is not None:
             route_chi2, n_routes = test.chi2, test.routes
+    quat = quat_from_matrix(res.pose.R) if res.confident else None
     cpu = time.thread_time() - cpu0
     return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu,
                         residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof), route_chi2,
-                        n_routes)
+                        n_routes, quat)
