@@ -1,15 +1,23 @@
 """Swarm in real time: every ego of a K-UAV swarm composed in one process, fed over DDS by the simulator.
 
 The swarm simulator runs in its own process (as drivers would) and publishes at the real 5 Hz; the
-composed swarm estimator (every UAV an ego, one subscription per topic) runs here. Per configuration:
-windows solved / dropped, p95 latency (a window's last sample arriving -> its pose published or
-withheld), CPU per pair-estimate (solver thread), process CPU, intake CPU per message ((process CPU -
-solver CPU) / messages), mean NEES per pair of the published poses, and the RMSE of the fused
-estimate (:func:`relloc_ros.swarm.fuse`) against the pairwise ones on snapshots of the estimates.
+composed swarm estimator (every UAV an ego, one subscription per topic) runs here, solving in its solver
+thread or in worker processes (``solver_processes``). Per configuration: windows solved / published /
+withheld by the swarm gate (contradicted + unchecked) / dropped, p50 / p95 latency (a window's last
+sample arriving -> its pose published or withheld), CPU per pair-estimate in ``solve_window`` and in the
+route test, CPU per estimate of the node's process (intake, assembly, dispatch, publishing, diagnostics,
+this loop) and of the workers, process CPU, intake CPU per message (the node's process less its in-process
+solves, per message), mean NEES per pair of the published poses, and the RMSE of the fused estimate
+(:func:`relloc_ros.swarm.fuse`) against the pairwise ones on snapshots of the estimates.
 
 Configurations: K = 10 (90 directed pairs = 45 pairs x 2 egos), ranges + bearings at 5 Hz, sliding
-windows (stride 1), N = 25, TOA-AOA, with the EventsExecutor and the SingleThreadedExecutor; TOA-only
-with stride 5; K = 3..10 with a linear fit of CPU per second against the number of pairs.
+windows (stride 1), N = 25, TOA-AOA: EventsExecutor with 2 solver processes (the real-time configuration),
+with 1, with the solver thread, and the SingleThreadedExecutor with 2; TOA-only with stride 5; K = 3..10
+(2 solver processes) with a linear fit of CPU per second against the number of pairs.
+
+Every window of the simulator's sample completes at once (all 90 pairs range at the same stamp), so a
+window's latency includes the wait behind the others of its burst: a lower bound is printed,
+``pairs x wall per estimate / workers``.
 
 Usage: ``python benchmarks/bench_swarm.py [--duration 30] [--sweep-duration 10] [--quick]``.
 Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a random ``ROS_DOMAIN_ID`` when not set.
@@ -127,7 +135,9 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         sim.terminate()
     sim.wait(timeout=10)
     solver_cpu = float(sum(x[2] for x in log))
+    check_cpu = float(sum(x[4] for x in log))
     solver_wall = float(sum(x[1] for x in log))
+    children = cpu - own_cpu
     lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
     per_pair_nees = [np.mean(v) for v in nees.values() if v]
     out = {
@@ -135,13 +145,20 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else ""),
         "wall_s": wall, "solved": sum(s["windows_solved"] for s in stats.values()),
         "published": sum(s["windows_published"] for s in stats.values()),
+        "gated": sum(s["windows_contradicted"] + s["windows_unchecked"] for s in stats.values()),
         "dropped": sum(s["windows_dropped"] for s in stats.values()),
         "lat_p50_ms": float(np.median(lat)), "lat_p95_ms": float(np.percentile(lat, 95)),
         "cpu_per_estimate_ms": 1e3 * solver_cpu / max(len(log), 1), "process_cpu_per_s": cpu / wall,
+        "check_cpu_per_estimate_ms": 1e3 * check_cpu / max(len(log), 1),
+        "node_cpu_per_estimate_ms": 1e3 * (own_cpu - (0.0 if solver_processes else solver_cpu + check_cpu))
+        / max(len(log), 1),
+        "worker_cpu_per_estimate_ms": 1e3 * (children if solver_processes else solver_cpu + check_cpu)
+        / max(len(log), 1),
+        "workers": max(1, solver_processes),
         "wall_per_estimate_ms": 1e3 * solver_wall / max(len(log), 1), "solver_busy": solver_wall / wall,
         "solver_idle": idle / wall / max(1, solver_processes),
         # intake: this process's CPU less the solves run in it (none when worker processes solve)
-        "messages": msgs, "intake_us_per_msg": 1e6 * (own_cpu - (0.0 if solver_processes else solver_cpu))
+        "messages": msgs, "intake_us_per_msg": 1e6 * (own_cpu - (0.0 if solver_processes else solver_cpu + check_cpu))
         / max(msgs, 1),
         "nees_mean": float(np.mean(per_pair_nees)) if per_pair_nees else float("nan"),
         "nees_pair_min": float(np.min(per_pair_nees)) if per_pair_nees else float("nan"),
@@ -215,15 +232,18 @@ def intake(executor_kind: str, raw: bool, topics: int = 90, rounds: int = 60) ->
 
 def _row(r: dict) -> str:
     return (f"| {r['k']} | {r['pairs']} | {r['method']} | {r['stride']} | {r['executor']} | {r['solved']} | "
-            f"{r['published']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
-            f"{r['cpu_per_estimate_ms']:.2f} | {r['process_cpu_per_s']:.2f} | {r['messages'] / r['wall_s']:.0f} | "
+            f"{r['published']} | {r['gated']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
+            f"{r['cpu_per_estimate_ms']:.2f} + {r['check_cpu_per_estimate_ms']:.2f} | "
+            f"{r['node_cpu_per_estimate_ms']:.2f} / {r['worker_cpu_per_estimate_ms']:.2f} | "
+            f"{r['process_cpu_per_s']:.2f} | {r['messages'] / r['wall_s']:.0f} | "
             f"{r['intake_us_per_msg']:.0f} | {r['nees_mean']:.2f} "
             f"({r['nees_pair_min']:.2f}-{r['nees_pair_max']:.2f}) |")
 
 
-HEADER = ("| K | directed pairs | method | stride | executor | windows solved | published | dropped | "
-          "latency p50 (ms) | p95 (ms) | CPU per estimate (ms) | process CPU (cores) | msgs/s | "
-          "intake CPU per msg (us) | mean NEES (pair min-max) |\n|" + "---|" * 15)
+HEADER = ("| K | directed pairs | method | stride | executor | windows solved | published | gated | dropped | "
+          "latency p50 (ms) | p95 (ms) | CPU per estimate: solve_window + route test (ms) | "
+          "CPU per estimate: node / workers (ms) | process CPU (cores) | msgs/s | "
+          "intake CPU per msg (us) | mean NEES (pair min-max) |\n|" + "---|" * 17)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -232,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweep-duration", type=float, default=10.0, help="seconds per K of the sweep (default 10)")
     ap.add_argument("--quick", action="store_true", help="K = 10 TOA-AOA with one executor only")
     ap.add_argument("--executor", default="events", choices=("events", "single"), help="executor of --quick")
-    ap.add_argument("--solver-processes", type=int, default=0, help="solver worker processes of --quick")
+    ap.add_argument("--solver-processes", type=int, default=2, help="solver worker processes of --quick (2)")
     ap.add_argument("--intake-only", action="store_true", help="only the rclpy intake measurement")
     args = ap.parse_args(argv)
     ap_intake = args.intake_only
@@ -247,16 +267,20 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = []
     main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3,
-                   solver_processes=args.solver_processes if args.quick else 0)
+                   solver_processes=args.solver_processes if args.quick else 2)
     rows.append(main_run)
     print(HEADER)
     print(_row(main_run), flush=True)
-    print(f"solver thread: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate, in solve_window "
-          f"{main_run['solver_busy']:.2f} of the time, waiting for a window {main_run['solver_idle']:.2f}")
+    print(f"solvers: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate in solve_window, busy "
+          f"{main_run['solver_busy'] / main_run['workers']:.2f} of the time each, waiting for a window "
+          f"{main_run['solver_idle']:.2f}; burst bound on the latency of the last window of a sample: "
+          f"{main_run['pairs']} x {main_run['wall_per_estimate_ms']:.2f} ms / {main_run['workers']} = "
+          f"{main_run['pairs'] * main_run['wall_per_estimate_ms'] / main_run['workers']:.0f} ms")
     if not args.quick:
-        for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single"),
-                    dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events", solver_processes=2),
-                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events")):
+        for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events", solver_processes=1),
+                    dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events"),
+                    dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single", solver_processes=2),
+                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events", solver_processes=2)):
             r = run(duration_s=args.duration, **cfg)
             rows.append(r)
             print(_row(r), flush=True)
@@ -265,9 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nfused vs pairwise (K = 10, TOA-AOA, 3 snapshots of the latest estimates): pairwise RMSE t {pt:.3f} m"
               f" / rot {pr:.4f} rad, fused {ft:.3f} m / {fr:.4f} rad (ratio {ft / pt:.2f} / {fr / pr:.2f})")
     if not args.quick:
-        sweep = [run(k, "sdr_toa_aoa", 1, 25, args.sweep_duration, "events") for k in range(3, 11)]
-        print("\nK sweep (TOA-AOA, stride 1, N = 25, EventsExecutor): K, directed pairs, process CPU (cores), "
-              "solver CPU per estimate (ms), dropped")
+        sweep = [run(k, "sdr_toa_aoa", 1, 25, args.sweep_duration, "events", solver_processes=2) for k in range(3, 11)]
+        print("\nK sweep (TOA-AOA, stride 1, N = 25, EventsExecutor, 2 solver processes): K, directed pairs, "
+              "process CPU (cores, workers included), solve_window CPU per estimate (ms), dropped")
         for r in sweep:
             print(f"  K = {r['k']:2d}: {r['pairs']:3d} pairs, {r['process_cpu_per_s']:.3f} cores, "
                   f"{r['cpu_per_estimate_ms']:.2f} ms, dropped {r['dropped']}, p95 {r['lat_p95_ms']:.1f} ms")

@@ -17,9 +17,9 @@ pays the middleware once per message.
 
 Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
 oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
-thread (or, with ``solver_processes:=n``, n dispatcher threads each feeding one worker process over a pipe,
+thread (or, with ``solver_processes:=n``, one dispatcher thread feeding n worker processes over pipes,
 :mod:`relloc_ros.swarm.pool`: the same ``solve_window``, past the GIL, with the next window already queued
-in the pipe while the worker solves), so a pair that produces windows fast cannot starve the others.
+in each pipe while its worker solves), so a pair that produces windows fast cannot starve the others.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from multiprocessing.connection import wait as wait_for
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -124,8 +125,8 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_positions_m", [0.0], "each UAV's position in its own local frame at its first twist, "
               "3 per UAV; [0.0] = all at their origin", lambda v: None if len(v) == 1 and float(v[0]) == 0.0
               or (len(v) % 3 == 0 and np.all(np.isfinite(np.asarray(v, float)))) else "3 finite numbers per UAV"),
-    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (each fed "
-              "by a dispatcher thread over a pipe) solve, past the GIL, same solve_window", int_at_least(0)),
+    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (fed by "
+              "one dispatcher thread over pipes) solve, past the GIL, same solve_window", int_at_least(0)),
     ParamSpec("queue_per_pair", 1, "complete windows a pair may hold for the solver; when full the oldest is "
               "dropped and counted", int_at_least(1)),
     ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
@@ -177,7 +178,8 @@ class SwarmEstimatorNode(Node):
         cycle_tests: the last triangle tests (:func:`relloc_ros.swarm.triangle_tests`).
         reverse_tests: the last tests of the pairs estimated both ways (:func:`relloc_ros.swarm.reverse_tests`).
         latencies_s: every published pose's latency, last sample's arrival -> published (s).
-        solve_log: (pair, solve_time_s, solver thread CPU s, latency_s) of every solved window (bounded).
+        solve_log: (pair, solve_time_s, solver thread CPU s in solve_window, latency_s, CPU s of the route test
+            and the quaternion) of every solved window (bounded).
         solver_idle_s: time the solver thread waited for a window (s).
         messages_received: input messages taken by the callbacks (each counted once, however many pairs it feeds).
         ready: set once the solver thread has compiled (or loaded) its kernels.
@@ -207,7 +209,6 @@ class SwarmEstimatorNode(Node):
         self._in_line: set[tuple[int, int]] = set()
         self._job_ids = itertools.count()
         self._settings: tuple | None = None
-        self._started = 0
         self._last_warn_s: dict[str, float] = {}
         self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
         self.book: dict[tuple[int, int], PoseEstimate] = {}
@@ -215,7 +216,7 @@ class SwarmEstimatorNode(Node):
         self.cycle_tests: list = []
         self.reverse_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
-        self.solve_log: deque[tuple[tuple[int, int], float, float, float]] = deque(maxlen=100_000)
+        self.solve_log: deque[tuple[tuple[int, int], float, float, float, float]] = deque(maxlen=100_000)
         self.messages_received = 0
         self.solver_idle_s = 0.0
         self._ego_reported: dict[int, int] = {}
@@ -231,8 +232,7 @@ class SwarmEstimatorNode(Node):
         n_proc = int(p["solver_processes"])
         self.solver_workers = [SolverWorker(f"{node_name}_solver{k}") for k in range(n_proc)]
         if n_proc:
-            self._workers = [threading.Thread(target=self._dispatch, args=(wk,), name=f"{node_name}_dispatch{k}",
-                                              daemon=True) for k, wk in enumerate(self.solver_workers)]
+            self._workers = [threading.Thread(target=self._dispatch, name=f"{node_name}_dispatch", daemon=True)]
         else:
             self._workers = [threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)]
         for t in self._workers:
@@ -417,51 +417,66 @@ class SwarmEstimatorNode(Node):
                 continue
             self._finish(st, w, arrival, out)
 
-    def _dispatch(self, worker: SolverWorker) -> None:
-        """A dispatcher thread: keep ``worker``'s pipe fed with the line's windows, publish what comes back."""
-        if not self._worker_started(worker):
+    def _dispatch(self) -> None:
+        """The dispatcher thread (``solver_processes:=n``): keep every worker's pipe fed with the line's windows
+        (up to ``PIPELINE_DEPTH`` each, the least loaded first), publish what comes back."""
+        live = [wk for wk in self.solver_workers if self._worker_started(wk)]
+        if not live:
             return
-        inflight: dict[int, tuple[PairState, StampedWindow, float]] = {}
+        self.ready.set()
+        inflight: dict[SolverWorker, dict[int, tuple[PairState, StampedWindow, float]]] = {wk: {} for wk in live}
         while True:
-            jobs = []
+            new: dict[SolverWorker, list] = {wk: [] for wk in live}
             with self._wake:
-                if not self._wait_for_work(bool(inflight)):
+                if not self._wait_for_work(any(inflight.values())):
                     return
-                while len(inflight) + len(jobs) < PIPELINE_DEPTH and self._ready:
-                    jobs.append((next(self._job_ids), *self._next_job()))
-            try:
-                for jid, st, w, arrival in jobs:
-                    inflight[jid] = (st, w, arrival)
-                    worker.send(jid, self._solve_args(st, w))
-                jid, out = worker.recv()
-            except WorkerDied as exc:
-                for st, _, _ in inflight.values():
-                    self._solver_error(st, str(exc))
-                inflight.clear()
-                if self._stop:
-                    return
-                worker.restart()
-                if not self._worker_started(worker):
-                    return
+                for depth in range(1, PIPELINE_DEPTH + 1):
+                    for wk in live:
+                        if len(inflight[wk]) + len(new[wk]) < depth and self._ready:
+                            new[wk].append((next(self._job_ids), *self._next_job()))
+            for wk in live:
+                try:
+                    for jid, st, w, arrival in new[wk]:
+                        inflight[wk][jid] = (st, w, arrival)
+                        wk.send(jid, self._solve_args(st, w))
+                except WorkerDied as exc:
+                    if not self._replace(wk, inflight[wk], exc):
+                        return
+            waiting = [wk for wk in live if inflight[wk]]
+            if not waiting:
                 continue
-            st, w, arrival = inflight.pop(jid)
-            if isinstance(out, str):
-                self._solver_error(st, out)
-            else:
-                self._finish(st, w, arrival, out)
+            for conn in wait_for([wk.conn for wk in waiting]):
+                wk = next(x for x in waiting if x.conn is conn)
+                try:
+                    jid, out = wk.recv()
+                except WorkerDied as exc:
+                    if not self._replace(wk, inflight[wk], exc):
+                        return
+                    continue
+                st, w, arrival = inflight[wk].pop(jid)
+                if isinstance(out, str):
+                    self._solver_error(st, out)
+                else:
+                    self._finish(st, w, arrival, out)
+
+    def _replace(self, wk: SolverWorker, inflight: dict, exc: Exception) -> bool:
+        """A worker died: count its windows as solver errors and start a new one; False when stopping."""
+        for st, _, _ in inflight.values():
+            self._solver_error(st, str(exc))
+        inflight.clear()
+        if self._stop:
+            return False
+        wk.restart()
+        return self._worker_started(wk) or not self._stop
 
     def _worker_started(self, worker: SolverWorker) -> bool:
-        """Wait for ``worker``'s first answer (it has imported the core and started its kernels); sets ``ready``
-        once every worker has. False when the worker died at start."""
+        """Wait for ``worker``'s first answer (it has imported the core and loaded or started its kernels);
+        False when it died at start."""
         try:
             worker.wait_started()
         except WorkerDied as exc:
             self.get_logger().error(f"solver process failed to start: {exc}")
             return False
-        with self._lock:
-            self._started += 1
-            if self._started >= len(self.solver_workers):
-                self.ready.set()
         return True
 
     def _solver_error(self, st: PairState, text: str) -> None:
@@ -533,7 +548,7 @@ class SwarmEstimatorNode(Node):
             s["route_chi2"], s["routes"] = res.route_chi2, res.routes
             s["residual_chi2"], s["residual_dof"] = res.residual_chi2, res.residual_dof
             s["last_stamp_ns"] = max(s["last_stamp_ns"], w.last_stamp_ns)
-            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency))
+            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency, res.check_cpu_s))
             if published:
                 s["windows_published"] += 1
                 s["latency_s"] = latency

@@ -16,7 +16,7 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
-from relloc_ros.core.so3 import hat_batch, project_to_so3_batch, so3_log_batch
+from relloc_ros.core.so3 import hat_batch, so3_log_batch
 from relloc_ros.core.types import Pose
 from relloc_ros.swarm.frames import PoseEstimate, compose, invert, pose_error
 
@@ -190,8 +190,7 @@ class DenseBook:
         R = np.concatenate([q[0] for q in parts])
         t = np.concatenate([q[1] for q in parts])
         C = np.concatenate([q[2] for q in parts])
-        r = np.concatenate([t - np.asarray(estimate.pose.t_m, float),
-                            so3_log_batch(project_to_so3_batch(R @ estimate.pose.R.T))], axis=1)
+        r = np.concatenate([t - np.asarray(estimate.pose.t_m, float), so3_log_batch(R @ estimate.pose.R.T)], axis=1)
         try:
             W = np.linalg.inv(C)
             m_cov = np.linalg.inv(W.sum(axis=0))

@@ -70,6 +70,11 @@ class SolverWorker:
         child.close()
 
     @property
+    def conn(self) -> Connection:
+        """The pipe's end in this process (for ``multiprocessing.connection.wait``)."""
+        return self._conn
+
+    @property
     def pid(self) -> int | None:
         """The worker's process id."""
         return self.process.pid

@@ -44,8 +44,8 @@ class SolveOutcome:
         pose: the estimate (neighbour's local frame -> ego's); for a withheld window the best candidate.
         cov_ros: 6 x 6 covariance in ROS order.
         status: the pipeline's status (``ok``, ``ambiguous``, ...); message: its explanation.
-        solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread (s), the route
-            test included.
+        solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread in ``solve_window``
+            (s); check_cpu_s: its CPU time in the route test and the message's quaternion (s).
         residual_chi2, residual_dof: the window's residual chi-square and its dof (``WindowResult.consistency_*``).
         residuals_clean: the window passed the residual chi-square test at ``CONSISTENCY_P`` (99.9 %) with no
             sample left out as an outlier.
@@ -68,6 +68,7 @@ class SolveOutcome:
     route_chi2: float = float("nan")
     routes: int = 0
     quat_xyzw: np.ndarray | None = None
+    check_cpu_s: float = 0.0
 
     @property
     def confident(self) -> bool:
@@ -100,6 +101,7 @@ def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, r
     ``check``, a confident answer is route-tested against the swarm's other estimates."""
     cpu0 = time.thread_time()
     res = pipeline.solve_window(method, w, noise, constraints=constraints, refine=refine)
+    cpu1 = time.thread_time()
     cov = np.asarray(res.cov_ros, float)
     route_chi2, n_routes = float("nan"), 0
     if check is not None and res.confident and np.all(np.isfinite(cov)):
@@ -107,7 +109,6 @@ def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, r
         if test is not None:
             route_chi2, n_routes = test.chi2, test.routes
     quat = quat_from_matrix(res.pose.R) if res.confident else None
-    cpu = time.thread_time() - cpu0
-    return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu,
+    return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu1 - cpu0,
                         residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof), route_chi2,
-                        n_routes, quat)
+                        n_routes, quat, time.thread_time() - cpu1)
