@@ -114,6 +114,23 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
     assert int(values["windows_published"]) >= 2 and values["rejected_total"] == "0"
 
 
+def test_a_solver_process_that_dies_is_replaced_and_the_node_goes_on(rig, spin_until):
+    make, executor = rig
+    est = _estimator(make, spin_until, executor, num_uavs=3, composed=True, solver_processes=1, queue_per_pair=4)
+    first = est.solver_workers[0].pid
+    est.solver_workers[0].process.kill()  # before any window: the dispatcher finds it dead at its first send/recv
+    sim = make(SwarmSimulatorNode, parameter_overrides=_params(
+        num_uavs=3, seed=2, samples=3 * N, speedup=10.0, noise_free=True, wait_for_subscribers=1))
+    assert spin_until(executor, lambda: all(st.stats["windows_published"] >= 1 for st in est.pairs.values()), 90.0), \
+        {k: st.stats for k, st in est.pairs.items()}
+    assert est.solver_workers[0].pid != first and est.solver_workers[0].process.is_alive()
+    for key in est.pairs:
+        rot, t = _error(sim, est, key)
+        assert rot <= 1e-4 and t <= 1e-3, (key, rot, t)
+    errors = sum(st.stats["solver_errors"] for st in est.pairs.values())
+    assert errors <= 2  # at most the windows in the dead worker's pipe (PIPELINE_DEPTH)
+
+
 class _CorruptRelay(Node):
     """Forwards the simulator's ranges; UAV 3's are scaled by 1.3 and a NaN burst hits (1, 3)."""
 
