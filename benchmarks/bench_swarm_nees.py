@@ -1,0 +1,82 @@
+"""Per-pair NEES of the swarm's sliding windows, without and with the swarm gate's route test (no ROS).
+
+The benchmark's swarm (K = 10, seed 7, -20 dB, eta 0.3, TOA-AOA, N = 25, stride 1) for ``--samples``
+samples: every directed pair's windows are solved by ``solve_window`` (ranges through float32 as
+``sensor_msgs/Range`` carries them); a confident window's NEES is against the truth. The gate tests each
+confident window against the other pairs' confident estimates of the same window
+(:func:`relloc_ros.swarm.consistency.route_test`). Prints the per-pair mean NEES (min-max, mean), the
+confident windows with a NEES above 30 and how many of them the gate withholds, and its false withholds.
+
+Usage: ``python benchmarks/bench_swarm_nees.py [--samples 60]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from relloc_ros import kernels  # noqa: E402
+from relloc_ros.core.noise import NoiseModel  # noqa: E402
+from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
+from relloc_ros.ros.swarm_simulator import SwarmRun  # noqa: E402
+from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, pose_error  # noqa: E402
+from relloc_ros.swarm.consistency import route_test  # noqa: E402
+
+SEED, K, N = 7, 10, 25
+
+
+def _summary(per_pair: dict) -> str:
+    m = [np.mean(v) for v in per_pair.values() if v]
+    return f"per-pair mean NEES {min(m):.2f}-{max(m):.2f}, mean {np.mean(m):.2f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=60, help="samples of the run (default 60: 36 windows per pair)")
+    args = ap.parse_args(argv)
+    kernels.warm_up()
+    noise = NoiseModel.from_db(-20.0, eta=0.3)
+    run = SwarmRun(K, SEED, samples=args.samples, noise=noise)
+    chunk = run.chunk(0)
+    t0 = time.perf_counter()
+    rows = []
+    for e in run.swarm.edges:
+        truth = run.swarm.relative_pose(*e)
+        for f in range(args.samples - N + 1):
+            w = chunk.window(*e, f, N)
+            r = solve_window("sdr_toa_aoa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), noise)
+            if r.confident:
+                err = pose_error(truth, r.pose)
+                rows.append((e, f, PoseEstimate(r.pose, r.cov_ros), float(err @ np.linalg.solve(r.cov_ros, err))))
+    print(f"{len(rows)} confident windows of {len(run.swarm.edges) * (args.samples - N + 1)} in "
+          f"{time.perf_counter() - t0:.0f} s")
+    by_window = defaultdict(dict)
+    for e, f, z, _ in rows:
+        by_window[f][e] = z
+    plain, gated = defaultdict(list), defaultdict(list)
+    caught = false = 0
+    for e, f, z, nees in rows:
+        plain[e].append(nees)
+        test = route_test(by_window[f], *e, z, CHI2_999_6DOF)
+        if test is not None and not test.consistent:
+            caught += nees > 30
+            false += nees <= 30
+        else:
+            gated[e].append(nees)
+    big = sum(nees > 30 for *_, nees in rows)
+    print(f"without the gate: {_summary(plain)}; {big} windows with NEES > 30")
+    print(f"with the route test ({CHI2_999_6DOF:.2f}): {_summary(gated)}; withheld {caught} of the {big} "
+          f"and {false} of the {len(rows) - big} others")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
