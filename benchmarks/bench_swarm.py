@@ -156,7 +156,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         / max(len(log), 1),
         "workers": max(1, solver_processes),
         "wall_per_estimate_ms": 1e3 * solver_wall / max(len(log), 1), "solver_busy": solver_wall / wall,
-        "solver_idle": idle / wall / max(1, solver_processes),
+        "solver_idle": idle / wall,  # the solver thread, or the dispatcher with no window in any pipe
         # intake: this process's CPU less the solves run in it (none when worker processes solve)
         "messages": msgs, "intake_us_per_msg": 1e6 * (own_cpu - (0.0 if solver_processes else solver_cpu + check_cpu))
         / max(msgs, 1),

@@ -63,9 +63,12 @@ def main(argv: list[str] | None = None) -> int:
         by_window[f][e] = z
     plain, gated = defaultdict(list), defaultdict(list)
     caught = false = 0
+    clean_chi2 = []
     for e, f, z, nees in rows:
         plain[e].append(nees)
         test = route_test(by_window[f], *e, z, CHI2_999_6DOF)
+        if test is not None and nees <= 30:
+            clean_chi2.append(test.chi2)
         if test is not None and not test.consistent:
             caught += nees > 30
             false += nees <= 30
@@ -74,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     big = sum(nees > 30 for *_, nees in rows)
     print(f"without the gate: {_summary(plain)}; {big} windows with NEES > 30")
     print(f"with the route test ({CHI2_999_6DOF:.2f}): {_summary(gated)}; withheld {caught} of the {big} "
-          f"and {false} of the {len(rows) - big} others")
+          f"and {false} of the {len(rows) - big} others; route chi2 of the windows with NEES <= 30: mean "
+          f"{np.mean(clean_chi2):.2f} (6 expected)")
     return 0
 
 
