@@ -160,6 +160,7 @@ class PairState:
     estimate: PoseEstimate | None = None
     last_positions_m: tuple[np.ndarray, np.ndarray] | None = None
     latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    held: tuple | None = None
     reported: dict = field(default_factory=lambda: {"rejected": 0, "dropped": 0, "errors": 0})
 
     @property
@@ -523,14 +524,32 @@ class SwarmEstimatorNode(Node):
         rev.stats["last_message"] = ("withdrawn: no other route checked it and its reverse direction (the same ranges) "
                                      "is inconsistent")
 
-    def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome) -> None:
+    def _reverse_pending(self, st: PairState, stamp_ns: int) -> bool:
+        """The pair's reverse direction is estimated here and has not yet answered its window ending at
+        ``stamp_ns`` (lock held); a confident answer of it held for this one counts as an answer."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        return (rev is not None and rev.stats["last_stamp_ns"] < stamp_ns
+                and (rev.held is None or rev.held[0].last_stamp_ns < stamp_ns))
+
+    def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome,
+                may_hold: bool = True) -> None:
         """Publish a confident answer the swarm gate lets through, count the window, keep the pair's newest
-        estimate."""
+        estimate. An answer no route can check waits (``held``) for its reverse direction's verdict on the same
+        window when this node estimates it; a newer answer of the pair decides the held one first."""
         published = False
         gated = None
+        if self._p["swarm_gate"]:
+            with self._lock:
+                older, st.held = st.held, None
+            if older is not None:
+                self._finish(st, *older, may_hold=False)
         if res.confident and self._p["swarm_gate"]:
             with self._lock:
                 rev_bad = self._reverse_inconsistent(st, w.last_stamp_ns)
+                if (may_hold and not res.routes and res.residuals_clean and not rev_bad
+                        and self._reverse_pending(st, w.last_stamp_ns)):
+                    st.held = (w, arrival_s, res)
+                    return
             gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value), rev_bad)
         if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
@@ -570,6 +589,20 @@ class SwarmEstimatorNode(Node):
                 s["last_message"] = res.message or "covariance not finite"
                 if res.status == "inconsistent" and self._p["swarm_gate"]:
                     self._withdraw_unchecked_reverse(st, w.last_stamp_ns)
+        if self._p["swarm_gate"]:
+            self._release_reverse(st)
+
+    def _release_reverse(self, st: PairState) -> None:
+        """Decide the reverse direction's held answer once ``st`` has answered the same window."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        if rev is None:
+            return
+        with self._lock:
+            held = rev.held
+            if held is None or st.stats["last_stamp_ns"] < held[0].last_stamp_ns:
+                return
+            rev.held = None
+        self._finish(rev, *held, may_hold=False)
 
     # ------------------------------------------------------------ diagnostics
     def run_cycle_tests(self) -> list:

@@ -176,12 +176,12 @@ def test_one_corrupt_uav_does_not_harm_the_other_pairs(rig, spin_until, ros_cont
     assert all(t.consistent for t in tests if 3 not in t.triangle)
     # scaled ranges: a pair of UAV 3 is withheld as inconsistent (its residuals cannot be explained), contradicted
     # (the swarm's other routes to the neighbour disagree) or unchecked (no route to check it, and its residuals
-    # needed outliers removed or its reverse direction, the same ranges, is inconsistent); a pose published before
-    # its reverse direction's verdict is withdrawn from the book. None is left standing wrong.
+    # needed outliers removed or its reverse direction, the same ranges, is inconsistent: an answer no route can
+    # check waits for that verdict). None is published.
     corrupt = [k for k in est.pairs if 3 in k]
     for key in corrupt:
         st = est.pairs[key]
-        assert st.estimate is None and key not in est.book, (key, st.stats)
+        assert st.stats["windows_published"] == 0 and st.estimate is None and key not in est.book, (key, st.stats)
         assert st.stats["last_status"] in ("inconsistent", "ambiguous", "contradicted", "unchecked"), (key, st.stats)
     assert not any(t.consistent for t in tests if 3 in t.triangle)
     level = {k: statuses[f"uav_{k[0]}/uav_{k[1]} relative pose"].level for k in corrupt}
