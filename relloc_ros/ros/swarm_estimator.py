@@ -18,7 +18,7 @@ pays the middleware once per message.
 Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
 oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
 thread (or, with ``solver_processes:=n``, one dispatcher thread feeding n worker processes over pipes,
-:mod:`relloc_ros.swarm.pool`: the same ``solve_window``, past the GIL, with the next window already queued
+:mod:`relloc_ros.swarm.pool`: the same ``solve_window``, past the GIL, with the next windows already queued
 in each pipe while its worker solves), so a pair that produces windows fast cannot starve the others.
 """
 
@@ -72,8 +72,9 @@ from relloc_ros.swarm.solver import SolveOutcome, SwarmCheck, solve_outcome, sta
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
 
-#: Windows a dispatcher keeps in its worker's pipe: the one being solved and the next.
-PIPELINE_DEPTH = 2
+#: Windows the dispatcher keeps in each worker's pipe: enough for the workers to stay busy while the node's
+#: thread takes a sample's burst of messages (the dispatcher waits for the GIL meanwhile).
+PIPELINE_DEPTH = 8
 #: Statuses of confident answers the swarm gate withholds (``swarm_gate``).
 GATE_STATUSES = ("contradicted", "unchecked")
 

@@ -4,8 +4,8 @@ One :class:`SolverWorker` is one spawned process (no rclpy in it: it imports the
 pipe. The caller sends jobs ``(job_id, (method, window, noise, constraints, refine))`` and receives
 ``(job_id, SolveOutcome | error text)`` in the order sent, after one start-up answer
 (:meth:`SolverWorker.wait_started`: once the kernels are loaded from the cache, or while they compile).
-It may keep a job queued in the pipe while the worker solves the previous one, so the worker does not wait
-for the caller's thread between windows. A send pickles a few kB; a receive blocks without the GIL. A
+It may keep jobs queued in the pipe while the worker solves, so the worker does not wait for the caller's
+thread between windows. A send pickles a few kB; a receive blocks without the GIL. A
 worker that dies is reported by :meth:`SolverWorker.recv` raising :class:`WorkerDied` and is replaced with
 :meth:`SolverWorker.restart`.
 """

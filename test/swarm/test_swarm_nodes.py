@@ -24,7 +24,7 @@ from relloc_ros.core.so3 import rotation_angle_rad, so3_log  # noqa: E402
 from relloc_ros.core.types import Pose  # noqa: E402
 from relloc_ros.estimation.pipeline import solve_window  # noqa: E402
 from relloc_ros.ros.conversions import qos_profile  # noqa: E402
-from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode  # noqa: E402
+from relloc_ros.ros.swarm_estimator import PIPELINE_DEPTH, SwarmEstimatorNode  # noqa: E402
 from relloc_ros.ros.swarm_simulator import SwarmRun, SwarmSimulatorNode  # noqa: E402
 from relloc_ros.swarm import SwarmTopics  # noqa: E402
 from relloc_ros.swarm.solver import SolveOutcome  # noqa: E402
@@ -128,7 +128,7 @@ def test_a_solver_process_that_dies_is_replaced_and_the_node_goes_on(rig, spin_u
         rot, t = _error(sim, est, key)
         assert rot <= 1e-4 and t <= 1e-3, (key, rot, t)
     errors = sum(st.stats["solver_errors"] for st in est.pairs.values())
-    assert errors <= 2  # at most the windows in the dead worker's pipe (PIPELINE_DEPTH)
+    assert errors <= PIPELINE_DEPTH  # at most the windows in the dead worker's pipe
 
 
 class _CorruptRelay(Node):
