@@ -17,18 +17,20 @@ pays the middleware once per message.
 
 Solver queue, fair across pairs: a pair holds at most ``queue_per_pair`` complete windows (when full the
 oldest is dropped and counted); pairs with work wait in one round-robin line served by one solver
-thread (or, with ``solver_processes:=n``, n dispatcher threads each handing its window to one of n worker
-processes: the same ``solve_window``, past the GIL), so a pair that produces windows fast cannot starve
-the others.
+thread (or, with ``solver_processes:=n``, one dispatcher thread feeding n worker processes over pipes,
+:mod:`relloc_ros.swarm.pool`: the same ``solve_window``, past the GIL, with the next windows already queued
+in each pipe while its worker solves), so a pair that produces windows fast cannot starve the others.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from multiprocessing.connection import wait as wait_for
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -63,10 +65,18 @@ from relloc_ros.ros.conversions import (
 from relloc_ros.ros.params import ESTIMATOR_PARAMS, diagnostic_level
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_tests, triangle_tests
+from relloc_ros.swarm.consistency import DenseBook
+from relloc_ros.swarm.pool import SolverWorker, WorkerDied
 from relloc_ros.swarm.scenario import directed_edges
-from relloc_ros.swarm.solver import solve_timed, start_kernels
+from relloc_ros.swarm.solver import SolveOutcome, SwarmCheck, solve_outcome, start_kernels
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
+
+#: Windows the dispatcher keeps in each worker's pipe: enough for the workers to stay busy while the node's
+#: thread takes a sample's burst of messages (the dispatcher waits for the GIL meanwhile).
+PIPELINE_DEPTH = 8
+#: Statuses of confident answers the swarm gate withholds (``swarm_gate``).
+GATE_STATUSES = ("contradicted", "unchecked")
 
 _SHARED = ("method", "window_size", "window_stride", "noise_db", "kappa_m2", "mu", "d_ref_m", "eta",
            "sync_tolerance_s", "match_timeout_s", "max_waiting_ranges", "bearing_unit_tolerance", "constraints",
@@ -116,12 +126,15 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_positions_m", [0.0], "each UAV's position in its own local frame at its first twist, "
               "3 per UAV; [0.0] = all at their origin", lambda v: None if len(v) == 1 and float(v[0]) == 0.0
               or (len(v) % 3 == 0 and np.all(np.isfinite(np.asarray(v, float)))) else "3 finite numbers per UAV"),
-    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (and n "
-              "dispatcher threads) solve, past the GIL, same solve_window", int_at_least(0)),
+    ParamSpec("solver_processes", 0, "0: solve in the node's solver thread; n > 0: n worker processes (fed by "
+              "one dispatcher thread over pipes) solve, past the GIL, same solve_window", int_at_least(0)),
     ParamSpec("queue_per_pair", 1, "complete windows a pair may hold for the solver; when full the oldest is "
               "dropped and counted", int_at_least(1)),
     ParamSpec("cycle_threshold_chi2", CHI2_999_6DOF, "chi-square (6 dof) above which a triangle is inconsistent",
               in_range(0.0, lo_open=True), read_only=False),
+    ParamSpec("swarm_gate", True, "withhold a confident answer that the swarm's other routes to the neighbour "
+              "contradict (route test above cycle_threshold_chi2: contradicted), or that no route can check while "
+              "its own residuals needed outliers removed or exceed their 99.9 % point (unchecked)", is_bool),
     ParamSpec("subscribe_peer_poses", False, "also subscribe to the other UAVs' relative_pose outputs for the "
               "cycle tests (per-ego nodes in a swarm)", is_bool),
     ParamSpec("markers_period_s", 1.0, "period of relative_pose_markers (s); 0 = off", in_range(0.0, 3600.0)),
@@ -140,11 +153,15 @@ class PairState:
     pending: deque = field(default_factory=deque)
     stats: dict = field(default_factory=lambda: {
         "windows_solved": 0, "windows_published": 0, "windows_not_confident": 0, "windows_dropped": 0,
-        "solver_errors": 0, "last_status": "waiting", "last_message": "no window yet", "samples_used": 0,
+        "solver_errors": 0, "windows_contradicted": 0, "windows_unchecked": 0,
+        "route_chi2": float("nan"), "routes": 0, "residual_chi2": float("nan"), "residual_dof": 0,
+        "last_stamp_ns": 0, "last_status": "waiting", "last_message": "no window yet",
+        "samples_used": 0,
         "solve_time_s": float("nan"), "latency_s": float("nan")})
     estimate: PoseEstimate | None = None
     last_positions_m: tuple[np.ndarray, np.ndarray] | None = None
     latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    held: tuple | None = None
     reported: dict = field(default_factory=lambda: {"rejected": 0, "dropped": 0, "errors": 0})
 
     @property
@@ -163,7 +180,8 @@ class SwarmEstimatorNode(Node):
         cycle_tests: the last triangle tests (:func:`relloc_ros.swarm.triangle_tests`).
         reverse_tests: the last tests of the pairs estimated both ways (:func:`relloc_ros.swarm.reverse_tests`).
         latencies_s: every published pose's latency, last sample's arrival -> published (s).
-        solve_log: (pair, solve_time_s, solver thread CPU s, latency_s) of every solved window (bounded).
+        solve_log: (pair, solve_time_s, solver thread CPU s in solve_window, latency_s, CPU s of the route test
+            and the quaternion) of every solved window (bounded).
         solver_idle_s: time the solver thread waited for a window (s).
         messages_received: input messages taken by the callbacks (each counted once, however many pairs it feeds).
         ready: set once the solver thread has compiled (or loaded) its kernels.
@@ -190,13 +208,17 @@ class SwarmEstimatorNode(Node):
         self._stop = False
         self.ready = threading.Event()
         self._ready: deque[tuple[int, int]] = deque()
+        self._in_line: set[tuple[int, int]] = set()
+        self._job_ids = itertools.count()
+        self._settings: tuple | None = None
         self._last_warn_s: dict[str, float] = {}
         self.pairs: dict[tuple[int, int], PairState] = {e: self._make_pair(e) for e in self._edges}
         self.book: dict[tuple[int, int], PoseEstimate] = {}
+        self._dense = DenseBook.empty(k)
         self.cycle_tests: list = []
         self.reverse_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
-        self.solve_log: deque[tuple[tuple[int, int], float, float, float]] = deque(maxlen=100_000)
+        self.solve_log: deque[tuple[tuple[int, int], float, float, float, float]] = deque(maxlen=100_000)
         self.messages_received = 0
         self.solver_idle_s = 0.0
         self._ego_reported: dict[int, int] = {}
@@ -208,10 +230,13 @@ class SwarmEstimatorNode(Node):
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if float(p["markers_period_s"]) > 0:
             self.create_timer(float(p["markers_period_s"]), self.publish_markers)
+        self.add_post_set_parameters_callback(self._settings_changed)
         n_proc = int(p["solver_processes"])
-        self._pool = _solver_pool(n_proc) if n_proc else None
-        self._workers = [threading.Thread(target=self._work, args=(k == 0,), name=f"{node_name}_solver{k}",
-                                          daemon=True) for k in range(max(1, n_proc))]
+        self.solver_workers = [SolverWorker(f"{node_name}_solver{k}") for k in range(n_proc)]
+        if n_proc:
+            self._workers = [threading.Thread(target=self._dispatch, name=f"{node_name}_dispatch", daemon=True)]
+        else:
+            self._workers = [threading.Thread(target=self._work, name=f"{node_name}_solver", daemon=True)]
         for t in self._workers:
             t.start()
         egos = sorted({e[0] for e in self._edges})
@@ -311,6 +336,7 @@ class SwarmEstimatorNode(Node):
             return
         with self._lock:
             self.book[e] = est
+            self._dense.set(e, est)
 
     def _collect(self, st: PairState) -> None:
         """Move the pair's complete windows to its pending list (lock held); line the pair up for the solver."""
@@ -321,7 +347,8 @@ class SwarmEstimatorNode(Node):
                 self._warn(f"{st.key}:dropped", f"uav_{st.ego} -> uav_{st.nbr}: solver busy, dropped the window "
                                                 f"ending at {old.last_stamp_ns} ns")
             st.pending.append((w, time.perf_counter()))
-            if st.key not in self._ready:
+            if st.key not in self._in_line:
+                self._in_line.add(st.key)
                 self._ready.append(st.key)
             self._wake.notify()
 
@@ -334,55 +361,202 @@ class SwarmEstimatorNode(Node):
         self.get_logger().warning(text)
 
     # ----------------------------------------------------------------- solver
-    def _noise(self) -> NoiseModel:
-        g = self.get_parameter
-        return noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
-                                 float(g("d_ref_m").value), float(g("eta").value))
+    def _settings_changed(self, _params) -> None:
+        with self._lock:
+            self._settings = None
 
-    def _work(self, first: bool) -> None:
-        if first:
-            if self._pool is None:
-                start_kernels()
-            else:
-                for f in [self._pool.submit(start_kernels) for _ in self._workers]:
-                    f.result()
-            self.ready.set()
-        self.ready.wait()
+    def _solve_settings(self) -> tuple[NoiseModel, str, bool]:
+        """The noise model, constraint set and refine flag (read again after a parameter change)."""
+        settings = self._settings
+        if settings is None:
+            g = self.get_parameter
+            noise = noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
+                                      float(g("d_ref_m").value), float(g("eta").value))
+            settings = self._settings = (noise, str(g("constraints").value), bool(g("refine").value))
+        return settings
+
+    def _solve_args(self, st: PairState, w: StampedWindow) -> tuple:
+        noise, constraints, refine = self._solve_settings()
+        check = None
+        if self._p["swarm_gate"]:
+            with self._lock:
+                book = self._dense.copy()
+            check = SwarmCheck(st.key, book, float(self.get_parameter("cycle_threshold_chi2").value))
+        return self._method, w, noise, constraints, refine, check
+
+    def _next_job(self) -> tuple[PairState, StampedWindow, float]:
+        """The first pair of the line's oldest window (lock held); the pair goes to the back if it has more."""
+        key = self._ready.popleft()
+        st = self.pairs[key]
+        w, arrival = st.pending.popleft()
+        if st.pending:
+            self._ready.append(key)  # round robin: back of the line
+        else:
+            self._in_line.discard(key)
+        return st, w, arrival
+
+    def _wait_for_work(self, busy: bool) -> bool:
+        """Wait (lock held) until a window is in line or the node stops; False when stopping."""
+        while not busy and not self._ready and not self._stop:
+            t_idle = time.perf_counter()
+            self._wake.wait(0.5)
+            self.solver_idle_s += time.perf_counter() - t_idle
+        return not self._stop
+
+    def _work(self) -> None:
+        """The solver thread (``solver_processes:=0``): solve the line's windows here."""
+        start_kernels()
+        self.ready.set()
         while True:
             with self._wake:
-                while not self._ready and not self._stop:
-                    t_idle = time.perf_counter()
-                    self._wake.wait(0.5)
-                    self.solver_idle_s += time.perf_counter() - t_idle
-                if self._stop:
+                if not self._wait_for_work(False):
                     return
-                key = self._ready.popleft()
-                st = self.pairs[key]
-                w, arrival = st.pending.popleft()
-                if st.pending:
-                    self._ready.append(key)  # round robin: back of the line
-            self._solve(st, w, arrival)
+                st, w, arrival = self._next_job()
+            try:
+                out = solve_outcome(*self._solve_args(st, w))
+            except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
+                self._solver_error(st, f"{type(exc).__name__}: {exc}")
+                continue
+            self._finish(st, w, arrival, out)
 
-    def _solve(self, st: PairState, w: StampedWindow, arrival_s: float) -> None:
-        args = (self._method, w, self._noise(), str(self.get_parameter("constraints").value),
-                bool(self.get_parameter("refine").value))
-        try:
-            if self._pool is None:
-                res, cpu = solve_timed(*args)
-            else:
-                res, cpu = self._pool.submit(solve_timed, *args).result()
-        except Exception as exc:  # noqa: BLE001 - one pair's failure must not stop the others
-            with self._lock:
-                st.stats["solver_errors"] += 1
-                st.stats["last_status"], st.stats["last_message"] = "error", f"{type(exc).__name__}: {exc}"
-            self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {type(exc).__name__}: {exc}")
+    def _dispatch(self) -> None:
+        """The dispatcher thread (``solver_processes:=n``): keep every worker's pipe fed with the line's windows
+        (up to ``PIPELINE_DEPTH`` each, the least loaded first), publish what comes back."""
+        live = [wk for wk in self.solver_workers if self._worker_started(wk)]
+        if not live:
             return
+        self.ready.set()
+        inflight: dict[SolverWorker, dict[int, tuple[PairState, StampedWindow, float]]] = {wk: {} for wk in live}
+        while True:
+            new: dict[SolverWorker, list] = {wk: [] for wk in live}
+            with self._wake:
+                if not self._wait_for_work(any(inflight.values())):
+                    return
+                for depth in range(1, PIPELINE_DEPTH + 1):
+                    for wk in live:
+                        if len(inflight[wk]) + len(new[wk]) < depth and self._ready:
+                            new[wk].append((next(self._job_ids), *self._next_job()))
+            for wk in live:
+                try:
+                    for jid, st, w, arrival in new[wk]:
+                        inflight[wk][jid] = (st, w, arrival)
+                        wk.send(jid, self._solve_args(st, w))
+                except WorkerDied as exc:
+                    if not self._replace(wk, inflight[wk], exc):
+                        return
+            waiting = [wk for wk in live if inflight[wk]]
+            if not waiting:
+                continue
+            for conn in wait_for([wk.conn for wk in waiting]):
+                wk = next(x for x in waiting if x.conn is conn)
+                try:
+                    jid, out = wk.recv()
+                except WorkerDied as exc:
+                    if not self._replace(wk, inflight[wk], exc):
+                        return
+                    continue
+                st, w, arrival = inflight[wk].pop(jid)
+                if isinstance(out, str):
+                    self._solver_error(st, out)
+                else:
+                    self._finish(st, w, arrival, out)
+
+    def _replace(self, wk: SolverWorker, inflight: dict, exc: Exception) -> bool:
+        """A worker died: count its windows as solver errors and start a new one; False when stopping."""
+        for st, _, _ in inflight.values():
+            self._solver_error(st, str(exc))
+        inflight.clear()
+        if self._stop:
+            return False
+        wk.restart()
+        return self._worker_started(wk) or not self._stop
+
+    def _worker_started(self, worker: SolverWorker) -> bool:
+        """Wait for ``worker``'s first answer (it has imported the core and loaded or started its kernels);
+        False when it died at start."""
+        try:
+            worker.wait_started()
+        except WorkerDied as exc:
+            self.get_logger().error(f"solver process failed to start: {exc}")
+            return False
+        return True
+
+    def _solver_error(self, st: PairState, text: str) -> None:
+        with self._lock:
+            st.stats["solver_errors"] += 1
+            st.stats["last_status"], st.stats["last_message"] = "error", text
+        self._warn(f"{st.key}:error", f"uav_{st.ego} -> uav_{st.nbr}: solver raised {text}")
+
+    @staticmethod
+    def _gate(res: SolveOutcome, threshold: float, reverse_inconsistent: bool = False) -> tuple[str, str] | None:
+        """(status, message) when the swarm gate withholds a confident answer, else None.
+
+        ``contradicted``: the route test against the swarm's other routes fails. ``unchecked``: no route can
+        check it, and its own residuals needed outliers removed or are in the 0.1 % tail, or its reverse
+        direction's latest window (the same ranges, the other UAV's bearings) is ``inconsistent``.
+        """
+        if res.routes and not res.route_chi2 <= threshold:
+            return "contradicted", (f"route test chi2 {res.route_chi2:.3g} > {threshold:.3g} against {res.routes} "
+                                    f"other routes to the neighbour")
+        if not res.routes and not res.residuals_clean:
+            return "unchecked", "no other route to check it and its residuals needed outliers removed or are in " \
+                                "the 0.1 % tail"
+        if not res.routes and reverse_inconsistent:
+            return "unchecked", "no other route to check it and its reverse direction (the same ranges) is inconsistent"
+        return None
+
+    def _reverse_inconsistent(self, st: PairState, stamp_ns: int) -> bool:
+        """The pair's reverse direction, estimated here, found its window ending at ``stamp_ns`` or later
+        ``inconsistent`` (lock held)."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        return rev is not None and rev.stats["last_status"] == "inconsistent" and rev.stats["last_stamp_ns"] >= stamp_ns
+
+    def _withdraw_unchecked_reverse(self, st: PairState, stamp_ns: int) -> None:
+        """``st``'s window ending at ``stamp_ns`` is ``inconsistent``: a reverse estimate of the same window that was
+        published with no route to check it is withdrawn from the book and marked ``unchecked`` (lock held)."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        if rev is None or rev.estimate is None or rev.estimate.stamp_ns != stamp_ns or rev.stats["routes"]:
+            return
+        rev.estimate = None
+        self.book.pop(rev.key, None)
+        self._dense.known[rev.key] = False
+        rev.stats["windows_unchecked"] += 1
+        rev.stats["last_status"] = "unchecked"
+        rev.stats["last_message"] = ("withdrawn: no other route checked it and its reverse direction (the same ranges) "
+                                     "is inconsistent")
+
+    def _reverse_pending(self, st: PairState, stamp_ns: int) -> bool:
+        """The pair's reverse direction is estimated here and has not yet answered its window ending at
+        ``stamp_ns`` (lock held); a confident answer of it held for this one counts as an answer."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        return (rev is not None and rev.stats["last_stamp_ns"] < stamp_ns
+                and (rev.held is None or rev.held[0].last_stamp_ns < stamp_ns))
+
+    def _finish(self, st: PairState, w: StampedWindow, arrival_s: float, res: SolveOutcome,
+                may_hold: bool = True) -> None:
+        """Publish a confident answer the swarm gate lets through, count the window, keep the pair's newest
+        estimate. An answer no route can check waits (``held``) for its reverse direction's verdict on the same
+        window when this node estimates it; a newer answer of the pair decides the held one first."""
         published = False
-        cov_ok = bool(np.all(np.isfinite(res.cov_ros)))
-        if res.confident and cov_ok:
+        gated = None
+        if self._p["swarm_gate"]:
+            with self._lock:
+                older, st.held = st.held, None
+            if older is not None:
+                self._finish(st, *older, may_hold=False)
+        if res.confident and self._p["swarm_gate"]:
+            with self._lock:
+                rev_bad = self._reverse_inconsistent(st, w.last_stamp_ns)
+                if (may_hold and not res.routes and res.residuals_clean and not rev_bad
+                        and self._reverse_pending(st, w.last_stamp_ns)):
+                    st.held = (w, arrival_s, res)
+                    return
+            gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value), rev_bad)
+        if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
             try:
-                self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns))
+                self._pose_pubs[st.key].publish(pose_with_covariance_msg(res.pose, res.cov_ros, frame, w.last_stamp_ns,
+                                                                         res.quat_xyzw))
                 published = True
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")
@@ -391,7 +565,10 @@ class SwarmEstimatorNode(Node):
             s = st.stats
             s["windows_solved"] += 1
             s["samples_used"], s["solve_time_s"] = w.n, res.solve_time_s
-            self.solve_log.append((st.key, res.solve_time_s, cpu, latency))
+            s["route_chi2"], s["routes"] = res.route_chi2, res.routes
+            s["residual_chi2"], s["residual_dof"] = res.residual_chi2, res.residual_dof
+            s["last_stamp_ns"] = max(s["last_stamp_ns"], w.last_stamp_ns)
+            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency, res.check_cpu_s))
             if published:
                 s["windows_published"] += 1
                 s["latency_s"] = latency
@@ -401,11 +578,32 @@ class SwarmEstimatorNode(Node):
                     st.estimate = PoseEstimate(res.pose, res.cov_ros, w.last_stamp_ns)  # out of order: newest wins
                     st.last_positions_m = (w.p1_m[-1].copy(), w.p2_m[-1].copy())
                     self.book[st.key] = st.estimate
+                    self._dense.set(st.key, st.estimate)
                 s["last_status"], s["last_message"] = res.status, res.message
+            elif gated is not None:
+                s["windows_not_confident"] += 1
+                s[f"windows_{gated[0]}"] += 1
+                s["last_status"], s["last_message"] = gated
             else:
                 s["windows_not_confident"] += 1
                 s["last_status"] = res.status if res.status != "ok" else "failed"
                 s["last_message"] = res.message or "covariance not finite"
+                if res.status == "inconsistent" and self._p["swarm_gate"]:
+                    self._withdraw_unchecked_reverse(st, w.last_stamp_ns)
+        if self._p["swarm_gate"]:
+            self._release_reverse(st)
+
+    def _release_reverse(self, st: PairState) -> None:
+        """Decide the reverse direction's held answer once ``st`` has answered the same window."""
+        rev = self.pairs.get((st.nbr, st.ego))
+        if rev is None:
+            return
+        with self._lock:
+            held = rev.held
+            if held is None or st.stats["last_stamp_ns"] < held[0].last_stamp_ns:
+                return
+            rev.held = None
+        self._finish(rev, *held, may_hold=False)
 
     # ------------------------------------------------------------ diagnostics
     def run_cycle_tests(self) -> list:
@@ -439,6 +637,8 @@ class SwarmEstimatorNode(Node):
                 accepted, waiting = asm.accepted, asm.pending
             level, text = diagnostic_level(s["last_status"], s["last_message"], new["rejected"], new["dropped"],
                                            new["errors"])
+            if s["last_status"] in GATE_STATUSES:
+                level, text = DiagnosticStatus.WARN, f"{s['last_status']}: {s['last_message']} (pose not published)"
             if (failed or (rev is not None and not rev.consistent)) and level == DiagnosticStatus.OK:
                 level = DiagnosticStatus.WARN
                 text = f"{len(failed)} of {len(mine)} triangles inconsistent" + (
@@ -451,7 +651,10 @@ class SwarmEstimatorNode(Node):
                 "samples_accepted": accepted, "samples_waiting": waiting, "rejected_total": n_rej,
                 **{f"rejected.{r}": rej.get(r, 0) for r in REASONS},
                 **{k: s[k] for k in ("windows_solved", "windows_published", "windows_not_confident",
-                                     "windows_dropped", "solver_errors")},
+                                     "windows_contradicted", "windows_unchecked", "windows_dropped",
+                                     "solver_errors")},
+                "route_chi2": f"{s['route_chi2']:.3g}", "routes": s["routes"],
+                "residual_chi2": f"{s['residual_chi2']:.3g}", "residual_dof": s["residual_dof"],
                 "solve_time_s": f"{s['solve_time_s']:.6f}", "latency_s": f"{s['latency_s']:.6f}",
                 "cycle_tests": len(mine), "cycle_failures": len(failed),
                 "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",
@@ -513,17 +716,9 @@ class SwarmEstimatorNode(Node):
         for t in self._workers:
             if t.is_alive() and threading.current_thread() is not t:
                 t.join(timeout=30.0)
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        for wk in self.solver_workers:
+            wk.close()
         super().destroy_node()
-
-
-def _solver_pool(n: int):
-    """``n`` spawned worker processes (no rclpy in them: they import the core only)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _odom_velocity(msg: Odometry) -> np.ndarray:

@@ -1,15 +1,79 @@
-"""The per-pair solve, picklable for worker processes: ``pipeline.solve_window`` plus its CPU time (no rclpy)."""
+"""The per-pair solve for the swarm node: ``pipeline.solve_window`` reduced to what the node publishes (no rclpy).
+
+:class:`SolveOutcome` is what a solve hands back, in the node's solver thread or from a worker process
+(:mod:`relloc_ros.swarm.pool`): the pose, its ROS covariance, the status and the timing; the full
+:class:`~relloc_ros.estimation.pipeline.WindowResult` (candidates, certificate, SDR answer) stays where it
+was computed, so a worker's answer crosses the pipe in a few hundred bytes.
+"""
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
 
 from relloc_ros import kernels
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.types import Window
+from relloc_ros.core.so3 import quat_from_matrix
+from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation import pipeline
+from relloc_ros.estimation.robust import CONSISTENCY_P
+from relloc_ros.swarm.consistency import DenseBook
+from relloc_ros.swarm.frames import PoseEstimate
 
-__all__ = ["start_kernels", "solve_timed"]
+__all__ = ["SolveOutcome", "SwarmCheck", "start_kernels", "solve_outcome"]
+
+
+@dataclass(frozen=True)
+class SwarmCheck:
+    """What a solve is checked against: the pair (i, j), the swarm's other estimates, the gate (chi-square)."""
+
+    pair: tuple[int, int]
+    book: DenseBook
+    threshold: float
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    """One window's answer as the swarm node uses it.
+
+    Attributes:
+        pose: the estimate (neighbour's local frame -> ego's); for a withheld window the best candidate.
+        cov_ros: 6 x 6 covariance in ROS order.
+        status: the pipeline's status (``ok``, ``ambiguous``, ...); message: its explanation.
+        solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread in ``solve_window``
+            (s); check_cpu_s: its CPU time in the route test and the message's quaternion (s).
+        residual_chi2, residual_dof: the window's residual chi-square and its dof (``WindowResult.consistency_*``).
+        residuals_clean: the window passed the residual chi-square test at ``CONSISTENCY_P`` (99.9 %) with no
+            sample left out as an outlier.
+        route_chi2, routes: the route test of a confident answer against the swarm's other estimates
+            (:meth:`relloc_ros.swarm.consistency.DenseBook.route_test`); ``routes = 0`` (chi2 NaN) when no other
+            route was known or no check was asked.
+        quat_xyzw: ``quat_from_matrix(pose.R)`` of a confident answer, for its message (computed where it was
+            solved).
+    """
+
+    pose: Pose
+    cov_ros: np.ndarray
+    status: str
+    message: str
+    solve_time_s: float
+    cpu_s: float
+    residuals_clean: bool = True
+    residual_chi2: float = float("nan")
+    residual_dof: int = 0
+    route_chi2: float = float("nan")
+    routes: int = 0
+    quat_xyzw: np.ndarray | None = None
+    check_cpu_s: float = 0.0
+
+    @property
+    def confident(self) -> bool:
+        """True when the pose may be published (``WindowResult.confident``) and its covariance is finite."""
+        return self.status == "ok" and bool(np.all(np.isfinite(self.cov_ros)))
 
 
 def start_kernels() -> str:
@@ -18,9 +82,33 @@ def start_kernels() -> str:
     return kernels.state()
 
 
-def solve_timed(method: str, w: Window, noise: NoiseModel, constraints: str,
-                refine: bool) -> tuple[pipeline.WindowResult, float]:
-    """``pipeline.solve_window(method, w, noise, constraints, refine)`` and the CPU time of its thread (s)."""
+def residuals_clean(res: pipeline.WindowResult) -> bool:
+    """No sample was left out as an outlier and the residual chi-square is below its ``CONSISTENCY_P`` point."""
+    if res.range_outliers or res.bearing_outliers:
+        return False
+    dof = int(res.consistency_dof)
+    return not (dof > 0 and np.isfinite(res.consistency_chi2)) or res.consistency_chi2 <= _chi2_point(dof)
+
+
+@lru_cache(maxsize=512)
+def _chi2_point(dof: int) -> float:
+    return float(chi2.isf(1.0 - CONSISTENCY_P, dof))
+
+
+def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, refine: bool,
+                  check: SwarmCheck | None = None) -> SolveOutcome:
+    """``pipeline.solve_window(method, w, noise, constraints, refine)`` as a :class:`SolveOutcome`; with
+    ``check``, a confident answer is route-tested against the swarm's other estimates."""
     cpu0 = time.thread_time()
     res = pipeline.solve_window(method, w, noise, constraints=constraints, refine=refine)
-    return res, time.thread_time() - cpu0
+    cpu1 = time.thread_time()
+    cov = np.asarray(res.cov_ros, float)
+    route_chi2, n_routes = float("nan"), 0
+    if check is not None and res.confident and np.all(np.isfinite(cov)):
+        test = check.book.route_test(*check.pair, PoseEstimate(res.pose, cov), check.threshold)
+        if test is not None:
+            route_chi2, n_routes = test.chi2, test.routes
+    quat = quat_from_matrix(res.pose.R) if res.confident else None
+    return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu1 - cpu0,
+                        residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof), route_chi2,
+                        n_routes, quat, time.thread_time() - cpu1)
