@@ -463,7 +463,7 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
             stamps: np.ndarray | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
     bound = _bound_from_fisher(pose, fisher_left, obs.observable)
-    canonical_pose = pose
+    canonical_pose, canonical_bound = pose, bound
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates, inflation = "ok", "", (), float("nan")
     if not obs.observable:
@@ -498,7 +498,7 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         pose = pose_back(canonical_pose, frames)
         bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
         if status == "ok":  # the published covariance: through the exact map when a far origin bends it
-            c_ok = ros_covariance(_bound_from_fisher(canonical_pose, fisher_left, True)) if cov is None else cov
+            c_ok = ros_covariance(canonical_bound) if cov is None else cov  # ok: observable, so the bound is finite
             lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
             if lever_bend_negligible(c_ok, pose.R, frames):
                 ut, bend = lin, 1.0
