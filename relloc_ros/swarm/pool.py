@@ -16,6 +16,7 @@ import multiprocessing
 from multiprocessing.connection import Connection
 
 from relloc_ros import kernels
+from relloc_ros.core.errors import RellocError
 from relloc_ros.swarm.solver import SolveOutcome, solve_outcome, start_kernels
 
 __all__ = ["SolverWorker", "WorkerDied", "serve", "STARTED"]
@@ -24,7 +25,7 @@ __all__ = ["SolverWorker", "WorkerDied", "serve", "STARTED"]
 STARTED = -1
 
 
-class WorkerDied(RuntimeError):
+class WorkerDied(RellocError, RuntimeError):
     """The worker process exited (or its pipe broke) with jobs outstanding."""
 
 
