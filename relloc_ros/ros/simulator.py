@@ -26,7 +26,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Range
 
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.types import NS_PER_S, Pose
+from relloc_ros.core.types import Pose
 from relloc_ros.ros.conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
@@ -48,6 +48,7 @@ from relloc_ros.ros.conversions import (
     vec3,
 )
 from relloc_ros.ros.params import SIMULATOR_PARAMS
+from relloc_ros.ros.sample_clock import SampleClock
 from relloc_ros.sim.scenario import DEFAULT_PHI_RAD, TRAJECTORIES, make_scenario, simulate
 
 __all__ = ["SimulatorNode", "SimulatedRun", "SimChunk", "SIMULATOR_PARAMS", "main"]
@@ -133,7 +134,7 @@ class SimulatedRun:
                         big.v1_mps[sl], big.v2_mps[sl], w.d_m, w.u)
 
 
-class SimulatorNode(Node):
+class SimulatorNode(SampleClock, Node):
     """Publishes a simulated UAV pair (see the module docstring).
 
     Attributes:
@@ -161,10 +162,7 @@ class SimulatorNode(Node):
         }
         if p["with_bearings"]:
             self._pubs["bearing"] = self.create_publisher(Vector3Stamped, "bearing", qos)
-        self.published = 0
-        self.done = False
-        self._chunk: SimChunk | None = None
-        self._base_ns: int | None = None
+        self._start_clock()
         period_s = 1.0 / (float(p["rate_hz"]) * float(p["speedup"]))
         self._timer = self.create_timer(period_s, self._tick)
         self.get_logger().info(
@@ -180,34 +178,11 @@ class SimulatorNode(Node):
         sc = make_scenario(self.run.trajectory, self.run.phi_rad, self.run.t_m, 2, self.run.rate_hz)
         return sc.p1_m[0], sc.p2_m[0]
 
-    def stamp_ns(self, n: int) -> int:
-        """Stamp of sample ``n`` (ns)."""
-        return int(self._base_ns) + int(round(n * NS_PER_S / float(self._p["rate_hz"])))
-
     def _ready(self) -> bool:
         need = int(self._p["wait_for_subscribers"])
         return all(self._pubs[k].get_subscription_count() >= need for k in ("range", "twist1", "twist2"))
 
-    def _tick(self) -> None:
-        if self.done:
-            return
-        if self.published == 0 and not self._ready():
-            return
-        if self._base_ns is None:
-            start = int(self._p["start_stamp_ns"])
-            self._base_ns = start if start > 0 else self.get_clock().now().nanoseconds
-        s = int(self._p["samples"])
-        k, i = divmod(self.published, s)
-        if i == 0:
-            self._chunk = self.run.chunk(k)
-        self._publish(self._chunk, i)
-        self.published += 1
-        if not self._p["loop"] and self.published >= s:
-            self.done = True
-            self._timer.cancel()
-            self.get_logger().info(f"published {self.published} samples; done")
-
-    def _publish(self, c: SimChunk, i: int) -> None:
+    def _publish(self, c: SimChunk, i: int, n: int) -> None:
         p = self._p
         stamp = self.stamp_ns(int(c.index[i]))
         self._pubs["twist1"].publish(twist_msg(stamp, c.v1_mps[i], str(p["global_frame"])))

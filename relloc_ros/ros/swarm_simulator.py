@@ -26,7 +26,6 @@ from sensor_msgs.msg import Range
 from visualization_msgs.msg import MarkerArray
 
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.types import NS_PER_S
 from relloc_ros.ros.conversions import (
     QOS_HISTORY,
     QOS_RELIABILITY,
@@ -47,6 +46,7 @@ from relloc_ros.ros.conversions import (
     twist_msg,
 )
 from relloc_ros.ros.params import SIMULATOR_PARAMS
+from relloc_ros.ros.sample_clock import SampleClock
 from relloc_ros.ros.swarm_estimator import TOPIC_PARAMS, _int_list
 from relloc_ros.ros.swarm_markers import pair_markers
 from relloc_ros.swarm import SwarmMeasurements, SwarmScenario, SwarmTopics, make_swarm, simulate_swarm
@@ -91,7 +91,7 @@ class SwarmRun:
         return simulate_swarm(self.swarm, self.noise, self.rng, k * s, (k + 1) * s, self.with_bearings)
 
 
-class SwarmSimulatorNode(Node):
+class SwarmSimulatorNode(SampleClock, Node):
     """Publishes a simulated swarm (see the module docstring).
 
     Attributes:
@@ -123,37 +123,14 @@ class SwarmSimulatorNode(Node):
                           for e in edges} if p["with_bearings"] else {})
         self._truth = {e: self.create_publisher(PoseStamped, self.topics.name("truth_pose", *e), qos) for e in edges}
         self._markers = self.create_publisher(MarkerArray, "relative_pose_markers", 10)
-        self.published = 0
-        self.done = False
-        self._chunk: SwarmMeasurements | None = None
-        self._base_ns: int | None = None
+        self._start_clock()
         self._timer = self.create_timer(1.0 / (float(p["rate_hz"]) * float(p["speedup"])), self._tick)
         self.get_logger().info(f"{k} UAVs, {len(edges)} directed pairs, seed {p['seed']}, "
                                f"{'noise-free' if noise is None else f'{noise.level_db:.1f} dB, eta {noise.eta}'}")
 
-    def stamp_ns(self, n: int) -> int:
-        """Stamp of sample ``n`` (ns)."""
-        return int(self._base_ns) + int(round(n * NS_PER_S / float(self._p["rate_hz"])))
-
     def _ready(self) -> bool:
         need = int(self._p["wait_for_subscribers"])
         return all(pub.get_subscription_count() >= need for pub in self._range.values())
-
-    def _tick(self) -> None:
-        if self.done or (self.published == 0 and not self._ready()):
-            return
-        if self._base_ns is None:
-            start = int(self._p["start_stamp_ns"])
-            self._base_ns = start if start > 0 else self.get_clock().now().nanoseconds
-        s = int(self._p["samples"])
-        k, i = divmod(self.published, s)
-        if i == 0:
-            self._chunk = self.run.chunk(k)
-        self._publish(self._chunk, i, self.published)
-        self.published += 1
-        if not self._p["loop"] and self.published >= s:
-            self.done = True
-            self._timer.cancel()
 
     def _publish(self, c: SwarmMeasurements, i: int, n: int) -> None:
         stamp = self.stamp_ns(n)
