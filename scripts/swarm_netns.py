@@ -76,6 +76,7 @@ def _role(role: str, timeout_s: float, tag: str, done_dir: Path) -> int:
     import rclpy
     from rclpy.parameter import Parameter
 
+    from relloc_ros.ros.conversions import shutdown
     from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode, make_executor
     from relloc_ros.ros.swarm_simulator import SwarmSimulatorNode
 
@@ -113,9 +114,7 @@ def _role(role: str, timeout_s: float, tag: str, done_dir: Path) -> int:
             ex.spin_once(timeout_sec=0.1)  # keep serving the other side until it holds both estimates too
         return 0
     finally:
-        for n in reversed(nodes):
-            n.destroy_node()
-        rclpy.try_shutdown()
+        shutdown(nodes)
 
 
 def main(argv: list[str] | None = None) -> int:

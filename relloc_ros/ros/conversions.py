@@ -43,6 +43,7 @@ __all__ = [
     "noise_from_params",
     "stamp_to_ns",
     "ns_to_stamp",
+    "shutdown",
     "stamped",
     "vector3_to_array",
     "array_to_vector3",
@@ -362,6 +363,15 @@ def spin_until_done(executor, node) -> None:
     linger_end = node.get_clock().now().nanoseconds + 500_000_000
     while rclpy.ok() and node.get_clock().now().nanoseconds < linger_end:
         executor.spin_once(timeout_sec=0.1)
+
+
+def shutdown(nodes: Sequence[Node]) -> None:
+    """Destroy ``nodes`` in reverse order of creation, then shut rclpy down (if it still runs)."""
+    import rclpy
+
+    for n in reversed(nodes):
+        n.destroy_node()
+    rclpy.try_shutdown()
 
 
 def run_node(name: str, make_node: Callable[[], Node], spin: Callable[[object, Node], None] | None,

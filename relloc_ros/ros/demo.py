@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.parameter import Parameter
 
     from relloc_ros.estimation import pipeline
-    from relloc_ros.ros.conversions import stamp_to_ns
+    from relloc_ros.ros.conversions import shutdown, stamp_to_ns
     from relloc_ros.ros.estimator import EstimatorNode
     from relloc_ros.ros.simulator import SimulatorNode
 
@@ -150,9 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     finally:
-        for n in reversed(nodes):
-            n.destroy_node()
-        rclpy.try_shutdown()
+        shutdown(nodes)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from relloc_ros.core.so3 import rotation_angle_rad
     from relloc_ros.estimation import pipeline
+    from relloc_ros.ros.conversions import shutdown
     from relloc_ros.ros.swarm_estimator import SwarmEstimatorNode, make_executor
     from relloc_ros.ros.swarm_simulator import SwarmSimulatorNode
     from relloc_ros.swarm import fuse, pose_error
@@ -129,9 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"all {len(est.pairs)} pairs estimated ({len(book)} published)")
         return 0
     finally:
-        for n in reversed(nodes):
-            n.destroy_node()
-        rclpy.try_shutdown()
+        shutdown(nodes)
 
 
 if __name__ == "__main__":
