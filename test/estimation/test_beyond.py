@@ -432,9 +432,11 @@ def test_outer_laplace_ring_keeps_a_well_posed_long_run_window_and_skips_bearing
 
 
 def test_mirror_of_the_best_minimum_is_searched() -> None:
-    """Long s4 run, window 0 (N = 50), draw 3: the SDR answer lies in UAV 1's track plane (the relaxation
-    averages the two mirror images), so its mirror start is the same point; the other image is only
-    found by mirroring the best minimum. Both images explain the ranges exactly: ambiguous, not `ok`.
+    """Long s4 run, window 0 (N = 50), draw 3: the relaxation is not tight (it mixes the two mirror images:
+    its optimal face holds both, and where on that face the interior point stops depends on the back end's
+    rounding; the numpy IPM stops in UAV 1's track plane, where the SDR's own mirror start is the same
+    point), so the other image is only sure to be found by mirroring the best minimum. Both images explain
+    the ranges exactly: ambiguous, not `ok`.
 
     Which image the starts reach first depends on rounding (back end, CPU); the outcome must not:
     ``test_long_run_s4_toa_only_windows_are_never_confident`` fails without the mirror search."""
@@ -444,7 +446,7 @@ def test_mirror_of_the_best_minimum_is_searched() -> None:
     w = Window(wb.p1_m, wb.p2_m, wb.d_m, None, wb.stamps_s)
     r = solve_window("sdr_toa", w, NOISE)
     n1, c1, rms1 = ambiguity.fit_plane(w.p1_m)
-    assert rms1 < 1e-9 and abs(n1 @ (r.sdr.t_m - c1)) < 0.01  # the SDR translation sits in the mirror plane
+    assert rms1 < 1e-9 and r.sdr.eig_ratio > 0.05  # a planar track (an exact mirror), a relaxation of rank > 1
     assert r.status == "ambiguous" and r.ambiguity_gap_nats < 1e-3
     z = sorted(float(n1 @ (c.t_m - c1)) for c in r.candidates[:2])
     assert z[0] < -5.0 and z[1] > 5.0  # one image on each side of the plane (truth: +10 m)
