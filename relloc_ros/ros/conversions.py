@@ -40,6 +40,7 @@ from relloc_ros.core.types import NS_PER_S, Pose
 __all__ = [
     "ConversionError",
     "spin_until_done",
+    "NOISE_PARAMS",
     "noise_from_params",
     "stamp_to_ns",
     "ns_to_stamp",
@@ -225,8 +226,15 @@ def qos_profile(reliability: str, history: str = "keep_last", depth: int = 100) 
     )
 
 
-def noise_from_params(kappa_m2: float, noise_db: float, mu: float, d_ref_m: float, eta: float) -> NoiseModel:
-    """The noise model: ``kappa_m2`` when > 0, else ``10^(noise_db/10)``."""
+NOISE_PARAMS = ("kappa_m2", "noise_db", "mu", "d_ref_m", "eta")
+
+
+def noise_from_params(value: Callable[[str], object]) -> NoiseModel:
+    """The noise model of the parameters :data:`NOISE_PARAMS` (``value(name)`` reads one).
+
+    ``kappa_m2`` (m^2) when > 0, else ``10^(noise_db/10)``.
+    """
+    kappa_m2, noise_db, mu, d_ref_m, eta = (float(value(name)) for name in NOISE_PARAMS)
     if kappa_m2 > 0:
         return NoiseModel(kappa_m2, mu, d_ref_m, eta)
     return NoiseModel.from_db(noise_db, mu, d_ref_m, eta)

@@ -206,11 +206,7 @@ class EstimatorNode(Node):
 
     # ----------------------------------------------------------------- solver
     def _noise(self) -> NoiseModel:
-        g = self.get_parameter
-        return noise_from_params(
-            float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
-            float(g("d_ref_m").value), float(g("eta").value),
-        )
+        return noise_from_params(lambda name: self.get_parameter(name).value)
 
     def _work(self) -> None:
         while True:

@@ -148,8 +148,7 @@ class SimulatorNode(SampleClock, Node):
         declare_validated(self, SIMULATOR_PARAMS)
         p = param_values(self, SIMULATOR_PARAMS)
         self._p = p
-        noise = None if p["noise_free"] else noise_from_params(
-            float(p["kappa_m2"]), float(p["noise_db"]), float(p["mu"]), float(p["d_ref_m"]), float(p["eta"]))
+        noise = None if p["noise_free"] else noise_from_params(p.__getitem__)
         t_m = None if np.all(np.isnan(np.asarray(p["t_m"], float))) else np.asarray(p["t_m"], float)
         self.run = SimulatedRun(str(p["trajectory"]), int(p["samples"]), float(p["rate_hz"]), p["phi_rad"], t_m,
                                 noise, int(p["seed"]), bool(p["with_bearings"]))

@@ -370,8 +370,7 @@ class SwarmEstimatorNode(Node):
         settings = self._settings
         if settings is None:
             g = self.get_parameter
-            noise = noise_from_params(float(g("kappa_m2").value), float(g("noise_db").value), float(g("mu").value),
-                                      float(g("d_ref_m").value), float(g("eta").value))
+            noise = noise_from_params(lambda name: g(name).value)
             settings = self._settings = (noise, str(g("constraints").value), bool(g("refine").value))
         return settings
 

@@ -105,8 +105,7 @@ class SwarmSimulatorNode(SampleClock, Node):
         declare_validated(self, SWARM_SIMULATOR_PARAMS)
         p = param_values(self, SWARM_SIMULATOR_PARAMS)
         self._p = p
-        noise = None if p["noise_free"] else noise_from_params(
-            float(p["kappa_m2"]), float(p["noise_db"]), float(p["mu"]), float(p["d_ref_m"]), float(p["eta"]))
+        noise = None if p["noise_free"] else noise_from_params(p.__getitem__)
         g = list(p["graph"])
         graph = None if g == [-1] else [g[n:n + 2] for n in range(0, len(g), 2)]
         self.run = SwarmRun(int(p["num_uavs"]), int(p["seed"]), graph, float(p["max_range_m"]), int(p["samples"]),
