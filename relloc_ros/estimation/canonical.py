@@ -26,8 +26,8 @@ import numpy as np
 from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
 
-__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact", "left_cov_back",
-           "left_fisher_back", "lever_bend_negligible"]
+__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
+           "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_negligible"]
 
 #: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
 STRAIGHT_REL = 1e-9
@@ -148,18 +148,37 @@ def _sqrt_psd(c: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.clip(ev, 0.0, None))[None, :]
 
 
+def rotation_lever_m(cov_c: np.ndarray) -> np.ndarray:
+    """The lever arm ``v`` (canonical axes, m) of the rotation that a canonical ROS-order covariance correlates with.
+
+    A rotation ``theta`` of UAV 2's track about a point ``p`` of UAV 1's canonical frame moves the canonical
+    translation by ``(exp(theta) - I) v``, ``v = t_c - p`` (to first order ``theta x v = -[v]x theta``). The
+    regression ``K = C_t,theta C_theta,theta^-1`` of the translation error on the rotation error has the skew part
+    ``-[v]x``: ``v`` is read from it (zero when the errors are uncorrelated). A far pair whose weakest rotation turns
+    UAV 2 about UAV 1's track has ``v`` ~ the 75 m between them, and its likelihood is a banana in ``(t, theta)``:
+    the truth ``|v| theta^2 / 2`` along ``v`` from where the linear model puts it.
+    """
+    c = 0.5 * (cov_c + cov_c.T)
+    K = c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True)
+    S = 0.5 * (K - K.T)
+    return -np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
 def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray:
     """A canonical ROS-order covariance mapped to the original frames through the exact (nonlinear) map.
 
     The second moment, about the mapped estimate, of the published error when the canonical error is Gaussian
-    with covariance ``cov_c``. The map is exact and linear in the canonical translation error and in the rotation
-    error (``dtheta = A1^T dtheta_c``); only the lever arm ``a = R m2`` bends it: the published translation error
-    is ``A1^T dt_c - (exp(dtheta) - I) a``. So the translation error is split into its regression on the
-    rotation error and an independent rest, and the rotation error is integrated with a tensor Gauss-Hermite rule
-    (:data:`GH_NODES`^3 points; it carries every product of rotation components, e.g. the ``L theta_par theta_perp``
-    term across the lever arm that a sigma-point rule along the axes misses). Equal to :func:`ros_cov_back` for
-    ``m2 = 0``; beyond it, it carries a rotation error ``theta`` about a far origin moving ``t`` by
-    ``|R m2| theta^2 / 2`` along the lever arm (and by higher orders), where the linear map claims nothing.
+    with covariance ``cov_c`` in coordinates that turn UAV 2's track about the point its rotation error is
+    correlated with (:func:`rotation_lever_m`, lever ``v``). The rotation error maps exactly
+    (``dtheta = A1^T dtheta_c``); the translation error is split into its regression on the rotation error and an
+    independent rest, and the regression's rotation part is carried by the rotation itself: the published
+    translation error is ``A1^T ((K + [v]x) dtheta_c + rest) + (exp(dtheta) - I) b`` with the lever arm
+    ``b = A1^T v - R m2`` (``R m2``: UAV 2's origin seen from its track, which the published ``t`` locates). The
+    rotation error is integrated with a tensor Gauss-Hermite rule (:data:`GH_NODES`^3 points; it carries every
+    product of rotation components, e.g. the ``|b| theta_par theta_perp`` term across the lever arm that a
+    sigma-point rule along the axes misses). Equal to :func:`ros_cov_back` for ``b = 0``; beyond it, a rotation
+    error ``theta`` moves ``t`` by ``|b| theta^2 / 2`` along the lever arm (and by higher orders), where the linear
+    map claims nothing.
     """
     if not np.all(np.isfinite(cov_c)):
         return np.full((6, 6), np.inf)
@@ -167,12 +186,13 @@ def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray
     C_tt, C_tr, C_rr = c[:3, :3], c[:3, 3:], c[3:, 3:]
     K = C_tr @ np.linalg.pinv(C_rr, rcond=1e-12, hermitian=True)
     rest = C_tt - K @ C_tr.T  # translation covariance given the rotation (canonical axes)
+    v = rotation_lever_m(c)
     z, wts = _GH
     th_c = z @ _sqrt_psd(C_rr).T  # (k^3, 3) canonical rotation errors
     th = th_c @ f.A1  # the same errors about the original axes (A1^T dtheta_c, as rows)
-    a = pose_back(pose_c, f).R @ f.m2_m
+    b = f.A1.T @ v - pose_back(pose_c, f).R @ f.m2_m
     Rs = exp_left_batch(th)
-    h_t = (th_c @ K.T) @ f.A1 - (Rs @ a - a)
+    h_t = (th_c @ (K + hat(v)).T) @ f.A1 + (Rs @ b - b)
     H = np.concatenate([h_t, th], axis=1)
     M = (H * wts[:, None]).T @ H
     M[:3, :3] += f.A1.T @ _psd_part(rest) @ f.A1
@@ -185,13 +205,15 @@ def _psd_part(c: np.ndarray) -> np.ndarray:
 
 
 def lever_bend_negligible(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> bool:
-    """The exact map's second-order terms, ``|R m2| theta^2`` along the lever arm and ``|R m2| theta_par theta_perp``
-    across it, stay below a fifth of the smallest translation sd the rotation does not explain (their variance then
-    adds < 4 % in every direction: :func:`ros_cov_back_exact` would equal the linear map to that)."""
-    L = float(np.linalg.norm(R @ f.m2_m))
-    if L == 0.0 or not np.all(np.isfinite(cov_c)):
+    """The exact map's second-order terms, ``|b| theta^2`` along its lever arm ``b`` and ``|b| theta_par theta_perp``
+    across it (:func:`ros_cov_back_exact`), stay below a fifth of the smallest translation sd the rotation does not
+    explain (their variance then adds < 4 % in every direction: the exact map would equal the linear map to that)."""
+    if not np.all(np.isfinite(cov_c)):
         return True
     c = 0.5 * (cov_c + cov_c.T)
+    L = float(np.linalg.norm(rotation_lever_m(c) - f.A1 @ (R @ f.m2_m)))
+    if L == 0.0:
+        return True
     rest = c[:3, :3] - c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True) @ c[3:, :3]
     floor = float(np.linalg.eigvalsh(0.5 * (rest + rest.T))[0])
     sag = L * float(np.trace(c[3:, 3:]))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import hat, rotation_angle_rad, so3_exp, so3_log
+from relloc_ros.core.so3 import hat, rotation_angle_rad, so3_exp, so3_log, so3_log_batch
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation.pipeline import solve_window
 from relloc_ros.sim.scenario import make_scenario, simulate
@@ -116,3 +116,59 @@ def test_the_published_covariance_stays_honest_far_from_the_origin():
         assert len(pub) >= 15
         assert 3.0 < np.mean(pub) < 10.0, (L, np.mean(pub))
         assert np.mean(lin) > 1e3 * np.mean(pub), (L, np.mean(lin))
+
+
+def test_the_exact_map_is_the_second_moment_of_a_rotation_about_uav1s_track():
+    """Canonical errors drawn as a rotation ``theta`` of UAV 2's track about a point 80 m from it
+    (``dt_c = (exp(theta) - I) v + n``) plus independent noise: :func:`rotation_lever_m` reads ``v`` back from
+    the covariance, and :func:`ros_cov_back_exact` equals the Monte Carlo second moment of the published error
+    (UAV 2's origin 30 m from its track), where the linear map is off by orders of magnitude along the lever."""
+    from relloc_ros.core.so3 import exp_left_batch
+    from relloc_ros.estimation.canonical import Frames, pose_back, ros_cov_back, ros_cov_back_exact, rotation_lever_m
+
+    rng = np.random.default_rng(5)
+    v = np.array([20.0, -70.0, 30.0])  # canonical lever arm: UAV 2's track seen from the rotation's centre (m)
+    C_rr = np.diag([0.004, 0.01, 0.02])  # rad^2
+    C_n = np.diag([0.01, 0.02, 0.015])  # m^2
+    f = Frames(np.array([1.0, 2.0, 3.0]), Q1, np.array([10.0, -25.0, 12.0]), Q2)
+    pose_c = Pose(so3_exp(np.array([0.2, -0.1, 0.4])), v + np.array([3.0, 1.0, -2.0]))
+    # the canonical covariance (ROS order t, theta) of the first-order model dt = theta x v + n
+    J = -hat(v)
+    cov_c = np.zeros((6, 6))
+    cov_c[:3, :3] = J @ C_rr @ J.T + C_n
+    cov_c[:3, 3:] = J @ C_rr
+    cov_c[3:, :3] = cov_c[:3, 3:].T
+    cov_c[3:, 3:] = C_rr
+    np.testing.assert_allclose(rotation_lever_m(cov_c), v, rtol=1e-9)
+    # Monte Carlo of the published error: back-map the perturbed canonical pose, minus the mapped estimate
+    n = 200_000
+    th = rng.multivariate_normal(np.zeros(3), C_rr, n)
+    dt_c = (exp_left_batch(th) - I3) @ v + rng.multivariate_normal(np.zeros(3), C_n, n)
+    Rc = exp_left_batch(th) @ pose_c.R
+    R = f.A1.T @ Rc @ f.A2  # pose_back, batched
+    t = (f.A1.T @ (pose_c.t_m + dt_c).T).T + f.m1_m - R @ f.m2_m
+    ref = pose_back(pose_c, f)
+    err = np.concatenate([t - ref.t_m, so3_log_batch(R @ ref.R.T)], axis=1)
+    mc = err.T @ err / n
+    exact = ros_cov_back_exact(cov_c, pose_c, f)
+    lin = ros_cov_back(cov_c, ref.R, f)
+    Li = np.linalg.inv(np.linalg.cholesky(mc))
+    assert np.allclose(np.linalg.eigvalsh(Li @ exact @ Li.T), 1.0, atol=0.03)  # within Monte Carlo error
+    assert np.linalg.eigvalsh(Li @ lin @ Li.T)[0] < 0.2  # the linear map misses the bend along the lever
+
+
+def test_a_far_pair_whose_rotation_turns_it_about_the_observer_publishes_an_honest_covariance():
+    """K = 10 swarm (seed 7), pair 8 -> 9, 75 m apart, TOA-AOA window of samples 30-54: UAV 1 hardly moves
+    for the distance, so the weakest rotation turns UAV 2's whole track about UAV 1 (ranges and bearings barely
+    change) and the truth sits 0.19 rad and 8 m from the estimate, 4.5 nats up a curved valley. The canonical
+    covariance correlates rotation and translation as that turn does (lever ~75 m); carried through the exact map
+    the truth's NEES is ~30 (469 when the canonical Gaussian was taken as linear in the translation)."""
+    from relloc_ros.swarm import make_swarm, pose_error, simulate_swarm
+
+    swarm = make_swarm(10, 7)  # the swarm simulator's seed-7 run (SwarmRun(10, 7, samples=60), chunk 0)
+    w = simulate_swarm(swarm, NOISE, np.random.default_rng(8), 0, 60).window(8, 9, 30, 25)
+    w = dataclasses.replace(w, d_m=w.d_m.astype(np.float32).astype(float))  # as sensor_msgs/Range carries it
+    r = solve_window("sdr_toa_aoa", w, NOISE)
+    e = pose_error(swarm.relative_pose(8, 9), r.pose)
+    assert r.status == "ok" and e @ np.linalg.solve(r.cov_ros, e) < 60.0
+    assert r.covariance_inflation > 2.0
