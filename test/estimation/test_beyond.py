@@ -332,7 +332,9 @@ def test_laplace_check_is_a_no_op_on_well_observed_noise_free_windows(name: str,
     crlb = ros_covariance(r.bound)
     Li = np.linalg.inv(np.linalg.cholesky(crlb))
     factors = np.linalg.eigvalsh(Li @ r.cov_ros @ Li.T)
-    assert factors[0] > 0.99 and factors[-1] < 2.0  # (sin theta < theta: the bend's first order is a little less) and np.isclose(factors[-1], max(r.covariance_inflation, 1.0))
+    # sin theta < theta: the exact map's first order is a little less than the linear one's in some direction
+    assert factors[0] > 0.99 and factors[-1] < 2.0
+    assert np.isclose(factors[-1], max(r.covariance_inflation, 1.0))
 
 
 def test_confident_wrong_s2_mu2_window_is_flagged_by_the_laplace_check() -> None:

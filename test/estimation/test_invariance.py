@@ -153,8 +153,8 @@ def test_the_exact_map_is_the_second_moment_of_a_rotation_about_uav1s_track():
     exact = ros_cov_back_exact(cov_c, pose_c, f)
     lin = ros_cov_back(cov_c, ref.R, f)
     Li = np.linalg.inv(np.linalg.cholesky(mc))
-    assert np.allclose(np.linalg.eigvalsh(Li @ exact @ Li.T), 1.0, atol=0.03)  # within Monte Carlo error
-    assert np.linalg.eigvalsh(Li @ lin @ Li.T)[0] < 0.2  # the linear map misses the bend along the lever
+    assert np.allclose(np.linalg.eigvalsh(Li @ exact @ Li.T), 1.0, atol=0.03)  # within Monte Carlo error (1.2 %)
+    assert np.linalg.eigvalsh(Li @ lin @ Li.T)[0] < 0.05  # the linear map misses the bend along the lever (0.005)
 
 
 def test_a_far_pair_whose_rotation_turns_it_about_the_observer_publishes_an_honest_covariance():
