@@ -27,7 +27,7 @@ from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
 
 __all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
-           "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_negligible"]
+           "rotation_lever_m", "exact_map_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
 
 #: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
 STRAIGHT_REL = 1e-9
@@ -158,10 +158,21 @@ def rotation_lever_m(cov_c: np.ndarray) -> np.ndarray:
     UAV 2 about UAV 1's track has ``v`` ~ the 75 m between them, and its likelihood is a banana in ``(t, theta)``:
     the truth ``|v| theta^2 / 2`` along ``v`` from where the linear model puts it.
     """
-    c = 0.5 * (cov_c + cov_c.T)
-    K = c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True)
+    return _lever_of(_regression(0.5 * (cov_c + cov_c.T)))
+
+
+def _lever_of(K: np.ndarray) -> np.ndarray:
+    """``v`` with ``-[v]x`` the skew part of ``K``."""
     S = 0.5 * (K - K.T)
     return -np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def _regression(c: np.ndarray) -> np.ndarray:
+    """``K = C_t,theta C_theta,theta^-1`` of a symmetric ROS-order covariance (pseudo-inverse when singular)."""
+    try:
+        return np.linalg.solve(c[3:, 3:], c[3:, :3]).T  # C_theta,theta symmetric
+    except np.linalg.LinAlgError:
+        return c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True)
 
 
 def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray:
@@ -184,13 +195,13 @@ def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray
         return np.full((6, 6), np.inf)
     c = 0.5 * (cov_c + cov_c.T)
     C_tt, C_tr, C_rr = c[:3, :3], c[:3, 3:], c[3:, 3:]
-    K = C_tr @ np.linalg.pinv(C_rr, rcond=1e-12, hermitian=True)
+    K = _regression(c)
     rest = C_tt - K @ C_tr.T  # translation covariance given the rotation (canonical axes)
-    v = rotation_lever_m(c)
+    v = _lever_of(K)
     z, wts = _GH
     th_c = z @ _sqrt_psd(C_rr).T  # (k^3, 3) canonical rotation errors
     th = th_c @ f.A1  # the same errors about the original axes (A1^T dtheta_c, as rows)
-    b = f.A1.T @ v - pose_back(pose_c, f).R @ f.m2_m
+    b = _map_lever(v, pose_back(pose_c, f).R, f)
     Rs = exp_left_batch(th)
     h_t = (th_c @ (K + hat(v)).T) @ f.A1 + (Rs @ b - b)
     H = np.concatenate([h_t, th], axis=1)
@@ -204,17 +215,30 @@ def _psd_part(c: np.ndarray) -> np.ndarray:
     return S @ S.T
 
 
-def lever_bend_negligible(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> bool:
-    """The exact map's second-order terms, ``|b| theta^2`` along its lever arm ``b`` and ``|b| theta_par theta_perp``
-    across it (:func:`ros_cov_back_exact`), stay below a fifth of the smallest translation sd the rotation does not
-    explain (their variance then adds < 4 % in every direction: the exact map would equal the linear map to that)."""
-    if not np.all(np.isfinite(cov_c)):
-        return True
+def exact_map_lever_m(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """The lever arm ``b = A1^T v - R m2`` (m, original axes) that bends :func:`ros_cov_back_exact`."""
+    return _map_lever(rotation_lever_m(cov_c), R, f)
+
+
+def _map_lever(v: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    return f.A1.T @ v - R @ f.m2_m
+
+
+def lever_bend_second_order(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """The second-order part of :func:`ros_cov_back_exact`'s bend in closed form: (3, 3) m^2, original axes.
+
+    The published translation error's second-order term ``q = [theta]x^2 b / 2`` (``b``: :func:`exact_map_lever_m`)
+    is ``q_i = theta^T M_i theta`` with ``M_i = (sym(e_i b^T) - b_i I) / 2``; for ``theta ~ N(0, P)`` it adds
+    ``Cov(q) + E[q] E[q]^T`` (``E[q_i] = tr(M_i P)``, ``Cov(q_i, q_j) = 2 tr(M_i P M_j P)``) to the translation block
+    of the linear map's second moment and is uncorrelated with the linear terms. A cheap gate: where it leaves the
+    linear map within :data:`relloc_ros.estimation.pipeline.UT_GATE`, the Gauss-Hermite map is not computed.
+    """
     c = 0.5 * (cov_c + cov_c.T)
-    L = float(np.linalg.norm(rotation_lever_m(c) - f.A1 @ (R @ f.m2_m)))
-    if L == 0.0:
-        return True
-    rest = c[:3, :3] - c[:3, 3:] @ np.linalg.pinv(c[3:, 3:], rcond=1e-12, hermitian=True) @ c[3:, :3]
-    floor = float(np.linalg.eigvalsh(0.5 * (rest + rest.T))[0])
-    sag = L * float(np.trace(c[3:, 3:]))
-    return sag * sag < 0.04 * max(floor, 0.0)
+    P = f.A1.T @ c[3:, 3:] @ f.A1
+    b = exact_map_lever_m(c, R, f)
+    eye = np.eye(3)
+    M = 0.5 * (0.5 * (eye[:, :, None] * b[None, None, :] + b[None, :, None] * eye[:, None, :]) - b[:, None, None] * eye)
+    MP = M @ P  # (3, 3, 3): M_i P
+    mean = np.trace(MP, axis1=1, axis2=2)
+    cov = 2.0 * np.einsum("iab,jba->ij", MP, MP)
+    return cov + np.outer(mean, mean)

@@ -74,7 +74,7 @@ from relloc_ros.estimation.canonical import (
     frames_of,
     left_cov_back,
     left_fisher_back,
-    lever_bend_negligible,
+    lever_bend_second_order,
     pose_back,
     ros_cov_back,
     ros_cov_back_exact,
@@ -243,6 +243,19 @@ def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable
 #: The exact map's covariance is published instead of the linearly mapped one when it is this much larger in
 #: some direction (below, the CRLB is published unchanged: the map is linear to well within its precision).
 UT_GATE = 1.1
+
+
+def _bend_t(lin: np.ndarray, add_tt: np.ndarray) -> float:
+    """:func:`_bend` of ``lin`` plus ``add_tt`` (PSD) in its translation block, ``1 + max eig(add_tt (lin^-1)_tt)``;
+    or its upper bound ``1 + tr(add_tt (lin^-1)_tt)`` when that is already within :data:`UT_GATE` (no eigen-solve)."""
+    try:
+        T = np.linalg.inv(lin)[:3, :3]
+    except np.linalg.LinAlgError:
+        return float("inf")
+    bound = float(np.sum(add_tt * T))  # tr(add_tt T) >= its largest eigenvalue (both PSD)
+    if bound <= UT_GATE - 1.0:
+        return 1.0 + bound
+    return 1.0 + float(np.max(np.linalg.eigvals(add_tt @ T).real))
 
 
 def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
@@ -500,7 +513,7 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         if status == "ok":  # the published covariance: through the exact map when a far origin bends it
             c_ok = ros_covariance(canonical_bound) if cov is None else cov  # ok: observable, so the bound is finite
             lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
-            if lever_bend_negligible(c_ok, pose.R, frames):
+            if _bend_t(lin, lever_bend_second_order(c_ok, pose.R, frames)) <= UT_GATE:  # its second order: negligible
                 ut, bend = lin, 1.0
             else:
                 ut = ros_cov_back_exact(c_ok, canonical_pose, frames)

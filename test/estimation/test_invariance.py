@@ -172,3 +172,37 @@ def test_a_far_pair_whose_rotation_turns_it_about_the_observer_publishes_an_hone
     e = pose_error(swarm.relative_pose(8, 9), r.pose)
     assert r.status == "ok" and e @ np.linalg.solve(r.cov_ros, e) < 60.0
     assert r.covariance_inflation > 2.0
+
+
+def test_the_second_order_gate_predicts_the_exact_maps_bend():
+    """The closed-form second order of the bend (:func:`lever_bend_second_order`, the pipeline's gate) against the
+    Gauss-Hermite map it spares: within 3 % of the bend's excess where it matters (rotation sd 0.06-0.14 and
+    0.02-0.045 rad about an 80 m lever), both inside ``UT_GATE`` where it does not (sd 0.006-0.014 rad)."""
+    from relloc_ros.estimation.canonical import (
+        Frames,
+        lever_bend_second_order,
+        pose_back,
+        ros_cov_back,
+        ros_cov_back_exact,
+    )
+    from relloc_ros.estimation.pipeline import UT_GATE, _bend, _bend_t
+
+    v = np.array([20.0, -70.0, 30.0])
+    f = Frames(np.array([1.0, 2.0, 3.0]), Q1, np.array([10.0, -25.0, 12.0]), Q2)
+    pose_c = Pose(so3_exp(np.array([0.2, -0.1, 0.4])), v + np.array([3.0, 1.0, -2.0]))
+    ref = pose_back(pose_c, f)
+    for scale in (1.0, 0.1, 0.01):
+        C_rr = scale * np.diag([0.004, 0.01, 0.02])
+        J = -hat(v)
+        cov_c = np.zeros((6, 6))
+        cov_c[:3, :3] = J @ C_rr @ J.T + np.diag([0.01, 0.02, 0.015])
+        cov_c[:3, 3:] = J @ C_rr
+        cov_c[3:, :3] = cov_c[:3, 3:].T
+        cov_c[3:, 3:] = C_rr
+        lin = ros_cov_back(cov_c, ref.R, f)
+        gate = _bend_t(lin, lever_bend_second_order(cov_c, ref.R, f))
+        exact = _bend(lin, ros_cov_back_exact(cov_c, pose_c, f))
+        if scale < 0.05:
+            assert gate <= UT_GATE and exact <= UT_GATE
+        else:
+            assert abs(gate - exact) < 0.03 * (exact - 1.0), (scale, gate, exact)
