@@ -10,10 +10,10 @@ confident windows with a NEES above 30 and how many of them the gate withholds, 
 The sliding windows of one run share 24 of 25 samples, so a pair's mean over them is the mean of a few
 independent draws. The second part measures each pair's honesty properly: ``--draws`` independent noise draws
 of the same window (samples ``--start`` .. ``--start`` + 24) per pair, each pair's mean NEES (for a chi-square
-with 6 dof its standard deviation is ``sqrt(12 / draws)``, 0.55 at 40), the pairs outside [4.5, 7.5], the
+with 6 dof its standard deviation is ``sqrt(12 / draws)``, 0.35 at 100), the pairs outside [4.5, 7.5], the
 overall mean and the share above 25 (0.034 % for the chi-square).
 
-Usage: ``python benchmarks/bench_swarm_nees.py [--samples 60] [--draws 40] [--start 30]``.
+Usage: ``python benchmarks/bench_swarm_nees.py [--samples 60] [--draws 100] [--start 30]``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _summary(per_pair: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=60, help="samples of the run (default 60: 36 windows per pair)")
-    ap.add_argument("--draws", type=int, default=40, help="independent noise draws per pair (0: skip that part)")
+    ap.add_argument("--draws", type=int, default=100, help="independent noise draws per pair (0: skip that part)")
     ap.add_argument("--start", type=int, default=30, help="first sample of the drawn window")
     args = ap.parse_args(argv)
     kernels.warm_up()
