@@ -118,6 +118,17 @@ def test_the_published_covariance_stays_honest_far_from_the_origin():
         assert np.mean(lin) > 1e3 * np.mean(pub), (L, np.mean(lin))
 
 
+def _turn_covariance(v: np.ndarray, C_rr: np.ndarray, C_n: np.ndarray) -> np.ndarray:
+    """Canonical ROS-order covariance (t, theta) of the first-order model ``dt = theta x v + n``."""
+    J = -hat(v)
+    cov_c = np.zeros((6, 6))
+    cov_c[:3, :3] = J @ C_rr @ J.T + C_n
+    cov_c[:3, 3:] = J @ C_rr
+    cov_c[3:, :3] = cov_c[:3, 3:].T
+    cov_c[3:, 3:] = C_rr
+    return cov_c
+
+
 def test_the_exact_map_is_the_second_moment_of_a_rotation_about_uav1s_track():
     """Canonical errors drawn as a rotation ``theta`` of UAV 2's track about a point 80 m from it
     (``dt_c = (exp(theta) - I) v + n``) plus independent noise: :func:`rotation_lever_m` reads ``v`` back from
@@ -132,13 +143,7 @@ def test_the_exact_map_is_the_second_moment_of_a_rotation_about_uav1s_track():
     C_n = np.diag([0.01, 0.02, 0.015])  # m^2
     f = Frames(np.array([1.0, 2.0, 3.0]), Q1, np.array([10.0, -25.0, 12.0]), Q2)
     pose_c = Pose(so3_exp(np.array([0.2, -0.1, 0.4])), v + np.array([3.0, 1.0, -2.0]))
-    # the canonical covariance (ROS order t, theta) of the first-order model dt = theta x v + n
-    J = -hat(v)
-    cov_c = np.zeros((6, 6))
-    cov_c[:3, :3] = J @ C_rr @ J.T + C_n
-    cov_c[:3, 3:] = J @ C_rr
-    cov_c[3:, :3] = cov_c[:3, 3:].T
-    cov_c[3:, 3:] = C_rr
+    cov_c = _turn_covariance(v, C_rr, C_n)
     np.testing.assert_allclose(rotation_lever_m(cov_c), v, rtol=1e-9)
     # Monte Carlo of the published error: back-map the perturbed canonical pose, minus the mapped estimate
     n = 200_000
@@ -192,13 +197,7 @@ def test_the_second_order_gate_predicts_the_exact_maps_bend():
     pose_c = Pose(so3_exp(np.array([0.2, -0.1, 0.4])), v + np.array([3.0, 1.0, -2.0]))
     ref = pose_back(pose_c, f)
     for scale in (1.0, 0.1, 0.01):
-        C_rr = scale * np.diag([0.004, 0.01, 0.02])
-        J = -hat(v)
-        cov_c = np.zeros((6, 6))
-        cov_c[:3, :3] = J @ C_rr @ J.T + np.diag([0.01, 0.02, 0.015])
-        cov_c[:3, 3:] = J @ C_rr
-        cov_c[3:, :3] = cov_c[:3, 3:].T
-        cov_c[3:, 3:] = C_rr
+        cov_c = _turn_covariance(v, scale * np.diag([0.004, 0.01, 0.02]), np.diag([0.01, 0.02, 0.015]))
         lin = ros_cov_back(cov_c, ref.R, f)
         gate = _bend_t(lin, lever_bend_second_order(cov_c, ref.R, f))
         exact = _bend(lin, ros_cov_back_exact(cov_c, pose_c, f))
