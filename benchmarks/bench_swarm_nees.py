@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             gated[e].append(nees)
     big = sum(nees > 30 for *_, nees in rows)
-    print(f"without the gate: {_summary(plain)}; {big} windows with NEES > 30")
+    over25 = sum(nees > 25 for *_, nees in rows)
+    print(f"without the gate: {_summary(plain)}; {over25} windows with NEES > 25, {big} with NEES > 30")
     print(f"with the route test ({CHI2_999_6DOF:.2f}): {_summary(gated)}; withheld {caught} of the {big} "
           f"and {false} of the {len(rows) - big} others; route chi2 of the windows with NEES <= 30: mean "
           f"{np.mean(clean_chi2):.2f} (6 expected)")
