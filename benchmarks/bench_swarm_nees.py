@@ -39,6 +39,16 @@ from relloc_ros.swarm.consistency import route_test  # noqa: E402
 SEED, K, N = 7, 10, 25
 
 
+def _solve(w, truth, noise: NoiseModel):
+    """``solve_window`` on ``w`` with its ranges through float32 (as ``sensor_msgs/Range`` carries them), and, when
+    the answer is confident, its NEES against ``truth`` under its published covariance (else nan)."""
+    r = solve_window("sdr_toa_aoa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), noise)
+    if not r.confident:
+        return r, float("nan")
+    err = pose_error(truth, r.pose)
+    return r, float(err @ np.linalg.solve(r.cov_ros, err))
+
+
 def _summary(per_pair: dict) -> str:
     m = [np.mean(v) for v in per_pair.values() if v]
     return f"per-pair mean NEES {min(m):.2f}-{max(m):.2f}, mean {np.mean(m):.2f}"
@@ -59,11 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     for e in run.swarm.edges:
         truth = run.swarm.relative_pose(*e)
         for f in range(args.samples - N + 1):
-            w = chunk.window(*e, f, N)
-            r = solve_window("sdr_toa_aoa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), noise)
+            r, nees = _solve(chunk.window(*e, f, N), truth, noise)
             if r.confident:
-                err = pose_error(truth, r.pose)
-                rows.append((e, f, PoseEstimate(r.pose, r.cov_ros), float(err @ np.linalg.solve(r.cov_ros, err))))
+                rows.append((e, f, PoseEstimate(r.pose, r.cov_ros), nees))
     print(f"{len(rows)} confident windows of {len(run.swarm.edges) * (args.samples - N + 1)} in "
           f"{time.perf_counter() - t0:.0f} s")
     by_window = defaultdict(dict)
@@ -100,11 +108,9 @@ def _independent_draws(run: SwarmRun, noise: NoiseModel, draws: int, start: int)
     for k in range(draws):
         m = simulate_swarm(run.swarm, noise, np.random.default_rng([99, k]), start, start + N)
         for e in run.swarm.edges:
-            w = m.window(*e)
-            r = solve_window("sdr_toa_aoa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), noise)
+            r, nees = _solve(m.window(*e), run.swarm.relative_pose(*e), noise)
             if r.confident:
-                err = pose_error(run.swarm.relative_pose(*e), r.pose)
-                per_pair[e].append(float(err @ np.linalg.solve(r.cov_ros, err)))
+                per_pair[e].append(nees)
     means = np.array([np.mean(v) for v in per_pair.values()])
     every = np.concatenate([np.asarray(v) for v in per_pair.values()])
     print(f"{draws} independent draws of samples {start}-{start + N - 1} per pair ({time.perf_counter() - t0:.0f} s):"

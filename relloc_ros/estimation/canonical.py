@@ -27,7 +27,7 @@ from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
 
 __all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
-           "rotation_lever_m", "exact_map_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
+           "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
 
 #: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
 STRAIGHT_REL = 1e-9
@@ -215,19 +215,15 @@ def _psd_part(c: np.ndarray) -> np.ndarray:
     return S @ S.T
 
 
-def exact_map_lever_m(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
-    """The lever arm ``b = A1^T v - R m2`` (m, original axes) that bends :func:`ros_cov_back_exact`."""
-    return _map_lever(rotation_lever_m(cov_c), R, f)
-
-
 def _map_lever(v: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
+    """The lever arm ``b = A1^T v - R m2`` (m, original axes) that bends :func:`ros_cov_back_exact`."""
     return f.A1.T @ v - R @ f.m2_m
 
 
 def lever_bend_second_order(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.ndarray:
     """The second-order part of :func:`ros_cov_back_exact`'s bend in closed form: (3, 3) m^2, original axes.
 
-    The published translation error's second-order term ``q = [theta]x^2 b / 2`` (``b``: :func:`exact_map_lever_m`)
+    The published translation error's second-order term ``q = [theta]x^2 b / 2`` (lever ``b`` as there)
     is ``q_i = theta^T M_i theta`` with ``M_i = (sym(e_i b^T) - b_i I) / 2``; for ``theta ~ N(0, P)`` it adds
     ``Cov(q) + E[q] E[q]^T`` (``E[q_i] = tr(M_i P)``, ``Cov(q_i, q_j) = 2 tr(M_i P M_j P)``) to the translation block
     of the linear map's second moment and is uncorrelated with the linear terms. A cheap gate: where it leaves the
@@ -235,7 +231,7 @@ def lever_bend_second_order(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.n
     """
     c = 0.5 * (cov_c + cov_c.T)
     P = f.A1.T @ c[3:, 3:] @ f.A1
-    b = exact_map_lever_m(c, R, f)
+    b = _map_lever(rotation_lever_m(c), R, f)
     eye = np.eye(3)
     M = 0.5 * (0.5 * (eye[:, :, None] * b[None, None, :] + b[None, :, None] * eye[:, None, :]) - b[:, None, None] * eye)
     MP = M @ P  # (3, 3, 3): M_i P
