@@ -167,7 +167,7 @@ def test_a_far_pair_whose_rotation_turns_it_about_the_observer_publishes_an_hone
     for the distance, so the weakest rotation turns UAV 2's whole track about UAV 1 (ranges and bearings barely
     change) and the truth sits 0.19 rad and 8 m from the estimate, 4.5 nats up a curved valley. The canonical
     covariance correlates rotation and translation as that turn does (lever ~75 m); carried through the exact map
-    the truth's NEES is ~30 (469 when the canonical Gaussian was taken as linear in the translation)."""
+    the truth's NEES is ~30 (469 under the canonical Gaussian taken as linear in the translation)."""
     from relloc_ros.swarm import make_swarm, pose_error, simulate_swarm
 
     swarm = make_swarm(10, 7)  # the swarm simulator's seed-7 run (SwarmRun(10, 7, samples=60), chunk 0)
