@@ -33,6 +33,7 @@ from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.so3 import so3_log
 from relloc_ros.core.types import Pose
 from relloc_ros.estimation.lifting import length_scale_m, rotation_constraints, toa_lifting_constraints
+from relloc_ros.kernels.certificate import certificate_spectrum
 from relloc_ros.kernels.grid import diverse_picks, grid_range_cost
 from relloc_ros.solvers.lm import Refined, refine_batch
 
@@ -165,7 +166,18 @@ def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) ->
     already positive semidefinite on the complement of ``y`` the answer is certified;
     otherwise ``z`` is moved (a few linearised steps on the negative eigenvalues of
     ``S`` restricted to the complement of ``y``); any PSD member certifies global optimality.
+    With numba: the compiled twin :func:`relloc_ros.kernels.certificate.certificate_spectrum`.
     """
+    if kernels.use_compiled():
+        min_rel, res = certificate_spectrum(np.ascontiguousarray(D, dtype=float), np.ascontiguousarray(y, dtype=float),
+                                            np.ascontiguousarray(Cs, dtype=float), CERT_TOL, max_iter)
+    else:
+        min_rel, res = _certificate_spectrum(D, y, Cs, max_iter)
+    return Certificate("dual", bool(min_rel > -CERT_TOL and res < 1e-6), float(min_rel), float("nan"), float(res))
+
+
+def _certificate_spectrum(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int) -> tuple[float, float]:
+    """:func:`certify`'s ``(min_eig_rel, residual_rel)`` in numpy."""
     scale = float(np.max(np.abs(D))) or 1.0
     Dn = D / scale
     A = Cs @ y  # (m, n): row k is C_k y
@@ -182,9 +194,7 @@ def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) ->
     norm = float(max(np.max(np.abs(ev)), 1e-300))
     if ev[0] <= -CERT_TOL * norm and rank < Cs.shape[0]:
         ev = _push_psd(S, y, Cs, vt[rank:].T, norm, max_iter)
-    min_rel = float(ev[0] / norm)
-    ok = bool(min_rel > -CERT_TOL and res < 1e-6)
-    return Certificate("dual", ok, min_rel, float("nan"), res)
+    return float(ev[0] / norm), res
 
 
 def _push_psd(

@@ -202,3 +202,30 @@ def test_compiled_cwls_polish_equals_numpy(name: str, eta: float) -> None:
         assert rotation_gap(Rc, R0) > 1e-6  # the polish moved the linear start
         if prob.size == 10:
             assert np.array_equal(tc, t)  # t is eliminated: untouched
+
+
+@pytest.mark.parametrize(("name", "eta", "seed"), [("s2", 0.3, 1), ("s3", 1.0, 2), ("s4", 3.0, 3), ("s3", 0.3, 4)])
+def test_compiled_certificate_equals_numpy(name: str, eta: float, seed: int) -> None:
+    """ambiguity.certify through certificate_spectrum: the same verdict and spectrum on the TOA-AOA CWLS (10 x 10)
+    and the TOA CWLS (17 x 17), at the polished answer and at a point off it (where the multiplier steps run)."""
+    from relloc_ros.estimation import joint
+    from relloc_ros.estimation.ambiguity import _certificate_spectrum, certify
+
+    noise = NoiseModel.from_db(-20, eta=eta)
+    w = simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(seed))
+    sc = lifting.scale_window(w)
+    R0, t0 = joint.linear_aoa_start(w)
+    prob10 = joint._aoa_problem(sc, joint._aoa_base_rows(sc, np.asarray(w.u, float)), None)
+    prob17 = joint._toa_problem(sc, joint._toa_base_rows(sc), np.ones(w.n))
+    checked = 0
+    for prob, Cs in ((prob10, joint._rotation_stack()), (prob17, joint._constraint_stack())):
+        R, t, _ = joint._polish_numpy(prob, R0, prob.scaled_t(R0, t0))
+        for Ry in (R, exp_left(np.array([0.2, -0.1, 0.15])) @ R):
+            y = prob.lift(Ry, t)
+            with kernels.use_backend("numba"):
+                c = certify(prob.D, y, Cs)
+            rel, res = _certificate_spectrum(prob.D, y, Cs, 12)
+            assert c.certified == (rel > -1e-7 and res < 1e-6)
+            assert abs(c.min_eig_rel - rel) < 1e-8 and abs(c.residual_rel - res) < 1e-8 * max(1.0, res)
+            checked += c.certified
+    assert checked >= 1  # at least one certified answer among them (not only failures compared)
