@@ -89,15 +89,18 @@ def main(argv: list[str] | None = None) -> int:
         new.append(run_child(ROOT, a.reps))
         old.append(run_child(base, a.reps))
     print(f"solve_window, this tree vs {a.base}, {a.rounds} interleaved rounds x {a.reps} reps")
-    print("| case | this tree (ms, median) | baseline (ms, median) | speed-up (median of round ratios) | same status |")
+    print("| case | this tree (ms, median) | baseline (ms, median) | speed-up (median of round ratios, range)"
+          " | same status |")
     print("|---|---|---|---|---|")
     for case in new[0]:
         tn = [r[case]["median_ms"] for r in new]
         to = [r[case]["median_ms"] for r in old]
-        ratio = float(np.median([o / n for o, n in zip(to, tn, strict=True)]))
+        ratios = [o / n for o, n in zip(to, tn, strict=True)]
+        ratio = float(np.median(ratios))
         sn, so = new[0][case]["status"], old[0][case]["status"]
         same = sum(x == y for x, y in zip(sn, so, strict=True))
-        print(f"| {case} | {np.median(tn):.2f} | {np.median(to):.2f} | {ratio:.2f}x | {same}/{len(sn)} |")
+        print(f"| {case} | {np.median(tn):.2f} | {np.median(to):.2f} | {ratio:.2f}x"
+              f" ({min(ratios):.2f}-{max(ratios):.2f}) | {same}/{len(sn)} |")
     return 0
 
 

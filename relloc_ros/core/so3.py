@@ -90,12 +90,21 @@ def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(_as_vec3(phi_rad, "phi_rad")).as_matrix()
 
 
+_EYE3 = np.eye(3)
+
+
+def _det3(a: np.ndarray) -> float:
+    """Determinant of a 3 x 3 matrix (the rule of Sarrus: no LAPACK call for one small matrix)."""
+    return float(a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+                 + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+
+
 def is_so3(r: np.ndarray, atol: float = 1e-6) -> bool:
     """True when ``r`` is orthonormal with determinant +1 within ``atol``."""
     a = np.asarray(r, dtype=float)
     if a.shape != (3, 3) or not np.isfinite(a).all():
         return False
-    return bool(np.abs(a.T @ a - np.eye(3)).max() <= atol and abs(np.linalg.det(a) - 1.0) < atol)
+    return bool(np.abs(a.T @ a - _EYE3).max() <= atol and abs(_det3(a) - 1.0) < atol)
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:
@@ -108,7 +117,7 @@ def so3_log(r: np.ndarray) -> np.ndarray:
     if not is_so3(a, atol=1e-5):
         raise GeometryError("r is not a rotation matrix (R^T R != I or det != +1)")
     w = 0.5 * np.array([a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1]])
-    sin = float(np.linalg.norm(w))
+    sin = float(np.sqrt(w @ w))
     cos = 0.5 * (a[0, 0] + a[1, 1] + a[2, 2] - 1.0)
     angle = float(np.arctan2(sin, cos))
     if sin > 1e-9:
@@ -141,8 +150,10 @@ def project_to_so3(m: np.ndarray) -> np.ndarray:
     """Nearest rotation in Frobenius norm: ``U diag(1, 1, det(U V^T)) V^T``."""
     a = _as_mat3(m, "m")
     u, _, vt = np.linalg.svd(a)
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    if _det3(u @ vt) < 0:
+        u = u.copy()
+        u[:, 2] = -u[:, 2]
+    return u @ vt
 
 
 def project_to_so3_batch(m: np.ndarray) -> np.ndarray:

@@ -43,32 +43,38 @@ class Frames:
     A2: np.ndarray
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of two 3-vectors (``np.cross`` costs ~30x more for one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _axes(x: np.ndarray) -> np.ndarray:
     """Rows e1, e2, e3 of the canonical axes of the centred track ``x`` (N, 3)."""
     chord = x[-1] - x[0]
-    extent = float(np.max(np.linalg.norm(x, axis=1))) if x.size else 0.0
-    n = float(np.linalg.norm(chord))
+    radius = np.sqrt((x * x).sum(axis=1))
+    extent = float(radius.max()) if x.size else 0.0
+    n = float(np.sqrt(chord @ chord))
     if extent == 0.0 or n <= STRAIGHT_REL * extent:
         # no chord (a closed or stationary track): the farthest position from the centroid
-        far = x[int(np.argmax(np.linalg.norm(x, axis=1)))] if extent > 0 else np.array([1.0, 0.0, 0.0])
-        chord, n = far, float(np.linalg.norm(far))
+        far = x[int(np.argmax(radius))] if extent > 0 else np.array([1.0, 0.0, 0.0])
+        chord, n = far, float(np.sqrt(far @ far))
     e1 = chord / n
-    off = x - np.outer(x @ e1, e1)
-    dist = np.linalg.norm(off, axis=1)
+    off = x - (x @ e1)[:, None] * e1
+    dist = np.sqrt((off * off).sum(axis=1))
     k = int(np.argmax(dist))
     if dist[k] > STRAIGHT_REL * max(extent, 1.0):
         e2 = off[k] / dist[k]
     else:
         axis = np.eye(3)[int(np.argmin(np.abs(e1)))]
         e2 = axis - (axis @ e1) * e1
-        e2 /= np.linalg.norm(e2)
-    return np.stack([e1, e2, np.cross(e1, e2)])
+        e2 /= np.sqrt(e2 @ e2)
+    return np.stack([e1, e2, _cross3(e1, e2)])
 
 
 def frames_of(w: Window) -> Frames:
     """The canonical frames of a (validated) window."""
     p1, p2 = np.asarray(w.p1_m, float), np.asarray(w.p2_m, float)
-    m1, m2 = p1.mean(axis=0), p2.mean(axis=0)
+    m1, m2 = p1.sum(axis=0) / p1.shape[0], p2.sum(axis=0) / p2.shape[0]
     return Frames(m1, _axes(p1 - m1), m2, _axes(p2 - m2))
 
 

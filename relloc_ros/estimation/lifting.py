@@ -182,18 +182,29 @@ class ScaledWindow:
         return R, self.length_m * t_scaled - R @ self.c2 + self.c1
 
 
+def _rms_radius(q: np.ndarray) -> float:
+    """RMS distance of the rows of the centred ``q`` (N, 3) from the origin."""
+    return float(np.sqrt((q * q).sum() / q.shape[0]))
+
+
 def length_scale_m(p1_m: np.ndarray, p2_m: np.ndarray, d_m: np.ndarray) -> float:
     """The window's length scale: the largest RMS of the ranges and of the centred tracks (m)."""
-    q1 = p1_m - p1_m.mean(0)
-    q2 = p2_m - p2_m.mean(0)
-    return float(max(np.sqrt(np.mean(d_m**2)), np.sqrt(np.mean(np.sum(q1**2, 1))), np.sqrt(np.mean(np.sum(q2**2, 1)))))
+    q1 = p1_m - p1_m.sum(0) / p1_m.shape[0]
+    q2 = p2_m - p2_m.sum(0) / p2_m.shape[0]
+    return _length_scale(q1, q2, d_m)
+
+
+def _length_scale(q1: np.ndarray, q2: np.ndarray, d_m: np.ndarray) -> float:
+    """:func:`length_scale_m` of tracks already centred."""
+    return max(float(np.sqrt((d_m * d_m).sum() / d_m.shape[0])), _rms_radius(q1), _rms_radius(q2))
 
 
 def scale_window(w: Window) -> ScaledWindow:
     """Centre both tracks and divide positions and ranges by :func:`length_scale_m`."""
-    c1, c2 = w.p1_m.mean(0), w.p2_m.mean(0)
-    length = length_scale_m(w.p1_m, w.p2_m, w.d_m)
-    return ScaledWindow((w.p1_m - c1) / length, (w.p2_m - c2) / length, w.d_m / length, c1, c2, length)
+    c1, c2 = w.p1_m.sum(0) / w.p1_m.shape[0], w.p2_m.sum(0) / w.p2_m.shape[0]
+    q1, q2 = w.p1_m - c1, w.p2_m - c2
+    length = _length_scale(q1, q2, w.d_m)
+    return ScaledWindow(q1 / length, q2 / length, w.d_m / length, c1, c2, length)
 
 
 def toa_rows(p1: np.ndarray, p2: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
