@@ -1,13 +1,14 @@
 """``solve_window`` time of this tree against a baseline revision, interleaved in the same run.
 
-``python benchmarks/bench_window_speed.py [--base REV] [--rounds 5]`` exports ``REV`` (default ``HEAD``) with
-``git archive`` into a temporary directory, then runs one timing child per tree in turn (this tree, the baseline,
-this tree, ...). Each child imports ``relloc_ros`` from its tree, builds the same seeded windows, solves each once to
-load the kernels, then times every window ``--reps`` times and prints its median per case. Cases: the K = 10 swarm's
-pair windows (TOA-AOA, N = 25, the swarm benchmark's load), s2 TOA-AOA and s3 TOA-only (N = 25). Printed: per case
-the median over rounds of each tree's median, and the median of the per-round ratios (baseline / this tree: > 1
-is faster). Pairing round by round keeps the ratio meaningful when the machine's speed drifts. Also checked: every
-window gets the same status from both trees.
+``python benchmarks/bench_window_speed.py [--base REV] [--passes 30]`` exports ``REV`` (default ``HEAD``) with
+``git archive`` into a temporary directory and starts one timing child per tree (each imports ``relloc_ros`` from
+its tree, builds the same seeded windows and solves each once to load the kernels). Then the two children time one
+pass over every window in turn, this tree then the baseline, ``--passes`` times: a pair of adjacent passes (about a
+second) sees the same machine, so the ratio of a pair's times holds where the machine's speed drifts within
+seconds (it does on shared virtual machines). Cases: the K = 10 swarm's pair windows (TOA-AOA, N = 25, the swarm
+benchmark's load), s2 TOA-AOA and s3 TOA-only (N = 25). Printed per case: the median over the windows of each
+window's fastest pass per tree, the median and quartiles of the pairs' ratios (baseline / this tree: > 1 is
+faster), and how many windows get the same status from both trees.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from relloc_ros.estimation.pipeline import solve_window
 from relloc_ros.sim.scenario import make_scenario, simulate
 from relloc_ros.swarm import make_swarm, simulate_swarm
 
-reps = int(sys.argv[1])
 kernels.warm_up()
 noise = NoiseModel.from_db(-20, eta=0.3)
 sw = make_swarm(10, seed=7)
@@ -45,18 +45,44 @@ cases = {
     "s3 TOA-only": ("sdr_toa", [simulate(make_scenario("s3", n_samples=25), noise, np.random.default_rng(s))
                                 for s in range(8)]),
 }
-out = {}
-for name, (method, ws) in cases.items():
-    status = [solve_window(method, w, noise).status for w in ws]
-    times = []
-    for _ in range(reps):
+status = {name: [solve_window(method, w, noise).status for w in ws] for name, (method, ws) in cases.items()}
+print("READY " + json.dumps(status), flush=True)
+for _ in sys.stdin:  # one pass over every window per line
+    out = {}
+    for name, (method, ws) in cases.items():
+        times = []
         for w in ws:
             t0 = time.perf_counter()
             solve_window(method, w, noise)
             times.append(time.perf_counter() - t0)
-    out[name] = {"median_ms": 1e3 * float(np.median(times)), "status": status}
-print("RESULT " + json.dumps(out))
+        out[name] = times
+    print("PASS " + json.dumps(out), flush=True)
 """
+
+
+class Child:
+    """A timing child importing ``relloc_ros`` from ``tree``; :meth:`one_pass` times every window once."""
+
+    def __init__(self, tree: Path) -> None:
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        self.p = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  text=True, env=env, cwd=tree)
+        self.status = json.loads(self._read("READY "))
+
+    def _read(self, tag: str) -> str:
+        for line in self.p.stdout:
+            if line.startswith(tag):
+                return line[len(tag):]
+        raise RuntimeError(f"timing child ended (exit {self.p.wait()})")
+
+    def one_pass(self) -> dict[str, list[float]]:
+        self.p.stdin.write("go\n")
+        self.p.stdin.flush()
+        return json.loads(self._read("PASS "))
+
+    def close(self) -> None:
+        self.p.stdin.close()
+        self.p.wait()
 
 
 def export(rev: str) -> Path:
@@ -67,40 +93,30 @@ def export(rev: str) -> Path:
     return dest
 
 
-def run_child(tree: Path, reps: int) -> dict:
-    """One timing child importing ``relloc_ros`` from ``tree``."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    p = subprocess.run([sys.executable, "-c", CHILD, str(reps)], capture_output=True, text=True, env=env, cwd=tree,
-                       check=True)
-    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="HEAD", help="git revision of the baseline")
-    ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--passes", type=int, default=30)
     a = ap.parse_args(argv)
     base = export(a.base)
-    run_child(base, 1)  # the baseline's kernels into its own cache before timing
-    new, old = [], []
-    for _ in range(a.rounds):
-        new.append(run_child(ROOT, a.reps))
-        old.append(run_child(base, a.reps))
-    print(f"solve_window, this tree vs {a.base}, {a.rounds} interleaved rounds x {a.reps} reps")
-    print("| case | this tree (ms, median) | baseline (ms, median) | speed-up (median of round ratios, range)"
-          " | same status |")
-    print("|---|---|---|---|---|")
-    for case in new[0]:
-        tn = [r[case]["median_ms"] for r in new]
-        to = [r[case]["median_ms"] for r in old]
-        ratios = [o / n for o, n in zip(to, tn, strict=True)]
-        ratio = float(np.median(ratios))
-        sn, so = new[0][case]["status"], old[0][case]["status"]
-        same = sum(x == y for x, y in zip(sn, so, strict=True))
-        print(f"| {case} | {np.median(tn):.2f} | {np.median(to):.2f} | {ratio:.2f}x"
-              f" ({min(ratios):.2f}-{max(ratios):.2f}) | {same}/{len(sn)} |")
+    new, old = Child(ROOT), Child(base)
+    passes = []
+    for _ in range(a.passes):  # adjacent passes of the two trees: a pair sees the same machine
+        passes.append((new.one_pass(), old.one_pass()))
+    new.close()
+    old.close()
+    print(f"solve_window, this tree vs {a.base}, {a.passes} pairs of adjacent passes")
+    print("| case | windows | this tree (ms, median of per-window fastest) | baseline (ms) | speed-up (median of pair"
+          " ratios, quartiles) | same status |")
+    print("|---|---|---|---|---|---|")
+    for case, sn in new.status.items():
+        tn = np.array([p[0][case] for p in passes])  # (passes, windows)
+        to = np.array([p[1][case] for p in passes])
+        ratios = to.sum(axis=1) / tn.sum(axis=1)
+        q1, q2, q3 = np.percentile(ratios, [25, 50, 75])
+        same = sum(x == y for x, y in zip(sn, old.status[case], strict=True))
+        print(f"| {case} | {len(sn)} | {1e3 * np.median(tn.min(axis=0)):.2f} | {1e3 * np.median(to.min(axis=0)):.2f} |"
+              f" {q2:.2f}x ({q1:.2f}-{q3:.2f}) | {same}/{len(sn)} |")
     return 0
 
 
