@@ -218,8 +218,10 @@ def _bound_from_fisher(pose: Pose, fisher_left: np.ndarray, observable: bool) ->
     return Crlb(F, np.linalg.inv(F), np.linalg.inv(fisher_left), 6, cond)
 
 
-def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable: bool, frames: Frames) -> Crlb:
-    """The canonical-frame :class:`Crlb` in the original frames at ``pose`` (the original-frame estimate).
+def _bound_back(pose: Pose, fisher_left_c: np.ndarray, cov_left_c: np.ndarray | None, rank_c: int,
+                frames: Frames) -> Crlb:
+    """The canonical-frame bound (left covariance ``cov_left_c``, None when unobservable; rank ``rank_c``) as a
+    :class:`Crlb` in the original frames at ``pose`` (the original-frame estimate).
 
     The covariances are mapped directly (not re-inverted): far from the origin the original-frame information
     is badly conditioned while the canonical one is not.
@@ -231,10 +233,10 @@ def _bound_back(pose: Pose, fisher_left_c: np.ndarray, bound_c: Crlb, observable
     F = 0.5 * (F + F.T)
     ev = np.linalg.eigvalsh(F)
     cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    if not observable:
+    if cov_left_c is None:
         inf = np.full((6, 6), np.inf)
-        return Crlb(F, inf, inf, bound_c.rank, cond)
-    cov_left = left_cov_back(bound_c.cov_left, pose.R, frames)
+        return Crlb(F, inf, inf, rank_c, cond)
+    cov_left = left_cov_back(cov_left_c, pose.R, frames)
     Ti = np.linalg.inv(T)
     cov = Ti @ cov_left @ Ti.T
     return Crlb(F, 0.5 * (cov + cov.T), cov_left, 6, cond)
@@ -475,8 +477,12 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
             check: Consistency | None = None, fit: OutlierFit | None = None,
             stamps: np.ndarray | None = None) -> WindowResult:
     obs = obs or observability(fisher_left, L_m)
-    bound = _bound_from_fisher(pose, fisher_left, obs.observable)
-    canonical_pose, canonical_bound = pose, bound
+    canonical_pose = pose
+    if frames is None:
+        bound = _bound_from_fisher(pose, fisher_left, obs.observable)
+        cov_left_c = bound.cov_left
+    else:  # only the canonical bound's left covariance is used (below: mapped to the original frames)
+        cov_left_c = np.linalg.inv(fisher_left) if obs.observable else None
     gap = cands.gap_nats if cands is not None else float("inf")
     status, message, candidates, inflation = "ok", "", (), float("nan")
     if not obs.observable:
@@ -509,9 +515,10 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
         message = _outlier_note(fit) + (f"; {message}" if message else "")
     if frames is not None:  # back to the window's original frames
         pose = pose_back(canonical_pose, frames)
-        bound = _bound_back(pose, fisher_left, bound, obs.observable, frames)
+        rank_c = 6 if obs.observable else _bound_from_fisher(canonical_pose, fisher_left, False).rank
+        bound = _bound_back(pose, fisher_left, cov_left_c, rank_c, frames)
         if status == "ok":  # the published covariance: through the exact map when a far origin bends it
-            c_ok = ros_covariance(canonical_bound) if cov is None else cov  # ok: observable, so the bound is finite
+            c_ok = _ros_order(cov_left_c) if cov is None else cov  # ok: observable, so the bound is finite
             lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
             if _bend_t(lin, lever_bend_second_order(c_ok, pose.R, frames)) <= UT_GATE:  # its second order: negligible
                 ut, bend = lin, 1.0
