@@ -34,6 +34,7 @@ from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, project_to_so3, s
 from relloc_ros.core.types import Window, validate_window
 from relloc_ros.estimation import lifting
 from relloc_ros.estimation.ambiguity import (
+    CERT_TOL,
     Certificate,
     certify,
     rotation_constraint_matrices,
@@ -41,6 +42,7 @@ from relloc_ros.estimation.ambiguity import (
     toa_lifting_constraint_matrices,
 )
 from relloc_ros.estimation.sdr import Estimate
+from relloc_ros.kernels.certified import certified_aoa
 from relloc_ros.kernels.polish import polish_cwls
 
 __all__ = ["JointCwls", "joint_cwls", "linear_aoa_start", "lift", "lift_aoa", "CertifiedSdr", "certified_sdr",
@@ -352,6 +354,8 @@ def certified_sdr(
     t0 = time.perf_counter()
     aoa = method == "sdr_toa_aoa"
     validate_window(w, MIN_SAMPLES, need_bearings=aoa)
+    if aoa and start is None and kernels.use_compiled():
+        return _certified_aoa_compiled(w, noise, t0)
     if start is None:
         if not aoa:
             raise ValueError("certified_sdr for TOA methods needs a start pose")
@@ -375,4 +379,19 @@ def certified_sdr(
             return CertifiedSdr(None, cert)
         R_m, t_m = prob.pose_m(R, t)
     e = Estimate(method, R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
+    return CertifiedSdr(e, cert)
+
+
+def _certified_aoa_compiled(w: Window, noise: NoiseModel, t0: float) -> CertifiedSdr:
+    """:func:`certified_sdr` of ``sdr_toa_aoa`` from the linear AOA start in one compiled call
+    (:func:`relloc_ros.kernels.certified.certified_aoa`)."""
+    c = np.ascontiguousarray
+    R_m, t_m, ok, min_rel, res = certified_aoa(
+        c(w.p1_m, dtype=float), c(w.p2_m, dtype=float), c(w.d_m, dtype=float), c(w.u, dtype=float),
+        float(noise.kappa_m2), float(noise.mu), float(noise.d_ref_m), float(noise.eta**2), _rotation_stack(),
+        CERT_TOL, 12, 30)
+    cert = Certificate("dual", bool(ok), float(min_rel), float("nan"), float(res))
+    if not ok:
+        return CertifiedSdr(None, cert)
+    e = Estimate("sdr_toa_aoa", R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
     return CertifiedSdr(e, cert)

@@ -229,3 +229,32 @@ def test_compiled_certificate_equals_numpy(name: str, eta: float, seed: int) -> 
             assert abs(c.min_eig_rel - rel) < 1e-8 and abs(c.residual_rel - res) < 1e-8 * max(1.0, res)
             checked += c.certified
     assert checked >= 1  # at least one certified answer among them (not only failures compared)
+
+
+@pytest.mark.parametrize(("name", "eta", "mu", "some_certified"),
+                         [("s2", 0.3, 0.0, True), ("s3", 1.0, 2.0, True), ("s4", 3.0, 0.0, True),
+                          ("s1", 0.3, 0.0, False)])
+def test_compiled_certified_toa_aoa_equals_numpy(name: str, eta: float, mu: float, some_certified: bool) -> None:
+    """joint.certified_sdr('sdr_toa_aoa') through certified_aoa: the same verdict and, when certified, the same
+    certificate and answer (s1's relaxation is not tight: both refuse every window)."""
+    from relloc_ros.estimation import joint
+
+    noise = NoiseModel.from_db(-20, mu=mu, d_ref_m=30.0, eta=eta)
+    sc = make_scenario(name, n_samples=25)
+    certified = 0
+    for seed in range(4):
+        w = simulate(sc, noise, np.random.default_rng(seed))
+        with kernels.use_backend("numba"):
+            c = joint.certified_sdr("sdr_toa_aoa", w, noise)
+        with kernels.use_backend("numpy"):
+            n = joint.certified_sdr("sdr_toa_aoa", w, noise)
+        assert c.certificate.certified == n.certificate.certified
+        if n.estimate is None:
+            assert c.estimate is None
+            continue
+        certified += 1
+        assert abs(c.certificate.min_eig_rel - n.certificate.min_eig_rel) < 1e-6
+        assert rotation_gap(c.estimate.R, n.estimate.R) < POLISH_TOL
+        scale = max(1.0, float(np.abs(n.estimate.t_m).max()))
+        assert np.max(np.abs(c.estimate.t_m - n.estimate.t_m)) < POLISH_TOL * scale
+    assert (certified >= 1) == some_certified
