@@ -25,6 +25,7 @@ __all__ = [
     "so3_log_batch",
     "is_so3",
     "project_to_so3",
+    "to_so3_batch",
     "quat_from_matrix",
     "matrix_from_quat",
     "rotation_angle_rad",
@@ -163,6 +164,18 @@ def project_to_so3_batch(m: np.ndarray) -> np.ndarray:
     u = u.copy()
     u[:, :, 2] *= d[:, None]
     return u @ vt
+
+
+def to_so3_batch(m: np.ndarray, atol: float = 1e-12) -> np.ndarray:
+    """The stack (K, 3, 3) with every matrix not already a rotation within ``atol`` (``|M^T M - I|``, det > 0)
+    replaced by :func:`project_to_so3_batch` of it (rotations pass through: their projection only rounds them)."""
+    err = np.abs(np.einsum("kji,kjl->kil", m, m) - _EYE3).max(axis=(1, 2))
+    bad = ~(err <= atol) | ~(np.linalg.det(m) > 0)  # NaN counts as bad
+    if not bad.any():
+        return m
+    out = m.copy()
+    out[bad] = project_to_so3_batch(m[bad])
+    return out
 
 
 def quat_from_matrix(r: np.ndarray) -> np.ndarray:

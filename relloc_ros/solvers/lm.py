@@ -37,7 +37,7 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood, RefineError
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import exp_left_batch, project_to_so3_batch
+from relloc_ros.core.so3 import exp_left_batch, to_so3_batch
 from relloc_ros.core.types import Pose, Window
 from relloc_ros.kernels.inputs import NoiseParams, RangeSamples, lm_stop, noise_params, samples
 from relloc_ros.kernels.lm import lm_batch, lm_toa_batch
@@ -290,7 +290,7 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER,
     with Nielsen's damping converge faster but slide past shallow minima 0.2-2 nats from the
     best on s2 TOA-only, turning ambiguous windows into confident wrong ones, NEES ~400).
     """
-    Rs = project_to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
+    Rs = to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     if kernels.use_compiled():
         return _refine_batch_compiled(lik, Rs, ts, max_iter, tol, slack)
