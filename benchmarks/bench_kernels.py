@@ -7,8 +7,9 @@ Usage (from the repository root)::
 
 A group is switched off by giving its calling module a back-end switch that always says numpy (the
 measurement only; the package has one switch). Groups: ``ipm`` (the SDP iterations, solvers.ipm),
-``lm`` (the ML refinement, solvers.lm), ``polish`` (the CWLS polishes, estimation.sdr / joint), ``grid``
-(grid range cost and pick, estimation.ambiguity), ``laplace`` (the Laplace probes). Prints the median ms
+``lm`` (the ML refinement, solvers.lm), ``polish`` (the CWLS polishes and the certified SDR-TOA-AOA path,
+estimation.sdr / joint), ``grid`` (grid range cost and pick, and the dual certificate, estimation.ambiguity),
+``laplace`` (the Laplace probes). Prints the median ms
 per window and, per group, what switching it off costs.
 """
 
