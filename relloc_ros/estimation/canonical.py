@@ -23,8 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relloc_ros import kernels
 from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
+from relloc_ros.kernels.canonical import bend_second_order, exact_map
 
 __all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
            "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
@@ -199,6 +201,10 @@ def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray
     """
     if not np.all(np.isfinite(cov_c)):
         return np.full((6, 6), np.inf)
+    if kernels.use_compiled():  # the compiled twin, kernels.canonical.exact_map
+        cc = np.ascontiguousarray
+        R = pose_back(pose_c, f).R
+        return exact_map(cc(cov_c, dtype=float), cc(f.A1), cc(R), cc(f.m2_m), _GH[0], _GH[1])
     c = 0.5 * (cov_c + cov_c.T)
     C_tt, C_tr, C_rr = c[:3, :3], c[:3, 3:], c[3:, 3:]
     K = _regression(c)
@@ -235,6 +241,9 @@ def lever_bend_second_order(cov_c: np.ndarray, R: np.ndarray, f: Frames) -> np.n
     of the linear map's second moment and is uncorrelated with the linear terms. A cheap gate: where it leaves the
     linear map within :data:`relloc_ros.estimation.pipeline.UT_GATE`, the Gauss-Hermite map is not computed.
     """
+    if kernels.use_compiled():  # the compiled twin, kernels.canonical.bend_second_order
+        cc = np.ascontiguousarray
+        return bend_second_order(cc(cov_c, dtype=float), cc(f.A1), cc(R, dtype=float), cc(f.m2_m))
     c = 0.5 * (cov_c + cov_c.T)
     P = f.A1.T @ c[3:, 3:] @ f.A1
     b = _map_lever(rotation_lever_m(c), R, f)

@@ -136,9 +136,9 @@ def use_compiled() -> bool:
 
 def _compile_all() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem."""
-    from relloc_ros.kernels import certificate, certified, dof4, grid, ipm, laplace, lm, polish
+    from relloc_ros.kernels import canonical, certificate, certified, dof4, grid, ipm, laplace, lm, polish
 
-    for module in (ipm, lm, polish, certificate, certified, grid, laplace, dof4):
+    for module in (ipm, lm, polish, certificate, certified, canonical, grid, laplace, dof4):
         module.warm_up()
 
 

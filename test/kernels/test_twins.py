@@ -258,3 +258,37 @@ def test_compiled_certified_toa_aoa_equals_numpy(name: str, eta: float, mu: floa
         scale = max(1.0, float(np.abs(n.estimate.t_m).max()))
         assert np.max(np.abs(c.estimate.t_m - n.estimate.t_m)) < POLISH_TOL * scale
     assert (certified >= 1) == some_certified
+
+
+def test_compiled_exact_map_and_gate_equal_numpy() -> None:
+    """canonical.ros_cov_back_exact and lever_bend_second_order through their compiled twins: far pairs' windows
+    (where the map bends), a near window and a singular rotation block (the pseudo-inverse branch)."""
+    from relloc_ros.estimation import canonical
+    from relloc_ros.estimation.pipeline import solve_window
+    from relloc_ros.swarm import make_swarm, simulate_swarm
+
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    sw = make_swarm(10, seed=7)
+    m = simulate_swarm(sw, noise, np.random.default_rng(8), 0, 30)
+    covs = []
+    for e in [(8, 9), (0, 5), (2, 7)]:
+        w = m.window(*e, 0, 25)
+        f = canonical.frames_of(w)
+        r = solve_window("sdr_toa_aoa", canonical.to_canonical(w, f), noise)
+        covs.append((r.cov_ros, r.pose, f))
+    singular = covs[0][0].copy()
+    singular[3:, :] = 0.0
+    singular[:, 3:] = 0.0
+    singular[5, 5] = 1e-4  # rank-one rotation block
+    covs.append((singular, covs[0][1], covs[0][2]))
+    for cov_c, pose_c, f in covs:
+        R = canonical.pose_back(pose_c, f).R
+        with kernels.use_backend("numba"):
+            ut_c = canonical.ros_cov_back_exact(cov_c, pose_c, f)
+            q_c = canonical.lever_bend_second_order(cov_c, R, f)
+        with kernels.use_backend("numpy"):
+            ut_n = canonical.ros_cov_back_exact(cov_c, pose_c, f)
+            q_n = canonical.lever_bend_second_order(cov_c, R, f)
+        assert np.allclose(ut_c, ut_n, rtol=1e-9, atol=1e-12 * np.max(np.abs(ut_n)))
+        assert np.allclose(q_c, q_n, rtol=1e-9, atol=1e-12 * max(np.max(np.abs(q_n)), 1e-300))
+        assert np.max(np.abs(q_n)) > 0  # a lever arm: the gate has something to compare
