@@ -500,6 +500,13 @@ def closed_form_4dof(q1: np.ndarray, q2: np.ndarray, d: np.ndarray, var_m2: np.n
     Weighted by the squared ranges' variances ``4 d^2 v``; rank-deficient designs (e.g. tz free on a level
     run) are solved with the pseudo-inverse (the refinement and the observability test take over).
     """
+    if length_m is not None and kernels.use_compiled():  # the compiled twin, kernels.dof4.closed_form4
+        c = np.ascontiguousarray
+        tz = cfg.tz_prior_m
+        x, gap = fastdof4.closed_form4(c(q1, dtype=float), c(q2, dtype=float), c(d, dtype=float),
+                                       c(var_m2, dtype=float), tz is None, 0.0 if tz is None else float(tz),
+                                       bool(cfg.bias), float(length_m), _CIRCLE_GRID_CS)
+        return x, float(gap)
     A, B, h, names = _linear_columns(q1, q2, d, cfg)
     sw = 1.0 / np.sqrt(4 * d * d * var_m2)
     A, B, h = A * sw[:, None], B * sw[:, None], h * sw

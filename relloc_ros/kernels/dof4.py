@@ -18,7 +18,7 @@ from relloc_ros.kernels.cache import NUMBA, kernel
 from relloc_ros.kernels.inputs import lm_stop
 from relloc_ros.kernels.linalg import cho_solve, cholesky
 
-__all__ = ["Model4", "lm4", "lm4_batch", "model4", "profile_starts4", "warm_up"]
+__all__ = ["Model4", "closed_form4", "lm4", "lm4_batch", "model4", "profile_starts4", "warm_up"]
 
 
 class Model4(NamedTuple):
@@ -235,6 +235,101 @@ def model4(q1: np.ndarray, q2: np.ndarray, D1: np.ndarray, E1: np.ndarray, D2: n
                   c(pidx, dtype=np.int64), c(pmean, dtype=float), c(pinfo, dtype=float))
 
 
+
+@kernel
+def _circle_min(H, g, grid_cs):  # pragma: no cover - compiled
+    """:func:`relloc_ros.estimation.dof4._circle_min`: the global minimiser of ``x^T H x - 2 g^T x`` on ``|x| = 1``
+    among the secular quartic's real roots and the fallback grid ``grid_cs`` (k, 2)."""
+    ev, V = np.linalg.eigh(0.5 * (H + H.T))
+    h1, h2 = ev[0], ev[1]
+    a1 = V[0, 0] * g[0] + V[1, 0] * g[1]
+    a2 = V[0, 1] * g[0] + V[1, 1] * g[1]
+    A1, A2 = a1 * a1, a2 * a2
+    c3 = 2.0 * (h1 + h2)
+    c2 = A1 + A2 - h1 * h1 - h2 * h2 - 4.0 * h1 * h2
+    c1 = -2.0 * (A1 * h2 + A2 * h1) + 2.0 * h1 * h2 * (h1 + h2)
+    c0 = A1 * h2 * h2 + A2 * h1 * h1 - h1 * h1 * h2 * h2
+    X = np.empty((grid_cs.shape[0] + 4, 2))
+    X[:grid_cs.shape[0]] = grid_cs
+    k = grid_cs.shape[0]
+    if np.isfinite(c0 + c1 + c2 + c3):
+        comp = np.array([[c3, c2, c1, c0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        roots = np.linalg.eigvals(comp.astype(np.complex128))
+        for lam in roots:
+            lr = lam.real
+            if abs(lam.imag) > 1e-9 * (1 + abs(lr)):
+                continue
+            y1 = a1 / (h1 - lr) if h1 != lr else 0.0
+            y2 = a2 / (h2 - lr) if h2 != lr else 0.0
+            ny = np.hypot(y1, y2)
+            if ny > 0 and np.isfinite(ny):
+                X[k, 0] = V[0, 0] * (y1 / ny) + V[0, 1] * (y2 / ny)
+                X[k, 1] = V[1, 0] * (y1 / ny) + V[1, 1] * (y2 / ny)
+                k += 1
+    best, arg = np.inf, 0
+    for i in range(k):
+        x0, x1 = X[i, 0], X[i, 1]
+        cost = (x0 * H[0, 0] + x1 * H[1, 0]) * x0 + (x0 * H[0, 1] + x1 * H[1, 1]) * x1 - 2 * (x0 * g[0] + x1 * g[1])
+        if cost < best:  # the first of equal costs, as numpy's argmin
+            best, arg = cost, i
+    return X[arg].copy()
+
+
+@kernel
+def closed_form4(q1, q2, d, var_m2, tz_free, tz_prior, bias, length_m, grid_cs):  # pragma: no cover - compiled
+    """:func:`relloc_ros.estimation.dof4.closed_form_4dof`: ``(x, gap)``, ``x = (yaw, t[, b])``; ``tz_prior``
+    is used when ``not tz_free``."""
+    n = d.shape[0]
+    ncol = 5 + (1 if tz_free else 0) + (1 if bias else 0)
+    A = np.empty((n, ncol))
+    B = np.empty((n, 2))
+    h = np.empty(n)
+    for i in range(n):
+        sw = 1.0 / np.sqrt(4 * d[i] * d[i] * var_m2[i])
+        hi = d[i] * d[i] - (q1[i, 0] ** 2 + q1[i, 1] ** 2 + q1[i, 2] ** 2) - (q2[i, 0] ** 2 + q2[i, 1] ** 2
+                                                                            + q2[i, 2] ** 2) + 2 * q1[i, 2] * q2[i, 2]
+        dz = 2 * (q2[i, 2] - q1[i, 2])
+        A[i, 0], A[i, 1], A[i, 2] = 1.0, 2 * q2[i, 0], 2 * q2[i, 1]
+        c = 3
+        if tz_free:
+            A[i, c] = dz
+            c += 1
+        else:
+            hi = hi - dz * tz_prior
+        A[i, c], A[i, c + 1] = -2 * q1[i, 0], -2 * q1[i, 1]
+        if bias:
+            A[i, c + 2] = 2 * d[i]
+        m = q1[i, 0] * q2[i, 0] + q1[i, 1] * q2[i, 1]
+        kk = q1[i, 1] * q2[i, 0] - q1[i, 0] * q2[i, 1]
+        B[i, 0], B[i, 1] = -2 * m * sw, -2 * kk * sw
+        for j in range(ncol):
+            A[i, j] *= sw
+        h[i] = hi * sw
+    scale = np.sqrt((A * A).sum(axis=0))
+    for j in range(ncol):
+        if scale[j] == 0:
+            scale[j] = 1.0
+    An = A / scale
+    U, sv, Vt = np.linalg.svd(An, full_matrices=False)
+    keep = sv > 1e-10 * sv[0]
+    U, sv, Vt = np.ascontiguousarray(U[:, keep]), sv[keep], np.ascontiguousarray(Vt[keep])
+    Ut = np.ascontiguousarray(U.T)
+    M = B - np.dot(U, np.dot(Ut, B))
+    f = h - np.dot(U, np.dot(Ut, h))
+    Mt = np.ascontiguousarray(M.T)
+    cs = _circle_min(np.dot(Mt, M), np.dot(Mt, f), grid_cs)
+    z = np.dot(np.ascontiguousarray(Vt.T), np.dot(Ut, h - np.dot(B, cs)) / sv) / scale
+    itx = 4 if tz_free else 3
+    tz = z[3] if tz_free else tz_prior
+    x = np.empty(5 if bias else 4)
+    x[0], x[1], x[2], x[3] = np.arctan2(cs[1], cs[0]), z[itx], z[itx + 1], tz
+    if bias:
+        x[4] = z[itx + 2]
+    L = max(length_m, 1e-9)
+    gap = abs(np.hypot(z[1], z[2]) - np.hypot(z[itx], z[itx + 1])) / L
+    return x, gap
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernel on a tiny problem; a no-op without numba."""
     if not NUMBA:
@@ -250,3 +345,5 @@ def warm_up() -> None:
     for tz_free, bias in ((False, False), (True, True), (False, True), (True, False)):
         profile_starts4(model4(q, q + np.array([3.0, 0.0, 0.0]), z, z, z, z, np.full(4, 3.0), np.ones(4), bias, False,
                                *one), np.array([0.0, 1.0]), tz_free, 0.0)
+        closed_form4(q, q + np.array([3.0, 0.0, 0.0]), np.full(4, 3.0), np.ones(4), tz_free, 0.0, bias, 1.0,
+                     np.array([[1.0, 0.0], [0.0, 1.0]]))

@@ -26,6 +26,7 @@ from relloc_ros.estimation.dof4 import (
     profile_starts_nll,
     solve_window_4dof,
 )
+from relloc_ros.estimation.lifting import length_scale_m
 from relloc_ros.io.odometry import OdomAssembler, OdomAssemblerConfig, OdomErrorModel
 from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 from relloc_ros.sim.scenario import make_scenario, simulate
@@ -155,6 +156,29 @@ def test_compiled_profile_starts_match_numpy(tz, bias):
     np.testing.assert_allclose(Xc, Xn, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(fc, fn, rtol=1e-9, atol=1e-9)
     assert np.all(np.diff(Xc[:, 0]) > 0)  # yaws round the circle
+
+
+@pytest.mark.skipif(not kernels.NUMBA, reason="numba not installed or RELLOC_ROS_NO_NUMBA set")
+@pytest.mark.parametrize("tz,bias", [(0.0, False), (None, True), (0.2, True), (None, False)])
+def test_compiled_closed_form_matches_numpy(tz, bias):
+    """The closed form (relaxation answer and tightness gap), compiled and numpy, on noisy and noise-free ranges."""
+    rng = np.random.default_rng(9)
+    q1, q2 = rng.normal(size=(25, 3)), rng.normal(size=(25, 3)) + 3.0
+    yaw, t = 0.7, np.array([1.0, -2.0, 0.2 if tz is None else tz])
+    d = np.linalg.norm(q2 @ rot_z(yaw).T + t - q1, axis=1) + (0.3 if bias else 0.0)
+    cfg = Dof4Config(tz_prior_m=tz, bias=bias, bias_prior_std_m=0.2 if bias else None)
+    L = length_scale_m(q1, q2, d)
+    for noisy in (False, True):
+        dd = d + (0.05 * rng.standard_normal(25) if noisy else 0.0)
+        v = np.full(25, 0.02) * (1.0 + rng.random(25))
+        with kernels.use_backend("numba"):
+            xc, gc = closed_form_4dof(q1, q2, dd, v, cfg, L)
+        with kernels.use_backend("numpy"):
+            xn, gn = closed_form_4dof(q1, q2, dd, v, cfg, L)
+        np.testing.assert_allclose(xc, xn, rtol=1e-9, atol=1e-9)
+        assert abs(gc - gn) <= 1e-9 * (1.0 + gn)
+        if not noisy:
+            assert abs(np.angle(np.exp(1j * (xn[0] - yaw)))) < 1e-6 and gn < 1e-6
 
 
 def test_profile_minima_keep_the_closed_form_every_local_minimum_and_the_lowest():
