@@ -830,7 +830,9 @@ def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
     c1, c2 = lik.positions(np.concatenate((np.zeros(cfg.n_pose), nu0)))
     x_cf, gap = closed_form_4dof(c1, c2, d, v, cfg, L_m)
     v0 = v
-    v = range_variances(w, noise, q1, q2, x_cf, cfg)
+    projected = getattr(w, "cov1_m2", None) is not None or getattr(w, "cov2_m2", None) is not None
+    if projected:  # message covariances: their projection on the range direction depends on the pose
+        v = range_variances(w, noise, q1, q2, x_cf, cfg)
     # stage 1: the closed form and the profile's local minima refined at once on the pose-only likelihood
     # (odometry at its prior mean)
     stage2 = _stage1_minima(Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None)), v0, x_cf)
@@ -841,8 +843,8 @@ def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
     found = sorted((lm_4dof(lik, np.concatenate((x1, nu0))) for x1 in stage2), key=lambda r: r[1])
     x, f, F, _ = found[0]
-    v2 = range_variances(w, noise, q1, q2, x, cfg)
-    if not np.array_equal(v2, v) and not np.allclose(v2, v):  # message covariances re-projected at the answer
+    v2 = range_variances(w, noise, q1, q2, x, cfg) if projected else v
+    if projected and not np.allclose(v2, v):  # message covariances re-projected at the answer
         lik = Likelihood4(q1, q2, d, v2, cfg, w.stamps_s, bear)
         x, f, F, _ = lm_4dof(lik, x)
         found = [(x, f, F, True)] + [(r[0], lik.evaluate(r[0])[0], r[2], r[3]) for r in found[1:]]
