@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -99,12 +100,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--passes", type=int, default=30)
     a = ap.parse_args(argv)
     base = export(a.base)
-    new, old = Child(ROOT), Child(base)
-    passes = []
-    for _ in range(a.passes):  # adjacent passes of the two trees: a pair sees the same machine
-        passes.append((new.one_pass(), old.one_pass()))
-    new.close()
-    old.close()
+    try:
+        new, old = Child(ROOT), Child(base)
+        passes = []
+        for _ in range(a.passes):  # adjacent passes of the two trees: a pair sees the same machine
+            passes.append((new.one_pass(), old.one_pass()))
+        new.close()
+        old.close()
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
     print(f"solve_window, this tree vs {a.base}, {a.passes} pairs of adjacent passes")
     print("| case | windows | this tree (ms, median of per-window fastest) | baseline (ms) | speed-up (median of pair"
           " ratios, quartiles) | same status |")

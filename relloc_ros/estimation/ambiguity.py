@@ -71,6 +71,10 @@ TIE_NATS = 1e-4
 EXTRA_ITER = 100
 #: Relative tolerance on the smallest eigenvalue of the certificate matrix.
 CERT_TOL = 1e-7
+#: Largest relative residual ``|S y| / (|D|_F |y|)`` of the first-order conditions a certificate accepts.
+CERT_RES_TOL = 1e-6
+#: Linearised steps along the multiplier null space before a certificate gives up.
+CERT_ITER = 12
 
 
 # ------------------------------------------------------------ observability
@@ -150,7 +154,7 @@ def stack_constraints(mats: list[np.ndarray]) -> np.ndarray:
     return np.stack([*mats, E])
 
 
-def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_iter: int = 12) -> Certificate:
+def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_iter: int = CERT_ITER) -> Certificate:
     """Lagrangian certificate that the feasible ``y`` minimises ``y^T D y`` under the constraints ``mats``.
 
     The homogenising constraint ``y_last^2 = 1`` is added here; see :func:`certify`.
@@ -158,7 +162,7 @@ def dual_certificate(D: np.ndarray, y: np.ndarray, mats: list[np.ndarray], max_i
     return certify(D, y, stack_constraints(mats), max_iter)
 
 
-def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) -> Certificate:
+def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = CERT_ITER) -> Certificate:
     """:func:`dual_certificate` on prestacked constraints ``Cs`` (:func:`stack_constraints`; hot path).
 
     Multipliers solve ``sum lambda_k C_k y = D y`` (least squares); with redundant
@@ -173,7 +177,8 @@ def certify(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int = 12) ->
                                             np.ascontiguousarray(Cs, dtype=float), CERT_TOL, max_iter)
     else:
         min_rel, res = _certificate_spectrum(D, y, Cs, max_iter)
-    return Certificate("dual", bool(min_rel > -CERT_TOL and res < 1e-6), float(min_rel), float("nan"), float(res))
+    return Certificate("dual", bool(min_rel > -CERT_TOL and res < CERT_RES_TOL), float(min_rel), float("nan"),
+                       float(res))
 
 
 def _certificate_spectrum(D: np.ndarray, y: np.ndarray, Cs: np.ndarray, max_iter: int) -> tuple[float, float]:

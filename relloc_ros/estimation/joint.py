@@ -34,6 +34,8 @@ from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, project_to_so3, s
 from relloc_ros.core.types import Window, validate_window
 from relloc_ros.estimation import lifting
 from relloc_ros.estimation.ambiguity import (
+    CERT_ITER,
+    CERT_RES_TOL,
     CERT_TOL,
     Certificate,
     certify,
@@ -165,6 +167,8 @@ def linear_aoa_start(w: Window) -> tuple[np.ndarray, np.ndarray]:
 
 
 _EYE3 = np.eye(3)
+#: Most Riemannian Newton steps of a CWLS polish (:func:`_polish`).
+CWLS_POLISH_ITER = 30
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -193,7 +197,8 @@ def _curvature(R: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
     return H
 
 
-def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
+def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = CWLS_POLISH_ITER
+            ) -> tuple[np.ndarray, np.ndarray, float]:
     """Riemannian Newton (Gauss-Newton + LM fallback) on ``y(R, t)^T D y(R, t)`` over SO(3) x R^3.
 
     Over SO(3) alone for the reduced problem (``size`` 10, ``t`` eliminated).
@@ -213,7 +218,7 @@ def _polish(prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30) -> tu
 
 
 def _polish_numpy(
-    prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = 30
+    prob: _Problem, R: np.ndarray, t: np.ndarray, iters: int = CWLS_POLISH_ITER
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`_polish` in numpy (the reference, and every size without numba)."""
     y = prob.lift(R, t)
@@ -389,7 +394,7 @@ def _certified_aoa_compiled(w: Window, noise: NoiseModel, t0: float) -> Certifie
     R_m, t_m, ok, min_rel, res = certified_aoa(
         c(w.p1_m, dtype=float), c(w.p2_m, dtype=float), c(w.d_m, dtype=float), c(w.u, dtype=float),
         float(noise.kappa_m2), float(noise.mu), float(noise.d_ref_m), float(noise.eta**2), _rotation_stack(),
-        CERT_TOL, 12, 30)
+        CERT_TOL, CERT_RES_TOL, CERT_ITER, CWLS_POLISH_ITER)
     cert = Certificate("dual", bool(ok), float(min_rel), float("nan"), float(res))
     if not ok:
         return CertifiedSdr(None, cert)

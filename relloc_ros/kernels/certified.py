@@ -12,7 +12,7 @@ import numpy as np
 from relloc_ros.kernels.cache import NUMBA, kernel
 from relloc_ros.kernels.certificate import certificate_spectrum
 from relloc_ros.kernels.linalg import cholesky
-from relloc_ros.kernels.polish import polish_cwls
+from relloc_ros.kernels.polish import _lift_cwls, polish_cwls
 
 __all__ = ["certified_aoa"]
 
@@ -39,10 +39,9 @@ def _project_so3(m):  # pragma: no cover - compiled
 
 
 @kernel
-def _linear_start(p1, p2, d, u):  # pragma: no cover - compiled
-    """:func:`relloc_ros.estimation.joint.linear_aoa_start`: ``(R, t_m)``."""
+def _linear_start(p1, p2, d, u, c1, c2):  # pragma: no cover - compiled
+    """:func:`relloc_ros.estimation.joint.linear_aoa_start` (``c1``, ``c2``: the tracks' centroids): ``(R, t_m)``."""
     n = d.shape[0]
-    c1, c2 = _mean_rows(p1), _mean_rows(p2)
     wv = np.empty((n, 3))
     for i in range(n):
         for j in range(3):
@@ -121,24 +120,13 @@ def _reduced_cost(base, W, weighted):  # pragma: no cover - compiled
 
 
 @kernel
-def _lift_r(R):  # pragma: no cover - compiled
-    """``[vec R (column-major); 1]`` (10)."""
-    y = np.empty(10)
-    for j in range(3):
-        for i in range(3):
-            y[3 * j + i] = R[i, j]
-    y[9] = 1.0
-    return y
-
-
-@kernel
-def certified_aoa(p1, p2, d, u, kappa, mu, d_ref, eta2, Cs, cert_tol, cert_iter, polish_iters
+def certified_aoa(p1, p2, d, u, kappa, mu, d_ref, eta2, Cs, cert_tol, res_tol, cert_iter, polish_iters
                   ):  # pragma: no cover - compiled
     """Both certified passes of SDR-TOA-AOA from the linear AOA start: ``(R, t_m, certified, min_rel, res)``, the
     last pass's certificate (the first failing one's when a pass is not certified: ``R``, ``t_m`` then meaningless).
     """
-    R_m, t_m = _linear_start(p1, p2, d, u)
     c1, c2 = _mean_rows(p1), _mean_rows(p2)
+    R_m, t_m = _linear_start(p1, p2, d, u, c1, c2)
     q1, q2 = p1 - c1, p2 - c2
     n = d.shape[0]
     L = max(np.sqrt(np.sum(d * d) / n), np.sqrt(np.sum(q1 * q1) / n), np.sqrt(np.sum(q2 * q2) / n))
@@ -153,11 +141,12 @@ def certified_aoa(p1, p2, d, u, kappa, mu, d_ref, eta2, Cs, cert_tol, cert_iter,
             return R_m, t_m, False, -np.inf, np.inf
         t_s = (t_m + np.dot(R_m, c2) - c1) / L
         R, _, _ = polish_cwls(D, R_m, t_s, 10, polish_iters)
-        min_rel, res = certificate_spectrum(D, _lift_r(R), Cs, cert_tol, cert_iter)
-        if not (min_rel > -cert_tol and res < 1e-6):
+        y, _ = _lift_cwls(R, t_s, 10)  # [vec R; 1]
+        min_rel, res = certificate_spectrum(D, y, Cs, cert_tol, cert_iter)
+        if not (min_rel > -cert_tol and res < res_tol):
             return R_m, t_m, False, min_rel, res
         R_m = R
-        t_m = L * np.dot(G, _lift_r(R)) - np.dot(R, c2) + c1
+        t_m = L * np.dot(G, y) - np.dot(R, c2) + c1
     return R_m, t_m, True, min_rel, res
 
 
@@ -173,4 +162,4 @@ def warm_up() -> None:
     u = g / d[:, None]
     Cs = np.zeros((2, 10, 10))
     Cs[0, 0, 0], Cs[1, 9, 9] = 1.0, 1.0
-    certified_aoa(p1, p2, d, u, 0.01, 0.0, 1.0, 0.09, Cs, 1e-7, 2, 2)
+    certified_aoa(p1, p2, d, u, 0.01, 0.0, 1.0, 0.09, Cs, 1e-7, 1e-6, 2, 2)
