@@ -31,12 +31,28 @@ case "$job" in
     if [ -f relloc_ros/ros/demo.py ]; then exec python -m relloc_ros.ros.demo "$@"; fi
     exec python -m relloc_ros.experiments.demo_cli "$@" ;;
   test)
-    # the suite on both back ends: compiled kernels, then the numpy reference path
+    # the suite on both back ends: the compiled kernels and the numpy reference path
     ruff check relloc_ros test benchmarks scripts
-    echo "[run.sh] tests, compiled kernels (RELLOC_ROS_BACKEND=numba)" >&2
-    RELLOC_ROS_BACKEND=numba python -m pytest -q "$@"
-    echo "[run.sh] tests, numpy path (RELLOC_ROS_NO_NUMBA=1)" >&2
-    RELLOC_ROS_NO_NUMBA=1 exec python -m pytest -q "$@" ;;
+    if [ "$(nproc)" -lt 2 ]; then  # one usable CPU: one after the other
+      echo "[run.sh] tests, compiled kernels (RELLOC_ROS_BACKEND=numba)" >&2
+      RELLOC_ROS_BACKEND=numba python -m pytest -q "$@"
+      echo "[run.sh] tests, numpy path (RELLOC_ROS_NO_NUMBA=1)" >&2
+      RELLOC_ROS_NO_NUMBA=1 exec python -m pytest -q "$@"
+    fi
+    # two CPUs or more: both runs side by side (each is one pytest process; every DDS test claims a ROS domain
+    # of its own, test/conftest.py), each run's output printed when it ends
+    echo "[run.sh] tests on both back ends side by side: compiled kernels (RELLOC_ROS_BACKEND=numba)" \
+         "and the numpy path (RELLOC_ROS_NO_NUMBA=1)" >&2
+    logs=$(mktemp -d)
+    RELLOC_ROS_BACKEND=numba python -m pytest -q "$@" > "$logs/numba" 2>&1 & pid_numba=$!
+    RELLOC_ROS_NO_NUMBA=1 python -m pytest -q -p no:cacheprovider "$@" > "$logs/numpy" 2>&1 & pid_numpy=$!
+    trap 'kill $pid_numba $pid_numpy 2>/dev/null; rm -rf "$logs"' INT TERM
+    rc_numba=0; wait $pid_numba || rc_numba=$?
+    echo "[run.sh] tests, compiled kernels (RELLOC_ROS_BACKEND=numba): exit $rc_numba" >&2; cat "$logs/numba"
+    rc_numpy=0; wait $pid_numpy || rc_numpy=$?
+    echo "[run.sh] tests, numpy path (RELLOC_ROS_NO_NUMBA=1): exit $rc_numpy" >&2; cat "$logs/numpy"
+    rm -rf "$logs"
+    [ "$rc_numba" -eq 0 ] && [ "$rc_numpy" -eq 0 ] ;;
   bench)
     for b in benchmarks/bench_*.py; do echo "== $b"; python "$b" "$@"; done ;;
   exec)

@@ -134,12 +134,31 @@ def use_compiled() -> bool:
     return k.state == READY
 
 
+#: The kernel modules in two build groups of about equal compile time (about 5 minutes each into an empty cache
+#: on the slower 2-core machine), each after the modules it calls (certified calls polish and certificate, laplace
+#: calls lm), so two processes can fill an empty cache side by side without compiling the same kernel twice.
+BUILD_GROUPS = (("ipm", "polish", "certificate", "certified"), ("lm", "laplace", "grid", "canonical", "dof4"))
+
+
+def compile_modules(names: tuple[str, ...] | list[str]) -> None:
+    """Compile (or load from the cache) the kernels of the named modules of this package on a tiny problem.
+
+    Raises:
+        ValueError: a name that is not one of :data:`BUILD_GROUPS`' modules.
+    """
+    import importlib
+
+    known = {n for group in BUILD_GROUPS for n in group}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown kernel modules {unknown}; known: {sorted(known)}")
+    for name in names:
+        importlib.import_module(f"relloc_ros.kernels.{name}").warm_up()
+
+
 def _compile_all() -> None:
     """Compile (or load from the cache) every kernel on a tiny problem."""
-    from relloc_ros.kernels import canonical, certificate, certified, dof4, grid, ipm, laplace, lm, polish
-
-    for module in (ipm, lm, polish, certificate, certified, canonical, grid, laplace, dof4):
-        module.warm_up()
+    compile_modules([n for group in BUILD_GROUPS for n in group])
 
 
 def warm_up() -> str:

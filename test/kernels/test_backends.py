@@ -92,3 +92,30 @@ def test_warm_up_compiles_every_signature_the_pipeline_uses() -> None:
             solve_window_4dof(ground[0], NoiseModel(0.01), cfg)
     after = {k: len(v.signatures) for k, v in dispatchers.items()}
     assert after == before, {k: (before[k], after[k]) for k in after if after[k] != before[k]}
+
+
+def test_the_build_groups_hold_every_kernel_module_once_after_the_modules_it_calls() -> None:
+    """``python -m relloc_ros.kernels`` builds an empty cache one process per group: a module left out of
+    :data:`BUILD_GROUPS` would be compiled late (by the loading pass), one in two groups twice, and a module
+    before one it calls in its own group would compile the callee inside its own build."""
+    import ast
+    from pathlib import Path
+
+    from relloc_ros.kernels.backend import BUILD_GROUPS, compile_modules
+
+    kdir = Path(kernels.__file__).parent
+    with_warm_up = {p.stem for p in kdir.glob("*.py")
+                    if p.stem != "backend" and "\ndef warm_up(" in p.read_text(encoding="utf-8")}
+    listed = [n for group in BUILD_GROUPS for n in group]
+    assert sorted(listed) == sorted(with_warm_up) and len(set(listed)) == len(listed)
+    for group in BUILD_GROUPS:
+        for i, name in enumerate(group):
+            tree = ast.parse((kdir / f"{name}.py").read_text(encoding="utf-8"))
+            imports = [(node.module.rsplit(".", 1)[-1], alias.name) for node in ast.walk(tree)
+                       if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("relloc_ros.kernels.")
+                       for alias in node.names]
+            assert not {m for m, _ in imports} & set(group[i + 1:]), name  # a callee is built before its caller
+            across = {(m, f) for m, f in imports if m in with_warm_up and m not in group}
+            assert across <= {("lm", "tiny_problem")}, (name, across)  # the warm-ups' test data, not a kernel
+    with pytest.raises(ValueError, match="unknown kernel modules"):
+        compile_modules(["lm", "nope"])
