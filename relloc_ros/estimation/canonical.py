@@ -28,7 +28,7 @@ from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
 from relloc_ros.kernels.canonical import bend_second_order, exact_map
 
-__all__ = ["Frames", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
+__all__ = ["Frames", "GH_RULE", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
            "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
 
 #: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
@@ -148,7 +148,8 @@ def _gauss_hermite_3d(k: int = GH_NODES) -> tuple[np.ndarray, np.ndarray]:
     return g, wg
 
 
-_GH = _gauss_hermite_3d()
+#: The tensor Gauss-Hermite rule (nodes, weights) of :func:`ros_cov_back_exact`.
+GH_RULE = _gauss_hermite_3d()
 
 
 def _sqrt_psd(c: np.ndarray) -> np.ndarray:
@@ -204,13 +205,13 @@ def ros_cov_back_exact(cov_c: np.ndarray, pose_c: Pose, f: Frames) -> np.ndarray
     if kernels.use_compiled():  # the compiled twin, kernels.canonical.exact_map
         cc = np.ascontiguousarray
         R = pose_back(pose_c, f).R
-        return exact_map(cc(cov_c, dtype=float), cc(f.A1), cc(R), cc(f.m2_m), _GH[0], _GH[1])
+        return exact_map(cc(cov_c, dtype=float), cc(f.A1), cc(R), cc(f.m2_m), GH_RULE[0], GH_RULE[1])
     c = 0.5 * (cov_c + cov_c.T)
     C_tt, C_tr, C_rr = c[:3, :3], c[:3, 3:], c[3:, 3:]
     K = _regression(c)
     rest = C_tt - K @ C_tr.T  # translation covariance given the rotation (canonical axes)
     v = _lever_of(K)
-    z, wts = _GH
+    z, wts = GH_RULE
     th_c = z @ _sqrt_psd(C_rr).T  # (k^3, 3) canonical rotation errors
     th = th_c @ f.A1  # the same errors about the original axes (A1^T dtheta_c, as rows)
     b = _map_lever(v, pose_back(pose_c, f).R, f)

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from relloc_ros import kernels
 from relloc_ros.core.crlb import Crlb, left_jacobian
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
@@ -70,6 +71,7 @@ from relloc_ros.estimation.ambiguity import (
     search_candidates,
 )
 from relloc_ros.estimation.canonical import (
+    GH_RULE,
     Frames,
     frames_of,
     left_cov_back,
@@ -100,6 +102,7 @@ from relloc_ros.estimation.robust import (
     remove_outliers,
 )
 from relloc_ros.estimation.sdr import METHODS, Estimate, estimate
+from relloc_ros.kernels.publish import published_crlb
 from relloc_ros.solvers.lm import Refined, refine_batch
 
 __all__ = ["WindowResult", "solve_window", "ros_covariance", "PIPELINE_METHODS", "BEARING_METHODS", "UNINFORMATIVE_VAR"]
@@ -248,8 +251,9 @@ UT_GATE = 1.1
 
 
 def _bend_t(lin: np.ndarray, add_tt: np.ndarray) -> float:
-    """:func:`_bend` of ``lin`` plus ``add_tt`` (PSD) in its translation block, ``1 + max eig(add_tt (lin^-1)_tt)``;
-    or its upper bound ``1 + tr(add_tt (lin^-1)_tt)`` when that is already within :data:`UT_GATE` (no eigen-solve)."""
+    """:func:`_bend` of ``lin`` plus ``add_tt`` (PSD) in its translation block, ``1 + max eig(add_tt (lin^-1)_tt)``
+    (the eigenvalues of ``L^T add_tt L``, ``L L^T = (lin^-1)_tt``); or its upper bound ``1 + tr(add_tt (lin^-1)_tt)``
+    when that is already within :data:`UT_GATE` (no eigen-solve) or ``(lin^-1)_tt`` is not positive definite."""
     try:
         T = np.linalg.inv(lin)[:3, :3]
     except np.linalg.LinAlgError:
@@ -257,7 +261,12 @@ def _bend_t(lin: np.ndarray, add_tt: np.ndarray) -> float:
     bound = float(np.sum(add_tt * T))  # tr(add_tt T) >= its largest eigenvalue (both PSD)
     if bound <= UT_GATE - 1.0:
         return 1.0 + bound
-    return 1.0 + float(np.max(np.linalg.eigvals(add_tt @ T).real))
+    try:
+        L = np.linalg.cholesky(0.5 * (T + T.T))
+    except np.linalg.LinAlgError:
+        return 1.0 + bound
+    M = L.T @ add_tt @ L
+    return 1.0 + float(np.linalg.eigvalsh(0.5 * (M + M.T))[-1])
 
 
 def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
@@ -267,6 +276,39 @@ def _bend(lin: np.ndarray, ut: np.ndarray) -> float:
     except np.linalg.LinAlgError:
         return float("inf")
     return float(np.linalg.eigvalsh(Li @ ut @ Li.T)[-1])
+
+
+def _published(c_ok: np.ndarray, lin: np.ndarray, canonical_pose: Pose, pose: Pose,
+               frames: Frames) -> tuple[np.ndarray, float]:
+    """The published covariance of an ``ok`` window (ROS order, original frames) and the exact map's bend.
+
+    ``c_ok``: the canonical covariance (ROS order), ``lin``: its linear map to the original frames at ``pose``.
+    Through the exact map (:func:`relloc_ros.estimation.canonical.ros_cov_back_exact`) when a far origin bends it
+    beyond :data:`UT_GATE`; its second-order part (:func:`relloc_ros.estimation.canonical.lever_bend_second_order`)
+    decides first, without the Gauss-Hermite map, where it is negligible.
+    """
+    if _bend_t(lin, lever_bend_second_order(c_ok, pose.R, frames)) <= UT_GATE:
+        return lin, 1.0
+    ut = ros_cov_back_exact(c_ok, canonical_pose, frames)
+    bend = _bend(lin, ut)
+    return (lin if bend <= UT_GATE else ut), bend
+
+
+def _published_crlb(canonical_pose: Pose, fisher_left_c: np.ndarray, cov_left_c: np.ndarray,
+                    frames: Frames) -> tuple[Pose, Crlb, np.ndarray, float]:
+    """The pose, bound and published covariance (:func:`_published`) in the original frames of an ``ok`` window
+    whose covariance is the CRLB (canonical left covariance ``cov_left_c``); in one compiled call
+    (:func:`relloc_ros.kernels.publish.published_crlb`) when the kernels are on."""
+    if kernels.use_compiled():
+        cc = np.ascontiguousarray
+        R, t, _, F, cond, cov, cov_left, cov_ros, bend = published_crlb(
+            cc(canonical_pose.R, dtype=float), cc(canonical_pose.t_m, dtype=float), cc(fisher_left_c, dtype=float),
+            cc(frames.A1), cc(frames.m1_m), cc(frames.A2), cc(frames.m2_m), GH_RULE[0], GH_RULE[1], UT_GATE)
+        return Pose(R, t), Crlb(F, cov, cov_left, 6, float(cond)), cov_ros, float(bend)
+    pose = pose_back(canonical_pose, frames)
+    bound = _bound_back(pose, fisher_left_c, cov_left_c, 6, frames)
+    cov, bend = _published(_ros_order(cov_left_c), ros_covariance(bound), canonical_pose, pose, frames)
+    return pose, bound, cov, bend
 
 
 def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
@@ -514,22 +556,18 @@ def _finish(method: str, pose: Pose, fisher_left: np.ndarray, e: Estimate, cert:
     elif fit is not None and fit.range_outliers + fit.bearing_outliers:
         message = _outlier_note(fit) + (f"; {message}" if message else "")
     if frames is not None:  # back to the window's original frames
-        pose = pose_back(canonical_pose, frames)
-        rank_c = 6 if obs.observable else _bound_from_fisher(canonical_pose, fisher_left, False).rank
-        bound = _bound_back(pose, fisher_left, cov_left_c, rank_c, frames)
-        if status == "ok":  # the published covariance: through the exact map when a far origin bends it
-            c_ok = _ros_order(cov_left_c) if cov is None else cov  # ok: observable, so the bound is finite
-            lin = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
-            if _bend_t(lin, lever_bend_second_order(c_ok, pose.R, frames)) <= UT_GATE:  # its second order: negligible
-                ut, bend = lin, 1.0
-            else:
-                ut = ros_cov_back_exact(c_ok, canonical_pose, frames)
-                bend = _bend(lin, ut)
-            cov = lin if bend <= UT_GATE else ut
-            if bend > UT_GATE:
-                inflation = max(inflation, bend)
+        if status == "ok" and cov is None:  # the CRLB (ok: observable, so the bound is finite)
+            pose, bound, cov, bend = _published_crlb(canonical_pose, fisher_left, cov_left_c, frames)
         else:
-            cov = ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)
+            pose = pose_back(canonical_pose, frames)
+            rank_c = 6 if obs.observable else _bound_from_fisher(canonical_pose, fisher_left, False).rank
+            bound = _bound_back(pose, fisher_left, cov_left_c, rank_c, frames)
+            if status == "ok":  # the profile-likelihood covariance
+                cov, bend = _published(cov, ros_cov_back(cov, pose.R, frames), canonical_pose, pose, frames)
+            else:
+                cov, bend = (ros_covariance(bound) if cov is None else ros_cov_back(cov, pose.R, frames)), 1.0
+        if status == "ok" and bend > UT_GATE:  # the exact map's covariance is published
+            inflation = max(inflation, bend)
         candidates = tuple(pose_back(c, frames) for c in candidates)
         e = _estimate_back(e, frames)
     ratio = laplace.ratio if laplace is not None else float("nan")

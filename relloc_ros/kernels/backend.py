@@ -137,7 +137,8 @@ def use_compiled() -> bool:
 #: The kernel modules in two build groups of about equal compile time (about 5 minutes each into an empty cache
 #: on the slower 2-core machine), each after the modules it calls (certified calls polish and certificate, laplace
 #: calls lm), so two processes can fill an empty cache side by side without compiling the same kernel twice.
-BUILD_GROUPS = (("ipm", "polish", "certificate", "certified"), ("lm", "laplace", "grid", "canonical", "dof4"))
+BUILD_GROUPS = (("ipm", "polish", "certificate", "certified", "dof4"),
+                ("lm", "laplace", "grid", "canonical", "publish"))
 
 
 def compile_modules(names: tuple[str, ...] | list[str]) -> None:

@@ -75,7 +75,7 @@ def test_warm_up_compiles_every_signature_the_pipeline_uses() -> None:
     from relloc_ros.sim.ground import GroundConfig, feed, ground_run
 
     mods = [importlib.import_module(f"relloc_ros.kernels.{m}") for m in ("ipm", "lm", "linalg", "polish", "grid",
-                                                                         "laplace", "dof4")]
+                                                                         "laplace", "dof4", "publish")]
     dispatchers = {f"{m.__name__}.{k}": v for m in mods for k, v in vars(m).items() if hasattr(v, "signatures")}
     before = {k: len(v.signatures) for k, v in dispatchers.items()}
     noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)

@@ -292,3 +292,36 @@ def test_compiled_exact_map_and_gate_equal_numpy() -> None:
         assert np.allclose(ut_c, ut_n, rtol=1e-9, atol=1e-12 * np.max(np.abs(ut_n)))
         assert np.allclose(q_c, q_n, rtol=1e-9, atol=1e-12 * max(np.max(np.abs(q_n)), 1e-300))
         assert np.max(np.abs(q_n)) > 0  # a lever arm: the gate has something to compare
+
+
+def test_compiled_published_crlb_equals_numpy() -> None:
+    """pipeline._published_crlb through kernels.publish.published_crlb: pose, bound (both parametrisations, its
+    condition) and the published covariance with its bend, on far swarm pairs (the exact map bends: both sides of
+    the gate) and near windows."""
+    from relloc_ros.estimation import canonical, pipeline
+    from relloc_ros.swarm import make_swarm, simulate_swarm
+
+    noise = NoiseModel.from_db(-20, eta=0.3)
+    sw = make_swarm(10, seed=7)
+    m = simulate_swarm(sw, noise, np.random.default_rng(8), 0, 30)
+    windows = [m.window(*e, 0, 25) for e in sw.edges[:12]]
+    windows += [simulate(make_scenario(name, n_samples=25), noise, np.random.default_rng(3)) for name in ("s2", "s3")]
+    bends = []
+    for w in windows:
+        f = canonical.frames_of(w)
+        with kernels.use_backend("numpy"):
+            r = pipeline.solve_window("sdr_toa_aoa", canonical.to_canonical(w, f), noise)
+        lik = Likelihood(canonical.to_canonical(w, f), noise, True)
+        _, _, F_c = lik.evaluate(r.pose.R, r.pose.t_m)
+        cov_left_c = np.linalg.inv(F_c)
+        with kernels.use_backend("numba"):
+            pc, bc, cc, kc = pipeline._published_crlb(r.pose, F_c, cov_left_c, f)
+        with kernels.use_backend("numpy"):
+            pn, bn, cn, kn = pipeline._published_crlb(r.pose, F_c, cov_left_c, f)
+        assert np.allclose(pc.R, pn.R, atol=1e-12) and np.allclose(pc.t_m, pn.t_m, rtol=1e-12, atol=1e-9)
+        for a, b in ((bc.fisher, bn.fisher), (bc.cov, bn.cov), (bc.cov_left, bn.cov_left), (cc, cn)):
+            assert np.allclose(a, b, rtol=1e-8, atol=1e-10 * np.max(np.abs(b)))
+        assert bc.rank == bn.rank == 6 and abs(bc.cond - bn.cond) <= 1e-6 * bn.cond
+        assert abs(kc - kn) <= 1e-8 * kn
+        bends.append(kn)
+    assert min(bends) == 1.0 and max(bends) > pipeline.UT_GATE  # the gate's both sides were compared
