@@ -26,13 +26,11 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.so3 import exp_left_batch, hat
 from relloc_ros.core.types import Pose, Window, rigidly_moved
-from relloc_ros.kernels.canonical import bend_second_order, exact_map
+from relloc_ros.kernels.canonical import STRAIGHT_REL, bend_second_order, exact_map, track_axes
 
 __all__ = ["Frames", "GH_RULE", "frames_of", "to_canonical", "pose_back", "ros_cov_back", "ros_cov_back_exact",
            "rotation_lever_m", "left_cov_back", "left_fisher_back", "lever_bend_second_order"]
 
-#: A track whose largest distance from its chord is below this fraction of its extent counts as straight.
-STRAIGHT_REL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -74,10 +72,12 @@ def _axes(x: np.ndarray) -> np.ndarray:
 
 
 def frames_of(w: Window) -> Frames:
-    """The canonical frames of a (validated) window."""
+    """The canonical frames of a (validated) window (the axes through the compiled twin
+    :func:`relloc_ros.kernels.canonical.track_axes` when the kernels are on)."""
     p1, p2 = np.asarray(w.p1_m, float), np.asarray(w.p2_m, float)
     m1, m2 = p1.sum(axis=0) / p1.shape[0], p2.sum(axis=0) / p2.shape[0]
-    return Frames(m1, _axes(p1 - m1), m2, _axes(p2 - m2))
+    axes = track_axes if kernels.use_compiled() else _axes
+    return Frames(m1, axes(np.ascontiguousarray(p1 - m1)), m2, axes(np.ascontiguousarray(p2 - m2)))
 
 
 def to_canonical(w: Window, f: Frames) -> Window:

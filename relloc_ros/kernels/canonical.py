@@ -9,7 +9,51 @@ import numpy as np
 from relloc_ros.kernels.cache import NUMBA, kernel
 from relloc_ros.kernels.linalg import _exp_left
 
-__all__ = ["exact_map", "bend_second_order"]
+__all__ = ["exact_map", "bend_second_order", "track_axes"]
+
+#: A track whose largest distance from its chord is below this fraction of its extent counts as straight (the
+#: canonical axes of both back ends: :mod:`relloc_ros.estimation.canonical` takes it from here).
+STRAIGHT_REL = 1e-9
+
+
+@kernel
+def track_axes(x):  # pragma: no cover - compiled
+    """:func:`relloc_ros.estimation.canonical._axes`: rows e1, e2, e3 of the canonical axes of the centred track
+    ``x`` (N, 3)."""
+    n_pts = x.shape[0]
+    radius = np.empty(n_pts)
+    for i in range(n_pts):
+        radius[i] = np.sqrt(x[i, 0] * x[i, 0] + x[i, 1] * x[i, 1] + x[i, 2] * x[i, 2])
+    extent = radius.max() if n_pts > 0 else 0.0
+    chord = x[n_pts - 1] - x[0] if n_pts > 0 else np.zeros(3)
+    n = np.sqrt(chord[0] * chord[0] + chord[1] * chord[1] + chord[2] * chord[2])
+    if extent == 0.0 or n <= STRAIGHT_REL * extent:
+        far = x[int(np.argmax(radius))].copy() if extent > 0 else np.array([1.0, 0.0, 0.0])
+        chord = far
+        n = np.sqrt(far[0] * far[0] + far[1] * far[1] + far[2] * far[2])
+    e1 = chord / n
+    best = -1.0
+    off = np.empty(3)
+    for i in range(n_pts):
+        a = x[i, 0] * e1[0] + x[i, 1] * e1[1] + x[i, 2] * e1[2]
+        o0, o1, o2 = x[i, 0] - a * e1[0], x[i, 1] - a * e1[1], x[i, 2] - a * e1[2]
+        dist = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        if dist > best:
+            best = dist
+            off[0], off[1], off[2] = o0, o1, o2
+    if best > STRAIGHT_REL * max(extent, 1.0):
+        e2 = off / best
+    else:
+        axis = np.zeros(3)
+        axis[int(np.argmin(np.abs(e1)))] = 1.0
+        e2 = axis - (axis[0] * e1[0] + axis[1] * e1[1] + axis[2] * e1[2]) * e1
+        e2 /= np.sqrt(e2[0] * e2[0] + e2[1] * e2[1] + e2[2] * e2[2])
+    out = np.empty((3, 3))
+    out[0], out[1] = e1, e2
+    out[2, 0] = e1[1] * e2[2] - e1[2] * e2[1]
+    out[2, 1] = e1[2] * e2[0] - e1[0] * e2[2]
+    out[2, 2] = e1[0] * e2[1] - e1[1] * e2[0]
+    return out
 
 
 @kernel
@@ -111,3 +155,4 @@ def warm_up() -> None:
     z, wts = np.zeros((1, 3)), np.ones(1)
     exact_map(c, np.eye(3), np.eye(3), np.ones(3), z, wts)
     bend_second_order(c, np.eye(3), np.eye(3), np.ones(3))
+    track_axes(np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.0], [2.0, 0.0, 0.1]]))

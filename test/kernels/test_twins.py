@@ -325,3 +325,22 @@ def test_compiled_published_crlb_equals_numpy() -> None:
         assert abs(kc - kn) <= 1e-8 * kn
         bends.append(kn)
     assert min(bends) == 1.0 and max(bends) > pipeline.UT_GATE  # the gate's both sides were compared
+
+
+def test_compiled_track_axes_equal_numpy() -> None:
+    """canonical._axes through kernels.canonical.track_axes: curved, closed (no chord), straight and stationary
+    tracks, each a proper rotation's rows."""
+    from relloc_ros.estimation import canonical
+    from relloc_ros.kernels.canonical import track_axes
+
+    rng = np.random.default_rng(4)
+    s = np.linspace(0.0, 1.0, 25)[:, None]
+    curved = rng.normal(size=(25, 3)).cumsum(axis=0)
+    closed = np.concatenate([np.cos(2 * np.pi * s), np.sin(2 * np.pi * s), 0.1 * s], axis=1)
+    closed[-1] = closed[0]
+    straight = s * np.array([[1.0, 2.0, -0.5]])
+    for x in (curved, closed, straight, np.zeros((5, 3)), 1e6 + curved):
+        xc = np.ascontiguousarray(x - x.mean(axis=0))
+        a_c, a_n = track_axes(xc), canonical._axes(xc)
+        assert np.allclose(a_c, a_n, atol=1e-12)
+        assert np.allclose(a_c @ a_c.T, np.eye(3), atol=1e-12) and np.linalg.det(a_c) > 0
