@@ -13,6 +13,7 @@ from relloc_ros.core.errors import RellocError
 
 __all__ = [
     "GeometryError",
+    "log_of_rotation",
     "rot_z",
     "yaw_of",
     "matrix_xyzw",
@@ -117,6 +118,11 @@ def so3_log(r: np.ndarray) -> np.ndarray:
     a = _as_mat3(r, "r")
     if not is_so3(a, atol=1e-5):
         raise GeometryError("r is not a rotation matrix (R^T R != I or det != +1)")
+    return log_of_rotation(a)
+
+
+def log_of_rotation(a: np.ndarray) -> np.ndarray:
+    """:func:`so3_log` of a float (3, 3) array known to be a rotation (a solver's output): no validation."""
     w = 0.5 * np.array([a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1]])
     sin = float(np.sqrt(w @ w))
     cos = 0.5 * (a[0, 0] + a[1, 1] + a[2, 2] - 1.0)

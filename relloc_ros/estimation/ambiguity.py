@@ -94,8 +94,8 @@ class Observability:
 
 def observability(fisher_left: np.ndarray, length_m: float) -> Observability:
     """Rank / condition of ``T F T`` with ``T = diag(1, 1, 1, L, L, L)``."""
-    T = np.diag([1.0, 1.0, 1.0, length_m, length_m, length_m])
-    ev = np.linalg.eigvalsh(T @ fisher_left @ T)
+    s = np.array([1.0, 1.0, 1.0, length_m, length_m, length_m])
+    ev = np.linalg.eigvalsh(fisher_left * (s[:, None] * s[None, :]))
     if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
         return Observability(0, float("inf"), length_m)
     rank = int(np.sum(ev > 1e-12 * ev[-1]))

@@ -30,7 +30,7 @@ import numpy as np
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import BEARING_STD_LIMIT_RAD
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, project_to_so3, so3_log
+from relloc_ros.core.so3 import exp_left, hat_batch, hat_rows, log_of_rotation, project_to_so3, so3_log
 from relloc_ros.core.types import Window, validate_window
 from relloc_ros.estimation import lifting
 from relloc_ros.estimation.ambiguity import (
@@ -398,5 +398,5 @@ def _certified_aoa_compiled(w: Window, noise: NoiseModel, t0: float) -> Certifie
     cert = Certificate("dual", bool(ok), float(min_rel), float("nan"), float(res))
     if not ok:
         return CertifiedSdr(None, cert)
-    e = Estimate("sdr_toa_aoa", R_m, t_m, so3_log(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
+    e = Estimate("sdr_toa_aoa", R_m, t_m, log_of_rotation(R_m), "certified", 0.0, time.perf_counter() - t0, 0.0, 0)
     return CertifiedSdr(e, cert)

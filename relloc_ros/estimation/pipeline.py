@@ -59,7 +59,7 @@ from relloc_ros import kernels
 from relloc_ros.core.crlb import Crlb, left_jacobian
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import so3_log
+from relloc_ros.core.so3 import log_of_rotation, so3_log
 from relloc_ros.core.types import Pose, Window, validate_window
 from relloc_ros.estimation.ambiguity import (
     AMBIGUITY_NATS,
@@ -314,7 +314,7 @@ def _published_crlb(canonical_pose: Pose, fisher_left_c: np.ndarray, cov_left_c:
 def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
     """The convex estimate in the original frames."""
     p = pose_back(Pose(e.R, e.t_m), frames)
-    return dataclasses.replace(e, R=p.R, t_m=p.t_m, phi_rad=so3_log(p.R))
+    return dataclasses.replace(e, R=p.R, t_m=p.t_m, phi_rad=log_of_rotation(p.R))
 
 
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
