@@ -399,7 +399,7 @@ FLOOR_ITER = 40
 def _to_rounding_floor(lik: Likelihood, best: Refined) -> Refined:
     """``best`` refined to :data:`FLOOR_TOL`, so the published pose does not depend on where the search stopped."""
     slack = FLOOR_SLACK * max(1.0, abs(best.nll))
-    r = refine_batch(lik, [best.pose], FLOOR_ITER, FLOOR_TOL, slack)[0]
+    r = refine_batch(lik, [best.pose], FLOOR_ITER, FLOOR_TOL, slack, on_so3=True)[0]
     if not (np.isfinite(r.nll) and r.nll <= best.nll + 1e-9):  # the NLLs of the two back ends differ in rounding
         return best
     return Refined(r.R, r.t_m, r.nll, best.iterations + r.iterations, best.converged or r.converged, r.decrement,

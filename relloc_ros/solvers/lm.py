@@ -275,7 +275,7 @@ def _refine_batch_compiled(lik: Likelihood, Rs: np.ndarray, ts: np.ndarray, max_
             for i in range(R.shape[0])]
 
 def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER,
-                 tol: float = DECREMENT_TOL, slack: float = 0.0) -> list[Refined]:
+                 tol: float = DECREMENT_TOL, slack: float = 0.0, on_so3: bool = False) -> list[Refined]:
     """Levenberg-Marquardt (Fisher scoring) on the exact NLL from several starts at once.
 
     The iteration is :func:`levenberg_marquardt` with :class:`LmRule` defaults on the left
@@ -289,8 +289,13 @@ def refine_batch(lik: Likelihood, starts: list[Pose], max_iter: int = MAX_ITER,
     it, and the ambiguity threshold was calibrated with this one (steps about UAV 2's centroid
     with Nielsen's damping converge faster but slide past shallow minima 0.2-2 nats from the
     best on s2 TOA-only, turning ambiguous windows into confident wrong ones, NEES ~400).
+
+    Starts off SO(3) (beyond 1e-12) are projected onto it first; ``on_so3=True`` skips that test for starts that
+    are this function's own outputs (rotations to rounding, which the test passes through unchanged).
     """
-    Rs = to_so3_batch(np.stack([np.asarray(p.R, float) for p in starts]))
+    Rs = np.stack([np.asarray(p.R, float) for p in starts])
+    if not on_so3:
+        Rs = to_so3_batch(Rs)
     ts = np.stack([np.array(p.t_m, float) for p in starts])
     if kernels.use_compiled():
         return _refine_batch_compiled(lik, Rs, ts, max_iter, tol, slack)
