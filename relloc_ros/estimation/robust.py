@@ -51,10 +51,12 @@ import numpy as np
 from scipy.special import log_ndtr
 from scipy.stats import chi2
 
+from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
 from relloc_ros.core.types import Pose, Window
-from relloc_ros.solvers.lm import refine_batch
+from relloc_ros.kernels.lm import residual_sums
+from relloc_ros.solvers.lm import kernel_inputs, refine_batch
 
 __all__ = [
     "CONSISTENCY_P",
@@ -135,13 +137,16 @@ def _logsf(z2: np.ndarray, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray
 
 
 def consistency(lik: Likelihood, pose: Pose, p: float = CONSISTENCY_P) -> Consistency:
-    """The chi-square test at probability ``p`` of ``lik``'s window at ``pose`` (bearings of weight 0 do not count)."""
+    """The chi-square test at probability ``p`` of ``lik``'s window at ``pose`` (bearings of weight 0 do not count;
+    the sums through the compiled twin :func:`relloc_ros.kernels.lm.residual_sums` when the kernels are on)."""
+    dof = lik.d.shape[0] - 6 + (2 * int(np.count_nonzero(lik.bw)) if lik.with_bearings else 0)
+    if kernels.use_compiled():
+        c = np.ascontiguousarray
+        sz, sq = residual_sums(c(pose.R, dtype=float), c(pose.t_m, dtype=float), *kernel_inputs(lik),
+                               bool(lik.with_bearings))
+        return Consistency(float(sz + sq), dof, _threshold(dof, p))
     z2, q = lik.residuals(pose.R, pose.t_m)
-    total, dof = float(np.sum(z2)), z2.size - 6
-    if q is not None:
-        nb = int(np.count_nonzero(lik.bw))
-        total += float(np.sum(q))
-        dof += 2 * nb
+    total = float(np.sum(z2)) + (float(np.sum(q)) if q is not None else 0.0)
     return Consistency(total, dof, _threshold(dof, p))
 
 

@@ -8,6 +8,7 @@
   search refines 17 starts for up to 25 iterations; vectorised numpy spends that time in call overhead.
 * :func:`evaluate_full`: the NLL, gradient and Fisher information of
   :class:`relloc_ros.core.likelihood.Likelihood` (ranges and bearings); :func:`_evaluate` the TOA-only one.
+* :func:`residual_sums`: the sums of its squared normalised residuals (the residual chi-square test).
 
 Inputs are the structured tuples of :mod:`relloc_ros.kernels.inputs`. Every twin agrees with its numpy
 reference to rounding-level tolerances, not bit for bit (loops sum in another order than BLAS, and that order
@@ -28,6 +29,7 @@ __all__ = [
     "lm_toa_batch",
     "lm_batch",
     "evaluate_full",
+    "residual_sums",
     "warm_up",
 ]
 
@@ -195,6 +197,34 @@ def lm_batch(Rs, ts, smp, nz, bearings, full, stop):  # pragma: no cover - compi
         R_out[s], t_out[s], f_out[s], dec_out[s], acc_out[s], F_out[s] = R, t, f, dec, accepted, F
     return R_out, t_out, f_out, dec_out, acc_out, F_out
 
+@kernel
+def residual_sums(R, t, smp, nz, bearings):  # pragma: no cover - compiled
+    """Sums of :meth:`relloc_ros.core.likelihood.Likelihood.residuals` at ``(R, t)``: the ranges'
+    ``(d - r)^2 / v(r)`` and (``bearings``) the weighted bearings' ``angle(u0, R u)^2 / (eta2 v(r))``."""
+    p1, p2, d, u, bw = smp.p1, smp.p2, smp.d, smp.u, smp.bw
+    kappa, mu, d_ref = nz.kappa_m2, nz.mu, nz.d_ref_m
+    sz, sq = 0.0, 0.0
+    for i in range(d.shape[0]):
+        x, y, z = p2[i, 0], p2[i, 1], p2[i, 2]
+        g0 = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0] - p1[i, 0]
+        g1 = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1] - p1[i, 1]
+        g2 = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2] - p1[i, 2]
+        r = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        v = kappa * (r / d_ref) ** mu if mu != 0.0 else kappa
+        e = d[i] - r
+        sz += e * e / v
+        if bearings and bw[i] > 0:
+            a, b, c = u[i, 0], u[i, 1], u[i, 2]
+            q0 = R[0, 0] * a + R[0, 1] * b + R[0, 2] * c
+            q1 = R[1, 0] * a + R[1, 1] * b + R[1, 2] * c
+            q2 = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
+            h0, h1, h2 = g0 / r, g1 / r, g2 / r
+            c0, c1, c2 = h1 * q2 - h2 * q1, h2 * q0 - h0 * q2, h0 * q1 - h1 * q0
+            ang = np.arctan2(np.sqrt(c0 * c0 + c1 * c1 + c2 * c2), h0 * q0 + h1 * q1 + h2 * q2)
+            sq += ang * ang / (nz.eta2 * v)
+    return sz, sq
+
+
 def lm_toa_batch(Rs: np.ndarray, ts: np.ndarray, smp: RangeSamples, nz: NoiseParams, stop: LmStop
                  ) -> tuple[np.ndarray, ...]:
     """:func:`lm_batch` on the TOA-only NLL."""
@@ -210,6 +240,8 @@ def warm_up() -> None:
     u = np.tile([[0.0, 0.0, 1.0]], (4, 1))
     lm_batch(Rs, ts, samples(p, p, d, u, np.ones(4)), noise_params(0.01, 0.0, 1.0, 0.09), True, True,
              lm_stop(2, 1e-6))  # with bearings
+    residual_sums(Rs[0], ts[0], samples(p, p, d), noise_params(0.01, 0.0, 1.0), False)
+    residual_sums(Rs[0], ts[0], samples(p, p, d, u, np.ones(4)), noise_params(0.01, 0.0, 1.0, 0.09), True)
 
 
 def tiny_problem() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

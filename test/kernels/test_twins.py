@@ -344,3 +344,24 @@ def test_compiled_track_axes_equal_numpy() -> None:
         a_c, a_n = track_axes(xc), canonical._axes(xc)
         assert np.allclose(a_c, a_n, atol=1e-12)
         assert np.allclose(a_c @ a_c.T, np.eye(3), atol=1e-12) and np.linalg.det(a_c) > 0
+
+
+@pytest.mark.parametrize(("name", "with_bearings"), [("s2", True), ("s3", False), ("s4", True)])
+def test_compiled_residual_sums_equal_numpy(name: str, with_bearings: bool) -> None:
+    """robust.consistency through kernels.lm.residual_sums: the chi-square and its dof at the truth and off it,
+    with some bearings at weight 0 (left out of both)."""
+    from relloc_ros.estimation.robust import consistency
+
+    noise = NoiseModel.from_db(-20, mu=2.0, d_ref_m=30.0, eta=0.3)
+    sc = make_scenario(name, n_samples=25)
+    w = simulate(sc, noise, np.random.default_rng(6))
+    lik = Likelihood(w, noise, with_bearings)
+    if with_bearings:
+        lik.bw = lik.bw * (np.arange(lik.d.shape[0]) % 4 != 0)
+    for pose in (sc.pose, Pose(exp_left(np.array([0.05, -0.02, 0.03])) @ sc.pose.R, sc.pose.t_m + 0.4)):
+        with kernels.use_backend("numba"):
+            a = consistency(lik, pose)
+        with kernels.use_backend("numpy"):
+            b = consistency(lik, pose)
+        assert a.dof == b.dof and a.threshold == b.threshold
+        assert abs(a.chi2 - b.chi2) <= 1e-10 * b.chi2
