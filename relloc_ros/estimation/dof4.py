@@ -570,7 +570,9 @@ def _profile_minima(fp: np.ndarray) -> np.ndarray:
     NLLs): the closed form, every start whose NLL is no larger than both circular neighbours' (one per basin of the yaw
     profile; a start in a basin's slope would descend into the same minimum) and the ``PROFILE_BEST`` lowest
     (flat profiles of short windows hide basins between the grid points)."""
-    loc = (fp <= np.roll(fp, 1)) & (fp <= np.roll(fp, -1))
+    prev, nxt = np.empty_like(fp), np.empty_like(fp)  # circular neighbours (np.roll's result, fewer calls)
+    prev[1:], prev[0], nxt[:-1], nxt[-1] = fp[:-1], fp[-1], fp[1:], fp[0]
+    loc = (fp <= prev) & (fp <= nxt)
     loc[np.argsort(fp, kind="stable")[:PROFILE_BEST]] = True
     return np.concatenate(([0], 1 + np.flatnonzero(loc)))
 
@@ -659,11 +661,11 @@ def _distinct_minima(X: np.ndarray, f: np.ndarray, F: np.ndarray) -> list[int]:
     """Indices of the distinct minima among refined starts, best first (Mahalanobis with ``F``)."""
     E = X[:, None, :] - X[None, :, :]
     E[..., 0] = (E[..., 0] + np.pi) % (2 * np.pi) - np.pi
-    far = np.einsum("ijk,kl,ijl->ij", E, F, E) > 9.0 * F.shape[0]
+    far = (np.sum((E @ F) * E, axis=-1) > 9.0 * F.shape[0]).tolist()
     keep: list[int] = []
-    for i in np.argsort(f, kind="stable"):
-        if not keep or far[i, keep].all():
-            keep.append(int(i))
+    for i in np.argsort(f, kind="stable").tolist():
+        if all(far[i][k] for k in keep):
+            keep.append(i)
     return keep
 
 
@@ -674,8 +676,10 @@ def _distinct(a: np.ndarray, b: np.ndarray, F: np.ndarray) -> bool:
 
 
 def _observability4(F: np.ndarray, L_m: float) -> Observability:
-    T = np.diag([L_m] + [1.0] * (F.shape[0] - 1))
-    ev = np.linalg.eigvalsh(T @ F @ T)
+    M = np.array(F, dtype=float)  # T F T with T = diag(L_m, 1, ...): yaw length-scaled
+    M[0, :] *= L_m
+    M[:, 0] *= L_m
+    ev = np.linalg.eigvalsh(M)
     if not np.all(np.isfinite(ev)) or ev[-1] <= 0:
         return Observability(0, float("inf"), L_m)
     rank = int(np.sum(ev > 1e-12 * ev[-1]))
@@ -686,9 +690,8 @@ def _observability4(F: np.ndarray, L_m: float) -> Observability:
 
 def cov4_to_ros(cov_yt: np.ndarray, roll_pitch_var_rad2: float = ROLL_PITCH_VAR_RAD2) -> np.ndarray:
     """ROS 6x6 (x, y, z, rot X, rot Y, rot Z) from a covariance over ``(yaw, tx, ty, tz)``."""
-    idx = [5, 0, 1, 2]
-    out = np.zeros((6, 6))
-    out[np.ix_(idx, idx)] = cov_yt
+    out = np.zeros((6, 6))  # (yaw, t) -> rows / columns (5, 0, 1, 2)
+    out[5, 5], out[5, :3], out[:3, 5], out[:3, :3] = cov_yt[0, 0], cov_yt[0, 1:], cov_yt[1:, 0], cov_yt[1:, 1:]
     out[3, 3] = out[4, 4] = roll_pitch_var_rad2
     return 0.5 * (out + out.T)
 
@@ -835,10 +838,11 @@ def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
         v = range_variances(w, noise, q1, q2, x_cf, cfg)
     # stage 1: the closed form and the profile's local minima refined at once on the pose-only likelihood
     # (odometry at its prior mean)
-    stage2 = _stage1_minima(Likelihood4(c1, c2, d, v, replace(cfg, odom_model=None)), v0, x_cf)
+    cfg0 = cfg if cfg.odom_model is None else replace(cfg, odom_model=None)
+    stage2 = _stage1_minima(Likelihood4(c1, c2, d, v, cfg0), v0, x_cf)
     if np.any(nu0):  # a calibrated odometry prior: the uncorrected odometry's basins too (a prior mean a sigma off
         # can move the right basin out of the corrected profile's reach)
-        stage2 += _stage1_minima(Likelihood4(q1, q2, d, v, replace(cfg, odom_model=None)), v0, x_cf)
+        stage2 += _stage1_minima(Likelihood4(q1, q2, d, v, cfg0), v0, x_cf)
     # stage 2: the best distinct minima to full precision, with the odometry parameters when modelled
     lik = Likelihood4(q1, q2, d, v, cfg, w.stamps_s, bear)
     found = sorted((lm_4dof(lik, np.concatenate((x1, nu0))) for x1 in stage2), key=lambda r: r[1])
@@ -907,8 +911,10 @@ def _solve_4dof(w: Window, noise: NoiseModel, cfg: Dof4Config
 
 
 def _ros_to_left(cov_ros: np.ndarray) -> np.ndarray:
-    perm = [3, 4, 5, 0, 1, 2]
-    return cov_ros[np.ix_(perm, perm)]
+    out = np.empty_like(cov_ros)  # blocks (t, rot) -> (rot, t)
+    out[:3, :3], out[:3, 3:] = cov_ros[3:, 3:], cov_ros[3:, :3]
+    out[3:, :3], out[3:, 3:] = cov_ros[:3, 3:], cov_ros[:3, :3]
+    return out
 
 
 @dataclass(frozen=True)
