@@ -285,13 +285,21 @@ def _nearest(stamps: list[int], stamp_ns: int, tol_ns: int) -> int | None:
                 best = j
     return best
 
+def _median(values: list[int]) -> float:
+    """``float(np.median(values))`` of a few stamps without numpy's per-call cost (the same float64 mean of
+    the middle two for an even count)."""
+    s = sorted(values)
+    m = len(s) // 2
+    return float(s[m]) if len(s) % 2 else 0.5 * (float(s[m - 1]) + float(s[m]))
+
+
 def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     """``x`` as a float (3,) array, or None when it is not 3 finite numbers."""
     try:
         a = np.asarray(x, dtype=float).reshape(-1)
     except (TypeError, ValueError):
         return None
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
+    if a.shape != (3,) or not np.isfinite(a).all():
         return None
     return a
 
@@ -428,7 +436,7 @@ class StampedStreams(RejectionCounter):
         if stamp_ns <= 0:
             return self._reject(stream, "stamp_invalid", stamp_ns, f"{stream} stamp {stamp_ns} ns is not positive")
         others = [v for k, v in self._last_stamp.items() if k != stream and v is not None]
-        lead = stamp_ns - float(np.median(others)) if others else 0  # a glitched stream cannot set the clock
+        lead = stamp_ns - _median(others) if others else 0  # a glitched stream cannot set the clock
         if lead > self._max_lead_ns:
             cand = self._future_candidate.get(stream)
             self._future_candidate[stream] = stamp_ns
