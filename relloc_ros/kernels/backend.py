@@ -138,7 +138,7 @@ def use_compiled() -> bool:
 #: on the slower 2-core machine), each after the modules it calls (certified calls polish and certificate, laplace
 #: calls lm), so two processes can fill an empty cache side by side without compiling the same kernel twice.
 BUILD_GROUPS = (("ipm", "polish", "certificate", "certified", "dof4"),
-                ("lm", "laplace", "grid", "canonical", "publish"))
+                ("lm", "laplace", "grid", "canonical", "publish", "routes"))
 
 
 def compile_modules(names: tuple[str, ...] | list[str]) -> None:

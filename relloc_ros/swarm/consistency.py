@@ -16,8 +16,10 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
+from relloc_ros import kernels
 from relloc_ros.core.so3 import hat_batch, so3_log_batch
 from relloc_ros.core.types import Pose
+from relloc_ros.kernels.routes import route_chi2
 from relloc_ros.swarm.frames import PoseEstimate, compose, invert, pose_error
 
 __all__ = ["CycleTest", "cycle_test", "triangle_tests", "reverse_tests", "edge_estimate", "CHI2_999_6DOF",
@@ -167,7 +169,14 @@ class DenseBook:
 
     def route_test(self, i: int, j: int, estimate: PoseEstimate,
                    threshold: float = CHI2_999_6DOF) -> RouteTest | None:
-        """:func:`route_test` on these arrays."""
+        """:func:`route_test` on these arrays (through the compiled twin
+        :func:`relloc_ros.kernels.routes.route_chi2` when the kernels are on)."""
+        if kernels.use_compiled():
+            c = np.ascontiguousarray
+            stat, n = route_chi2(c(self.known, dtype=bool), c(self.R, dtype=float), c(self.t_m, dtype=float),
+                                 c(self.cov_ros, dtype=float), int(i), int(j), c(estimate.pose.R, dtype=float),
+                                 c(estimate.pose.t_m, dtype=float), c(estimate.cov_ros, dtype=float))
+            return RouteTest((int(i), int(j)), float(stat), float(threshold), int(n)) if n else None
         k_all = np.arange(len(self.known))
         either = self.known | self.known.T
         ks = k_all[either[i] & either[:, j] & (k_all != i) & (k_all != j)]

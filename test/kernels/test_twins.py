@@ -365,3 +365,55 @@ def test_compiled_residual_sums_equal_numpy(name: str, with_bearings: bool) -> N
             b = consistency(lik, pose)
         assert a.dof == b.dof and a.threshold == b.threshold
         assert abs(a.chi2 - b.chi2) <= 1e-10 * b.chi2
+
+
+def _noisy_book(k: int, seed: int) -> tuple[object, list]:
+    """A K-UAV DenseBook of noisy relative poses with random covariances; some pairs known one way only,
+    some not at all."""
+    from relloc_ros.swarm.consistency import DenseBook
+    from relloc_ros.swarm.frames import PoseEstimate
+
+    rng = np.random.default_rng(seed)
+    Rw = [exp_left(rng.normal(size=3)) for _ in range(k)]
+    tw = [rng.normal(size=3) * 10.0 for _ in range(k)]
+    book = DenseBook.empty(k)
+    for i in range(k):
+        for j in range(k):
+            if i == j or rng.random() < 0.25:
+                continue
+            A = rng.normal(size=(6, 6)) * 0.02
+            C = A @ A.T + 1e-4 * np.eye(6)
+            R = exp_left(rng.multivariate_normal(np.zeros(3), C[3:, 3:])) @ Rw[i].T @ Rw[j]
+            t = Rw[i].T @ (tw[j] - tw[i]) + rng.multivariate_normal(np.zeros(3), C[:3, :3])
+            book.set((i, j), PoseEstimate(Pose(R, t), C))
+    return book, [PoseEstimate(Pose(Rw[i].T @ Rw[j], Rw[i].T @ (tw[j] - tw[i])), 1e-3 * np.eye(6))
+                  for i, j in ((0, 1), (2, 3), (4, 1))]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_route_test_equals_numpy(seed: int) -> None:
+    """DenseBook.route_test through kernels.routes.route_chi2: the same routes and chi-square (to rounding)
+    at the truth and off it, None where no route is known, inf for a singular route covariance."""
+    book, truths = _noisy_book(6, seed)
+    pairs = ((0, 1), (2, 3), (4, 1))
+    for (i, j), est in zip(pairs, truths, strict=True):
+        off = type(est)(Pose(exp_left(np.array([0.05, -0.02, 0.03])) @ est.pose.R, est.pose.t_m + 0.4), est.cov_ros)
+        for e in (est, off):
+            with kernels.use_backend("numba"):
+                a = book.route_test(i, j, e)
+            with kernels.use_backend("numpy"):
+                b = book.route_test(i, j, e)
+            assert a is not None and b is not None
+            assert a.routes == b.routes >= 1 and a.threshold == b.threshold
+            assert abs(a.chi2 - b.chi2) <= 1e-9 * max(b.chi2, 1.0)
+    lone = type(book).empty(4)
+    lone.set((0, 1), truths[0])
+    for backend in ("numba", "numpy"):
+        with kernels.use_backend(backend):
+            assert lone.route_test(0, 1, truths[0]) is None
+    bad = book.copy()
+    bad.known[1, 0] = True
+    bad.cov_ros[1, 0] = 0.0  # a singular route covariance
+    for backend in ("numba", "numpy"):
+        with kernels.use_backend(backend):
+            assert bad.route_test(0, 1, truths[0]).chi2 == np.inf
