@@ -10,7 +10,14 @@ from relloc_ros.kernels.cache import kernel
 __all__ = [
     "cholesky",
     "cho_solve",
+    "hat",
 ]
+
+
+@kernel
+def hat(v):  # pragma: no cover - compiled
+    """The skew matrix ``[v]x`` of a 3-vector (:func:`relloc_ros.core.so3.hat`)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 @kernel

@@ -10,13 +10,9 @@ import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
 from relloc_ros.kernels.canonical import bend_second_order, exact_map
+from relloc_ros.kernels.linalg import hat
 
 __all__ = ["published_crlb"]
-
-
-@kernel
-def _hat(v):  # pragma: no cover - compiled
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 @kernel
@@ -47,7 +43,7 @@ def _so3_log(R):  # pragma: no cover - compiled
 def _left_jacobian(phi):  # pragma: no cover - compiled
     """:func:`relloc_ros.core.crlb.left_jacobian`."""
     th = np.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-    K = _hat(phi)
+    K = hat(phi)
     KK = np.dot(K, K)
     if th < 1e-6:
         return np.eye(3) + 0.5 * K + KK / 6.0
@@ -111,10 +107,10 @@ def published_crlb(R_c, t_c, F_c, A1, m1, A2, m2, z, wts, gate):  # pragma: no c
     phi = _so3_log(R)
     T = np.eye(6)
     T[:3, :3] = _left_jacobian(phi)
-    lever = np.dot(_hat(np.dot(R, m2)), A1T)
+    lever = np.dot(hat(np.dot(R, m2)), A1T)
     Ji = np.zeros((6, 6))  # canonical.left_fisher_back's exact inverse of the left Jacobian
     Ji[:3, :3] = A1
-    Ji[3:, :3] = -np.dot(A1, _hat(np.dot(R, m2)))
+    Ji[3:, :3] = -np.dot(A1, hat(np.dot(R, m2)))
     Ji[3:, 3:] = A1
     F = _sym(np.dot(np.dot(np.ascontiguousarray(T.T), _sym(np.dot(np.dot(np.ascontiguousarray(Ji.T), F_c), Ji))), T))
     ev = np.linalg.eigvalsh(F)

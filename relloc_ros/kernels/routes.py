@@ -8,13 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 from relloc_ros.kernels.cache import NUMBA, kernel
+from relloc_ros.kernels.linalg import hat
 
 __all__ = ["route_chi2"]
-
-
-@kernel
-def _hat(v):  # pragma: no cover - compiled
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 @kernel
@@ -42,7 +38,7 @@ def _inverse(R, t, C):  # pragma: no cover - compiled
     J = np.zeros((6, 6))
     J[:3, :3] = -Ri
     J[3:, 3:] = -Ri
-    J[:3, 3:] = -np.dot(Ri, _hat(t))
+    J[:3, 3:] = -np.dot(Ri, hat(t))
     return Ri, -np.dot(Ri, t), _sandwich(J, C)
 
 
@@ -75,7 +71,7 @@ def route_chi2(known, R, t, C, i, j, R_e, t_e, C_e):  # pragma: no cover - compi
         Rb, tb, Cb = _edge(known, R, t, C, k, j)
         rtb = np.dot(Ra, tb)
         Ja = np.eye(6)
-        Ja[:3, 3:] = -_hat(rtb)
+        Ja[:3, 3:] = -hat(rtb)
         Jb = np.zeros((6, 6))
         Jb[:3, :3] = Ra
         Jb[3:, 3:] = Ra
