@@ -68,7 +68,7 @@ from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_t
 from relloc_ros.swarm.consistency import DenseBook
 from relloc_ros.swarm.pool import SolverWorker, WorkerDied
 from relloc_ros.swarm.scenario import directed_edges
-from relloc_ros.swarm.solver import SolveOutcome, SwarmCheck, solve_outcome, start_kernels
+from relloc_ros.swarm.solver import SolveOutcome, route_checked, solve_outcome, start_kernels
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
 
@@ -376,12 +376,7 @@ class SwarmEstimatorNode(Node):
 
     def _solve_args(self, st: PairState, w: StampedWindow) -> tuple:
         noise, constraints, refine = self._solve_settings()
-        check = None
-        if self._p["swarm_gate"]:
-            with self._lock:
-                book = self._dense.copy()
-            check = SwarmCheck(st.key, book, float(self.get_parameter("cycle_threshold_chi2").value))
-        return self._method, w, noise, constraints, refine, check
+        return self._method, w, noise, constraints, refine
 
     def _next_job(self) -> tuple[PairState, StampedWindow, float]:
         """The first pair of the line's oldest window (lock held); the pair goes to the back if it has more."""
@@ -424,6 +419,8 @@ class SwarmEstimatorNode(Node):
         live = [wk for wk in self.solver_workers if self._worker_started(wk)]
         if not live:
             return
+        if self._p["swarm_gate"]:
+            start_kernels()  # the route tests run here (numpy path while the kernels load)
         self.ready.set()
         inflight: dict[SolverWorker, dict[int, tuple[PairState, StampedWindow, float]]] = {wk: {} for wk in live}
         while True:
@@ -544,13 +541,16 @@ class SwarmEstimatorNode(Node):
             if older is not None:
                 self._finish(st, *older, may_hold=False)
         if res.confident and self._p["swarm_gate"]:
+            threshold = float(self.get_parameter("cycle_threshold_chi2").value)
             with self._lock:
+                if may_hold:  # a new answer: its route test against the swarm's estimates as they are now
+                    res = route_checked(res, self._dense, st.key, threshold)
                 rev_bad = self._reverse_inconsistent(st, w.last_stamp_ns)
                 if (may_hold and not res.routes and res.residuals_clean and not rev_bad
                         and self._reverse_pending(st, w.last_stamp_ns)):
                     st.held = (w, arrival_s, res)
                     return
-            gated = self._gate(res, float(self.get_parameter("cycle_threshold_chi2").value), rev_bad)
+            gated = self._gate(res, threshold, rev_bad)
         if res.confident and gated is None:
             frame = self.topics.name("frame", st.ego)
             try:

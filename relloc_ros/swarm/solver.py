@@ -9,7 +9,7 @@ was computed, so a worker's answer crosses the pipe in a few hundred bytes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -24,16 +24,7 @@ from relloc_ros.estimation.robust import CONSISTENCY_P
 from relloc_ros.swarm.consistency import DenseBook
 from relloc_ros.swarm.frames import PoseEstimate
 
-__all__ = ["SolveOutcome", "SwarmCheck", "start_kernels", "solve_outcome"]
-
-
-@dataclass(frozen=True)
-class SwarmCheck:
-    """What a solve is checked against: the pair (i, j), the swarm's other estimates, the gate (chi-square)."""
-
-    pair: tuple[int, int]
-    book: DenseBook
-    threshold: float
+__all__ = ["SolveOutcome", "start_kernels", "solve_outcome", "route_checked"]
 
 
 @dataclass(frozen=True)
@@ -45,13 +36,12 @@ class SolveOutcome:
         cov_ros: 6 x 6 covariance in ROS order.
         status: the pipeline's status (``ok``, ``ambiguous``, ...); message: its explanation.
         solve_time_s: ``WindowResult.solve_time_s``; cpu_s: CPU time of the solving thread in ``solve_window``
-            (s); check_cpu_s: its CPU time in the route test and the message's quaternion (s).
+            (s); check_cpu_s: CPU time in the message's quaternion and the route test (:func:`route_checked`) (s).
         residual_chi2, residual_dof: the window's residual chi-square and its dof (``WindowResult.consistency_*``).
         residuals_clean: the window passed the residual chi-square test at ``CONSISTENCY_P`` (99.9 %) with no
             sample left out as an outlier.
         route_chi2, routes: the route test of a confident answer against the swarm's other estimates
-            (:meth:`relloc_ros.swarm.consistency.DenseBook.route_test`); ``routes = 0`` (chi2 NaN) when no other
-            route was known or no check was asked.
+            (:func:`route_checked`); ``routes = 0`` (chi2 NaN) when no other route was known or none was tested.
         quat_xyzw: ``quat_from_matrix(pose.R)`` of a confident answer, for its message (computed where it was
             solved).
     """
@@ -95,20 +85,28 @@ def _chi2_point(dof: int) -> float:
     return float(chi2.isf(1.0 - CONSISTENCY_P, dof))
 
 
-def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, refine: bool,
-                  check: SwarmCheck | None = None) -> SolveOutcome:
-    """``pipeline.solve_window(method, w, noise, constraints, refine)`` as a :class:`SolveOutcome`; with
-    ``check``, a confident answer is route-tested against the swarm's other estimates."""
+def solve_outcome(method: str, w: Window, noise: NoiseModel, constraints: str, refine: bool) -> SolveOutcome:
+    """``pipeline.solve_window(method, w, noise, constraints, refine)`` as a :class:`SolveOutcome` (not yet
+    route-tested: :func:`route_checked`, where the swarm's book is)."""
     cpu0 = time.thread_time()
     res = pipeline.solve_window(method, w, noise, constraints=constraints, refine=refine)
     cpu1 = time.thread_time()
     cov = np.asarray(res.cov_ros, float)
-    route_chi2, n_routes = float("nan"), 0
-    if check is not None and res.confident and np.all(np.isfinite(cov)):
-        test = check.book.route_test(*check.pair, PoseEstimate(res.pose, cov), check.threshold)
-        if test is not None:
-            route_chi2, n_routes = test.chi2, test.routes
     quat = quat_from_matrix(res.pose.R) if res.confident else None
     return SolveOutcome(res.pose, cov, res.status, res.message, float(res.solve_time_s), cpu1 - cpu0,
-                        residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof), route_chi2,
-                        n_routes, quat, time.thread_time() - cpu1)
+                        residuals_clean(res), float(res.consistency_chi2), int(res.consistency_dof),
+                        quat_xyzw=quat, check_cpu_s=time.thread_time() - cpu1)
+
+
+def route_checked(out: SolveOutcome, book: DenseBook, pair: tuple[int, int], threshold: float) -> SolveOutcome:
+    """``out`` with the route test of a confident answer of ``pair`` against the swarm's other estimates in
+    ``book`` (:meth:`relloc_ros.swarm.consistency.DenseBook.route_test`; the pair's own entry is never used);
+    ``out`` itself when it is not confident, and ``routes = 0`` when no other route is known."""
+    if not out.confident:
+        return out
+    cpu0 = time.thread_time()
+    test = book.route_test(*pair, PoseEstimate(out.pose, out.cov_ros), threshold)
+    cpu = out.check_cpu_s + time.thread_time() - cpu0
+    if test is None:
+        return replace(out, check_cpu_s=cpu)
+    return replace(out, route_chi2=test.chi2, routes=test.routes, check_cpu_s=cpu)

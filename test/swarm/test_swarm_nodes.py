@@ -101,6 +101,9 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
         e = np.concatenate([st.estimate.pose.t_m - ref.pose.t_m, so3_log(st.estimate.pose.R @ ref.pose.R.T)])
         assert float(np.sqrt(e @ np.linalg.solve(ref.cov_ros, e))) < 1e-3, key
         assert np.allclose(ref.cov_ros, st.estimate.cov_ros, rtol=1e-4, atol=1e-12)
+    # every pair's last answer was route-tested (by the node, against the book at its finish) and passed
+    assert all(st.stats["routes"] >= 1 and st.stats["route_chi2"] <= 22.46 for st in est.pairs.values()), \
+        {k: (st.stats["routes"], st.stats["route_chi2"]) for k, st in est.pairs.items()}
     assert got["pose"][0].header.frame_id == "uav_0/odom"
     got["diag"].clear()
     est.publish_diagnostics()  # now, after every pair's second window
