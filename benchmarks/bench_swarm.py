@@ -17,9 +17,10 @@ with 1, with the solver thread, and the SingleThreadedExecutor with 2; TOA-only 
 
 Every window of the simulator's sample completes at once (all 90 pairs range at the same stamp), so a
 window's latency includes the wait behind the others of its burst: a lower bound is printed,
-``pairs x wall per estimate / workers``.
+``windows per sample x wall per estimate / workers`` (with a stride s > 1 the pairs' staggered windows make
+that pairs / s; the TOA-only case also runs with ``stagger_windows`` off, every pair's window at one sample).
 
-Usage: ``python benchmarks/bench_swarm.py [--duration 30] [--sweep-duration 10] [--quick]``.
+Usage: ``python benchmarks/bench_swarm.py [--duration 30] [--sweep-duration 10] [--quick [--toa] [--no-stagger]]``.
 Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a random ``ROS_DOMAIN_ID`` when not set.
 """
 
@@ -77,7 +78,7 @@ def _rmse(truth: dict, book: dict) -> tuple[float, float]:
 
 
 def run(k: int, method: str, stride: int, window: int, duration_s: float, executor_kind: str,
-        snapshots: int = 0, solver_processes: int = 0) -> dict:
+        snapshots: int = 0, solver_processes: int = 0, stagger: bool = True) -> dict:
     """One configuration for ``duration_s`` of simulated (= wall) time; returns its figures."""
     aoa = method != "sdr_toa"
     rclpy.init()
@@ -86,7 +87,8 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         Parameter("window_size", value=window), Parameter("window_stride", value=stride),
         Parameter("qos_reliability", value="reliable"), Parameter("qos_history", value="keep_all"),
         Parameter("markers_period_s", value=0.0), Parameter("diagnostics_period_s", value=5.0),
-        Parameter("warn_throttle_s", value=3600.0), Parameter("solver_processes", value=solver_processes)])
+        Parameter("warn_throttle_s", value=3600.0), Parameter("solver_processes", value=solver_processes),
+        Parameter("stagger_windows", value=stagger)])
     executor = make_executor(executor_kind)
     executor.add_node(est)
     while not est.ready.is_set():
@@ -142,7 +144,8 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     per_pair_nees = [np.mean(v) for v in nees.values() if v]
     out = {
         "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window,
-        "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else ""),
+        "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else "")
+        + ("" if stagger or stride == 1 else ", not staggered"),
         "wall_s": wall, "solved": sum(s["windows_solved"] for s in stats.values()),
         "published": sum(s["windows_published"] for s in stats.values()),
         "gated": sum(s["windows_contradicted"] + s["windows_unchecked"] for s in stats.values()),
@@ -253,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="K = 10 TOA-AOA with one executor only")
     ap.add_argument("--executor", default="events", choices=("events", "single"), help="executor of --quick")
     ap.add_argument("--solver-processes", type=int, default=2, help="solver worker processes of --quick (2)")
+    ap.add_argument("--toa", action="store_true", help="--quick on TOA-only (sdr_toa) with stride 5")
+    ap.add_argument("--no-stagger", action="store_true", help="--quick with stagger_windows off")
     ap.add_argument("--intake-only", action="store_true", help="only the rclpy intake measurement")
     args = ap.parse_args(argv)
     ap_intake = args.intake_only
@@ -266,21 +271,26 @@ def main(argv: list[str] | None = None) -> int:
     if ap_intake:
         return 0
     rows = []
-    main_run = run(10, "sdr_toa_aoa", 1, 25, args.duration, args.executor if args.quick else "events", snapshots=3,
-                   solver_processes=args.solver_processes if args.quick else 2)
+    quick_toa = args.quick and args.toa
+    main_run = run(10, "sdr_toa" if quick_toa else "sdr_toa_aoa", 5 if quick_toa else 1, 25, args.duration,
+                   args.executor if args.quick else "events", snapshots=3,
+                   solver_processes=args.solver_processes if args.quick else 2, stagger=not args.no_stagger)
     rows.append(main_run)
     print(HEADER)
     print(_row(main_run), flush=True)
+    burst = -(-main_run["pairs"] // (main_run["stride"] if "not staggered" not in main_run["executor"] else 1))
     print(f"solvers: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate in solve_window, busy "
           f"{main_run['solver_busy'] / main_run['workers']:.2f} of the time each, waiting for a window "
           f"{main_run['solver_idle']:.2f}; burst bound on the latency of the last window of a sample: "
-          f"{main_run['pairs']} x {main_run['wall_per_estimate_ms']:.2f} ms / {main_run['workers']} = "
-          f"{main_run['pairs'] * main_run['wall_per_estimate_ms'] / main_run['workers']:.0f} ms")
+          f"{burst} x {main_run['wall_per_estimate_ms']:.2f} ms / {main_run['workers']} = "
+          f"{burst * main_run['wall_per_estimate_ms'] / main_run['workers']:.0f} ms")
     if not args.quick:
         for cfg in (dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events", solver_processes=1),
                     dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="events"),
                     dict(k=10, method="sdr_toa_aoa", stride=1, window=25, executor_kind="single", solver_processes=2),
-                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events", solver_processes=2)):
+                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events", solver_processes=2),
+                    dict(k=10, method="sdr_toa", stride=5, window=25, executor_kind="events", solver_processes=2,
+                         stagger=False)):
             r = run(duration_s=args.duration, **cfg)
             rows.append(r)
             print(_row(r), flush=True)

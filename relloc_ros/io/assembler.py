@@ -148,6 +148,9 @@ class AssemblerConfig:
     Attributes:
         window_size: samples per window (>= 6, the estimators' minimum).
         window_stride: samples between window starts; 0 means ``window_size``.
+        window_phase: samples between the first window's start and the second's when in ``1 .. stride - 1``
+            (0 = the stride): the windows after the first end a phase apart from those of an assembler with
+            another phase, so pairs that share every stamp do not all complete a window at the same sample.
         need_bearing: a sample needs a bearing (the AOA methods).
         p1_initial_m: UAV 1's position (global frame, m) at its first twist.
         p2_initial_m: UAV 2's position (its local frame, m) at its first twist.
@@ -167,6 +170,7 @@ class AssemblerConfig:
 
     window_size: int = 25
     window_stride: int = 0
+    window_phase: int = 0
     need_bearing: bool = False
     p1_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
     p2_initial_m: Sequence[float] = (0.0, 0.0, 0.0)
@@ -193,6 +197,9 @@ class AssemblerConfig:
             raise AssemblerError(f"bearing_unit_tol must be in (0, 1), got {self.bearing_unit_tol!r}")
         if self.history < 2:
             raise AssemblerError(f"history must be >= 2, got {self.history!r}")
+        if int(self.window_phase) != self.window_phase or not 0 <= self.window_phase < self.stride:
+            raise AssemblerError(f"window_phase must be an integer in [0, stride {self.stride}), "
+                                 f"got {self.window_phase!r}")
 
     @property
     def stride(self) -> int:
@@ -519,6 +526,7 @@ class SampleAssembler(StampedStreams):
         self._tw1 = _Track(np.asarray(self.config.p1_initial_m, float))
         self._tw2 = _Track(np.asarray(self.config.p2_initial_m, float))
         self._samples: deque[_Sample] = deque()
+        self._first_step = int(self.config.window_phase) or self.config.stride
 
     # ------------------------------------------------------------------ inputs
     def add_range(
@@ -554,7 +562,7 @@ class SampleAssembler(StampedStreams):
 
     # ----------------------------------------------------------------- outputs
     def pop_window(self) -> StampedWindow | None:
-        """The next complete window, or None; advances by the stride."""
+        """The next complete window, or None; advances by the stride (the first time by the phase)."""
         n = self.config.window_size
         s = first_of_one_segment(self._samples, n, lambda x: x.seg)
         if s is None:
@@ -569,10 +577,11 @@ class SampleAssembler(StampedStreams):
             stamps_s=stamps_ns.astype(float) / NS_PER_S,
             stamps_ns=stamps_ns,
         )
-        drop = min(self.config.stride, len(self._samples))
+        step, self._first_step = self._first_step, self.config.stride
+        drop = min(step, len(self._samples))
         for _ in range(drop):
             self._samples.popleft()
-        self._skip = self.config.stride - drop
+        self._skip = step - drop
         return w
 
     def flush(self) -> None:

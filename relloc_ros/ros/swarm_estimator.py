@@ -68,7 +68,7 @@ from relloc_ros.swarm import CHI2_999_6DOF, PoseEstimate, SwarmTopics, reverse_t
 from relloc_ros.swarm.consistency import DenseBook
 from relloc_ros.swarm.pool import SolverWorker, WorkerDied
 from relloc_ros.swarm.scenario import directed_edges
-from relloc_ros.swarm.solver import SolveOutcome, route_checked, solve_outcome, start_kernels
+from relloc_ros.swarm.solver import SolveOutcome, route_checked, solve_outcome, start_kernels, window_phase
 
 __all__ = ["SwarmEstimatorNode", "SWARM_ESTIMATOR_PARAMS", "TOPIC_PARAMS", "PairState", "main"]
 
@@ -137,6 +137,8 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "its own residuals needed outliers removed or exceed their 99.9 % point (unchecked)", is_bool),
     ParamSpec("subscribe_peer_poses", False, "also subscribe to the other UAVs' relative_pose outputs for the "
               "cycle tests (per-ego nodes in a swarm)", is_bool),
+    ParamSpec("stagger_windows", True, "with a window_stride > 1, each pair's windows complete at its own phase of "
+              "the stride (swarm.solver.window_phase) instead of every pair's at the same sample", is_bool),
     ParamSpec("markers_period_s", 1.0, "period of relative_pose_markers (s); 0 = off", in_range(0.0, 3600.0)),
     *[s for s in ESTIMATOR_PARAMS if s.name in _SHARED],
     *TOPIC_PARAMS,
@@ -261,8 +263,11 @@ class SwarmEstimatorNode(Node):
 
     def _make_pair(self, e: tuple[int, int]) -> PairState:
         p = self._p
+        stride = int(p["window_stride"]) or int(p["window_size"])
+        phase = window_phase(*e, int(p["num_uavs"]), stride) if p["stagger_windows"] else 0
         cfg = AssemblerConfig(
-            window_size=int(p["window_size"]), window_stride=int(p["window_stride"]), need_bearing=self._need_bearing,
+            window_size=int(p["window_size"]), window_stride=int(p["window_stride"]), window_phase=phase,
+            need_bearing=self._need_bearing,
             p1_initial_m=tuple(self._init_m[e[0]]), p2_initial_m=tuple(self._init_m[e[1]]),
             sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
             match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),

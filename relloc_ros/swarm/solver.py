@@ -24,7 +24,7 @@ from relloc_ros.estimation.robust import CONSISTENCY_P
 from relloc_ros.swarm.consistency import DenseBook
 from relloc_ros.swarm.frames import PoseEstimate
 
-__all__ = ["SolveOutcome", "start_kernels", "solve_outcome", "route_checked"]
+__all__ = ["SolveOutcome", "start_kernels", "solve_outcome", "route_checked", "window_phase"]
 
 
 @dataclass(frozen=True)
@@ -110,3 +110,14 @@ def route_checked(out: SolveOutcome, book: DenseBook, pair: tuple[int, int], thr
     if test is None:
         return replace(out, check_cpu_s=cpu)
     return replace(out, route_chi2=test.chi2, routes=test.routes, check_cpu_s=cpu)
+
+
+def window_phase(a: int, b: int, num_uavs: int, stride: int) -> int:
+    """The assembler's ``window_phase`` of the pair {a, b} of a ``num_uavs`` swarm: the pair's index among all
+    ``num_uavs (num_uavs - 1) / 2`` pairs modulo ``stride`` (both directions alike, so their windows share their
+    stamps); the pairs' windows complete spread evenly over the stride's samples instead of all at one."""
+    lo, hi = min(a, b), max(a, b)
+    if not 0 <= lo < hi < num_uavs or stride < 1:
+        raise ValueError(f"pair ({a}, {b}) of {num_uavs} UAVs with stride {stride}: need distinct ids below "
+                         f"num_uavs and stride >= 1")
+    return (lo * (2 * num_uavs - lo - 1) // 2 + hi - lo - 1) % stride

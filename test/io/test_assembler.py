@@ -83,6 +83,19 @@ def test_sliding_window_and_decimating_stride():
     assert starts == [stamps[0], stamps[15], stamps[30]]
 
 
+def test_window_phase_staggers_the_second_window_and_keeps_the_stride():
+    sc, w, asm, stamps = _setup(n=40, window_size=10, window_stride=5, window_phase=2)
+    _feed(asm, sc, w, stamps)
+    starts = []
+    while (x := asm.pop_window()) is not None:
+        starts.append(x.stamps_ns[0])
+        np.testing.assert_allclose(x.d_m, w.d_m[stamps.index(x.stamps_ns[0]):][:10])
+    assert starts == [stamps[i] for i in (0, 2, 7, 12, 17, 22, 27)]
+    sc, w, asm, stamps = _setup(n=40, window_size=10, window_stride=5)
+    _feed(asm, sc, w, stamps)
+    assert [asm.pop_window().stamps_ns[0] for _ in range(2)] == [stamps[0], stamps[5]]
+
+
 def test_jittered_stamps_within_tolerance_match():
     sc, w, asm, stamps = _setup(n=10, sync_tolerance_ns=5_000_000)
     v1, v2 = sc.v1_mps, sc.v2_mps
@@ -205,6 +218,8 @@ def test_wrong_bearing_frame():
     [
         {"window_size": 3},
         {"window_stride": -1},
+        {"window_stride": 5, "window_phase": 5},
+        {"window_phase": -1},
         {"p1_initial_m": (0.0, float("nan"), 0.0)},
         {"p2_initial_m": (0.0, 0.0)},
         {"sync_tolerance_ns": -1},
@@ -212,6 +227,6 @@ def test_wrong_bearing_frame():
     ],
 )
 def test_bad_config_is_refused_with_a_message(kw):
-    key = next(iter(kw))
+    key = list(kw)[-1]
     with pytest.raises(AssemblerError, match=key):
         AssemblerConfig(**kw)

@@ -26,6 +26,7 @@ from relloc_ros.swarm import (
 )
 from relloc_ros.swarm.frames import perturb, point_with_covariance
 from relloc_ros.swarm.scenario import directed_edges
+from relloc_ros.swarm.solver import window_phase
 
 NOISE = NoiseModel.from_db(-20.0, eta=0.3)
 
@@ -305,3 +306,17 @@ def test_route_test_catches_an_error_most_triangles_miss():
     test = route_test(bad, 0, 1, moved)
     assert len(triangles) == 6 and sum(t.consistent for t in triangles) >= 4, [t.chi2 for t in triangles]
     assert test.routes == 6 and not test.consistent, test  # a majority vote of the triangles would miss it
+
+
+@pytest.mark.parametrize("k, stride", [(10, 5), (6, 25), (3, 2), (4, 7)])
+def test_window_phases_spread_the_pairs_evenly_and_match_both_directions(k, stride):
+    pairs = [(a, b) for a in range(k) for b in range(a + 1, k)]
+    phases = [window_phase(a, b, k, stride) for a, b in pairs]
+    assert all(window_phase(b, a, k, stride) == p for (a, b), p in zip(pairs, phases))
+    assert all(0 <= p < stride for p in phases)
+    counts = np.bincount(phases, minlength=stride)
+    assert counts.max() - counts.min() <= 1
+    with pytest.raises(ValueError, match="distinct ids"):
+        window_phase(2, 2, k, stride)
+    with pytest.raises(ValueError, match="distinct ids"):
+        window_phase(0, k, k, stride)

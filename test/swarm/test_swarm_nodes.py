@@ -27,7 +27,7 @@ from relloc_ros.ros.conversions import qos_profile  # noqa: E402
 from relloc_ros.ros.swarm_estimator import PIPELINE_DEPTH, SwarmEstimatorNode  # noqa: E402
 from relloc_ros.ros.swarm_simulator import SwarmRun, SwarmSimulatorNode  # noqa: E402
 from relloc_ros.swarm import SwarmTopics  # noqa: E402
-from relloc_ros.swarm.solver import SolveOutcome  # noqa: E402
+from relloc_ros.swarm.solver import SolveOutcome, window_phase  # noqa: E402
 
 pytestmark = pytest.mark.ros
 RELIABLE = qos_profile("reliable", "keep_all", 1000)
@@ -93,7 +93,8 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
     for key, st in est.pairs.items():
         rot, t = _error(sim, est, key)
         assert rot <= 1e-4 and t <= 1e-3, (key, rot, t)
-        w = chunk.window(*key, N, N)  # the second window, in the core; sensor_msgs/Range carries float32
+        start = window_phase(*key, 3, N) or N  # the staggered second window, in the core
+        w = chunk.window(*key, start, N)  # sensor_msgs/Range carries float32
         w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))
         ref = solve_window("sdr_toa_aoa", w, noise)
         # the same solve_window; worker processes may answer on the numpy path while their kernels load, and
