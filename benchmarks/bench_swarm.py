@@ -173,9 +173,12 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
             b = {e: z for e, z in b.items() if e in truth}
             if len(b) < 2:
                 continue
-            f = fuse(b)
-            pair_r.append(_rmse(truth, b))
-            fused_r.append(_rmse(truth, {e: f.relative[e] for e in b}))
+            f = fuse(b)  # the pairs connected to the anchor (a sparse book, e.g. TOA-only, may not be)
+            common = [e for e in b if e in f.relative]
+            if len(common) < 2:
+                continue
+            pair_r.append(_rmse(truth, {e: b[e] for e in common}))
+            fused_r.append(_rmse(truth, {e: f.relative[e] for e in common}))
         if pair_r:
             out["rmse_pair"] = tuple(np.mean(pair_r, axis=0))
             out["rmse_fused"] = tuple(np.mean(fused_r, axis=0))

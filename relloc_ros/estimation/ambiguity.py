@@ -12,7 +12,8 @@
   the best pose in the planes fitted to the tracks (the s4 TOA mirror). Each
   start is refined (:func:`relloc_ros.solvers.lm.refine`); when the second-best
   distinct minimum is within :data:`AMBIGUITY_NATS` of the best NLL (a
-  likelihood ratio below ``exp(AMBIGUITY_NATS)``) the window is ``ambiguous``.
+  likelihood ratio below ``exp(AMBIGUITY_NATS)``) the window is ``ambiguous``. A range-only window
+  about to be published is searched again from UAV 2's side (:func:`with_swapped_side`).
 * Certificate: for a quadratic program ``min y^T D y`` s.t. ``y^T C_k y = c_k``
   (the lifted CWLS problems), a feasible ``y`` is globally optimal when
   multipliers ``lambda`` exist with ``S = D - sum lambda_k C_k >= 0`` and
@@ -31,7 +32,7 @@ from scipy.spatial.transform import Rotation
 from relloc_ros import kernels
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.so3 import so3_log
-from relloc_ros.core.types import Pose
+from relloc_ros.core.types import Pose, Window
 from relloc_ros.estimation.lifting import length_scale_m, rotation_constraints, toa_lifting_constraints
 from relloc_ros.kernels.certificate import certificate_spectrum
 from relloc_ros.kernels.grid import diverse_picks, grid_range_cost
@@ -54,6 +55,7 @@ __all__ = [
     "grid_starts_toa",
     "Candidates",
     "search_candidates",
+    "with_swapped_side",
 ]
 
 #: Condition number of the length-scaled Fisher information above which the pose is unobservable.
@@ -504,12 +506,45 @@ def search_candidates(
     if found and mirrors:
         found = _with_best_mirror(lik, found, length_m, planes, max_iter)
     if found:
-        best = min(found, key=lambda f: f.nll)
-        valley = [p for p in first if np.isfinite(p.nll) and p.nll - best.nll < AMBIGUITY_NATS
-                  and _distinct(p, best, length_m) and gaussian_excess_nats(p, best) > AMBIGUITY_NATS]
+        valley = _valley_points(first, min(found, key=lambda f: f.nll), length_m)
         if valley:
             found = _merge_minima(found + valley, length_m)
     return Candidates(tuple(_ranked(found)))
+
+
+def _valley_points(points: list[Refined], best: Refined, length_m: float) -> list[Refined]:
+    """The points of ``points`` within :data:`AMBIGUITY_NATS` of ``best``, distinct from it and more than
+    :data:`AMBIGUITY_NATS` less likely under its Gaussian than under the likelihood (:func:`gaussian_excess_nats`)."""
+    return [p for p in points if np.isfinite(p.nll) and p.nll - best.nll < AMBIGUITY_NATS
+            and _distinct(p, best, length_m) and gaussian_excess_nats(p, best) > AMBIGUITY_NATS]
+
+
+def with_swapped_side(lik: Likelihood, cands: Candidates, length_m: float, top: int,
+                      max_iter: int = SEARCH_ITER) -> Candidates:
+    """``cands`` with the minima a range-only search from UAV 2's side finds, mapped back and refined in ``lik``.
+
+    The range likelihood of ``(R, t)`` with the tracks ``(p1, p2)`` is the same function as that of
+    ``(R^T, -R^T t)`` with ``(p2, p1)``, but the search's starts (a rotation grid, linear translations, the
+    mirrors) and its left-perturbation steps are not symmetric: each side finds minima the other's starts
+    miss. In the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side
+    published were ``ambiguous`` from the other, one of them with NEES 298. Bearings (in UAV 2's axes)
+    are left out: the swapped likelihood is the range part only, used for starts.
+
+    ``top`` grid starts on the swapped side, then :func:`search_candidates` there. Its minima and valley
+    points, mapped back, are refined here (new minima) and, as they are, tested as valley evidence
+    against the best minimum here (:func:`search_candidates`).
+    """
+    swapped = Likelihood(Window(lik.p2, lik.p1, lik.d), lik.noise, False)
+    found = search_candidates(swapped, grid_starts_toa(swapped, top=top), length_m)
+    Rs = np.stack([m.R.T for m in found.minima])
+    ts = -np.einsum("kij,kj->ki", Rs, np.stack([m.t_m for m in found.minima]))
+    more, _ = _refine_all(lik, [Pose(R, t) for R, t in zip(Rs, ts, strict=True)], max_iter)
+    minima = _merge_minima([*cands.minima, *more], length_m)
+    nll, _, fisher = lik.evaluate_batch(Rs, ts)
+    points = [Refined(R, t, float(f), 0, False, float("nan"), F)
+              for R, t, f, F in zip(Rs, ts, nll, fisher, strict=True)]
+    valley = _valley_points(points, min(minima, key=lambda f: f.nll), length_m)
+    return Candidates(tuple(_ranked(_merge_minima(minima + valley, length_m) if valley else minima)))
 
 
 def _with_best_mirror(lik: Likelihood, found: list[Refined], length_m: float,

@@ -69,6 +69,7 @@ from relloc_ros.estimation.ambiguity import (
     grid_starts_toa,
     observability,
     search_candidates,
+    with_swapped_side,
 )
 from relloc_ros.estimation.canonical import (
     GH_RULE,
@@ -94,6 +95,7 @@ from relloc_ros.estimation.laplace import (
 from relloc_ros.estimation.lifting import length_scale_m
 from relloc_ros.estimation.robust import (
     CLEANED_P,
+    CONSISTENCY_P,
     INCONSISTENT_P,
     OUTLIER_SIGMA,
     Consistency,
@@ -450,7 +452,7 @@ def solve_window(
     quick = _quick(with_bearings, path, w, noise)
     cands = search_candidates(lik, [Pose(e.R, e.t_m), *extra], L_m, mirrors=not quick)
     best = cands.best
-    check, fit = None, None
+    check, fit, check_p = None, None, CONSISTENCY_P
     if robust:
         check = consistency(lik, best.pose)
         if not check.passed:
@@ -462,7 +464,13 @@ def solve_window(
             cands = search_candidates(lik, starts, L_m, mirrors=not quick)
             best = cands.best
             cleaned = bool(fit.range_outliers or fit.bearing_outliers)
-            check = consistency(lik, best.pose, CLEANED_P if cleaned else INCONSISTENT_P)
+            check_p = CLEANED_P if cleaned else INCONSISTENT_P
+            check = consistency(lik, best.pose, check_p)
+    if not quick and not cands.ambiguous and (not lik.with_bearings or not np.any(lik.bw)):
+        cands = with_swapped_side(lik, cands, L_m, GRID_STARTS_TOA)  # range-only: search from UAV 2's side too
+        if cands.best is not best:
+            best = cands.best
+            check = consistency(lik, best.pose, check_p) if robust else None
     best = _to_rounding_floor(lik, best)
     cands = Candidates((best, *cands.minima[1:]))
     obs = observability(best.fisher_left, L_m)

@@ -528,3 +528,31 @@ def test_profile_covariance_numpy_path_equals_the_compiled_one() -> None:
     with kernels.use_backend("numpy"):
         C2, f2 = profile_covariance(lik, best, laplace_check(lik, best, k_outer=None))
     assert np.isclose(f1, f2, rtol=1e-6) and np.allclose(C1, C2, rtol=1e-6, atol=1e-12 * np.abs(C1).max())
+
+
+def test_range_only_window_is_searched_from_the_peers_side_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    """K = 10 TOA-only swarm (seed 7), pair (9, 4), samples 30-54: from UAV 1's side the search finds no second
+    minimum within 6 nats and both Laplace rings pass, yet the truth is 4.6 nats above the minimum and ~17 sigma
+    away (NEES ~300). From UAV 2's side the search stops in the valley between them: ambiguous from both sides."""
+    from dataclasses import replace
+
+    from relloc_ros.core.likelihood import Likelihood
+    from relloc_ros.estimation import pipeline
+    from relloc_ros.swarm import make_swarm, pose_error, simulate_swarm
+
+    sw = make_swarm(10, 7, max_range_m=1000.0)
+    m = simulate_swarm(sw, NOISE, np.random.default_rng(8), 0, 60, with_bearings=False)
+    for a, b in ((9, 4), (4, 9)):
+        w = m.window(a, b, 30, 25)
+        w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))  # as sensor_msgs/Range carries them
+        r = solve_window("sdr_toa", w, NOISE)
+        assert r.status == "ambiguous", (a, b, r.message)
+        truth = sw.relative_pose(a, b)
+        lik = Likelihood(w, NOISE, False)
+        assert lik.nll(truth.R, truth.t_m) - lik.nll(r.pose.R, r.pose.t_m) < 6.0
+    with monkeypatch.context() as mp:  # one side only: published, confident and wrong
+        mp.setattr(pipeline, "with_swapped_side", lambda lik, cands, *args: cands)
+        w = m.window(9, 4, 30, 25)
+        r = solve_window("sdr_toa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), NOISE)
+        err = pose_error(sw.relative_pose(9, 4), r.pose)
+        assert r.status == "ok" and err @ np.linalg.solve(r.cov_ros, err) > 100.0
