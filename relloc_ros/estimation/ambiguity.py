@@ -521,29 +521,29 @@ def _valley_points(points: list[Refined], best: Refined, length_m: float) -> lis
 
 def with_swapped_side(lik: Likelihood, cands: Candidates, length_m: float, top: int,
                       max_iter: int = SEARCH_ITER) -> Candidates:
-    """``cands`` with the minima a range-only search from UAV 2's side finds, mapped back and refined in ``lik``.
+    """``cands`` with the minima and valley points a range-only search from UAV 2's side finds, mapped back.
 
     The range likelihood of ``(R, t)`` with the tracks ``(p1, p2)`` is the same function as that of
-    ``(R^T, -R^T t)`` with ``(p2, p1)``, but the search's starts (a rotation grid, linear translations, the
-    mirrors) and its left-perturbation steps are not symmetric: each side finds minima the other's starts
-    miss. In the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side
-    published were ``ambiguous`` from the other, one of them with NEES 298. Bearings (in UAV 2's axes)
-    are left out: the swapped likelihood is the range part only, used for starts.
+    ``(R^T, -R^T t)`` with ``(p2, p1)``, but the search's starts (a rotation grid, linear translations) and its
+    left-perturbation steps are not symmetric: each side finds points the other's starts miss. In the K = 10
+    TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side published were ``ambiguous``
+    from the other, one of them with NEES 298. Bearings (in UAV 2's axes) are left out: the swapped likelihood
+    is the range part only, used for starts.
 
-    ``top`` grid starts on the swapped side, then :func:`search_candidates` there. Its minima and valley
-    points, mapped back, are refined here (new minima) and, as they are, tested as valley evidence
-    against the best minimum here (:func:`search_candidates`).
+    ``top`` grid starts on the swapped side, refined there (:func:`search_candidates`, no mirrors: they found
+    nothing more). A converged minimum there is one here (the same function, another chart): it joins the
+    minima with the NLL and Fisher information evaluated here; the other points are tested here as valley
+    evidence (:func:`_valley_points`) against the best minimum.
     """
     swapped = Likelihood(Window(lik.p2, lik.p1, lik.d), lik.noise, False)
-    found = search_candidates(swapped, grid_starts_toa(swapped, top=top), length_m)
+    found = search_candidates(swapped, grid_starts_toa(swapped, top=top), length_m, mirrors=False, max_iter=max_iter)
     Rs = np.stack([m.R.T for m in found.minima])
     ts = -np.einsum("kij,kj->ki", Rs, np.stack([m.t_m for m in found.minima]))
-    more, _ = _refine_all(lik, [Pose(R, t) for R, t in zip(Rs, ts, strict=True)], max_iter)
-    minima = _merge_minima([*cands.minima, *more], length_m)
     nll, _, fisher = lik.evaluate_batch(Rs, ts)
-    points = [Refined(R, t, float(f), 0, False, float("nan"), F)
-              for R, t, f, F in zip(Rs, ts, nll, fisher, strict=True)]
-    valley = _valley_points(points, min(minima, key=lambda f: f.nll), length_m)
+    back = [Refined(R, t, float(f), m.iterations, m.converged, m.decrement, F)
+            for R, t, f, F, m in zip(Rs, ts, nll, fisher, found.minima, strict=True)]
+    minima = _merge_minima([*cands.minima, *(b for b in back if b.converged)], length_m)
+    valley = _valley_points([b for b in back if not b.converged], min(minima, key=lambda f: f.nll), length_m)
     return Candidates(tuple(_ranked(_merge_minima(minima + valley, length_m) if valley else minima)))
 
 
