@@ -148,9 +148,9 @@ class AssemblerConfig:
     Attributes:
         window_size: samples per window (>= 6, the estimators' minimum).
         window_stride: samples between window starts; 0 means ``window_size``.
-        window_phase: samples between the first window's start and the second's when in ``1 .. stride - 1``
-            (0 = the stride): the windows after the first end a phase apart from those of an assembler with
-            another phase, so pairs that share every stamp do not all complete a window at the same sample.
+        window_phase: accepted samples left out before the first window (``0 .. stride - 1``): the windows
+            then end a phase apart from those of an assembler with another phase, the first one included, so
+            pairs that share every stamp do not all complete a window at the same sample.
         need_bearing: a sample needs a bearing (the AOA methods).
         p1_initial_m: UAV 1's position (global frame, m) at its first twist.
         p2_initial_m: UAV 2's position (its local frame, m) at its first twist.
@@ -526,7 +526,7 @@ class SampleAssembler(StampedStreams):
         self._tw1 = _Track(np.asarray(self.config.p1_initial_m, float))
         self._tw2 = _Track(np.asarray(self.config.p2_initial_m, float))
         self._samples: deque[_Sample] = deque()
-        self._first_step = int(self.config.window_phase) or self.config.stride
+        self._skip = int(self.config.window_phase)  # the phase: the first window starts this many samples in
 
     # ------------------------------------------------------------------ inputs
     def add_range(
@@ -562,7 +562,7 @@ class SampleAssembler(StampedStreams):
 
     # ----------------------------------------------------------------- outputs
     def pop_window(self) -> StampedWindow | None:
-        """The next complete window, or None; advances by the stride (the first time by the phase)."""
+        """The next complete window, or None; advances by the stride."""
         n = self.config.window_size
         s = first_of_one_segment(self._samples, n, lambda x: x.seg)
         if s is None:
@@ -577,7 +577,7 @@ class SampleAssembler(StampedStreams):
             stamps_s=stamps_ns.astype(float) / NS_PER_S,
             stamps_ns=stamps_ns,
         )
-        step, self._first_step = self._first_step, self.config.stride
+        step = self.config.stride
         drop = min(step, len(self._samples))
         for _ in range(drop):
             self._samples.popleft()

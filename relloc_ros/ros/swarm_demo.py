@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         est = SwarmEstimatorNode(parameter_overrides=params(
             num_uavs=args.uavs, composed=True, method=args.method, window_size=args.window,
-            noise_db=args.noise_db, eta=args.eta, qos_reliability="reliable", qos_history="keep_all"))
+            noise_db=args.noise_db, eta=args.eta, qos_reliability="reliable", qos_history="keep_all",
+            stagger_windows=False))  # one window per pair, from the first sample: nothing to stagger
         nodes.append(est)
         executor = make_executor("events")
         executor.add_node(est)

@@ -137,8 +137,9 @@ SWARM_ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "its own residuals needed outliers removed or exceed their 99.9 % point (unchecked)", is_bool),
     ParamSpec("subscribe_peer_poses", False, "also subscribe to the other UAVs' relative_pose outputs for the "
               "cycle tests (per-ego nodes in a swarm)", is_bool),
-    ParamSpec("stagger_windows", True, "with a window_stride > 1, each pair's windows complete at its own phase of "
-              "the stride (swarm.solver.window_phase) instead of every pair's at the same sample", is_bool),
+    ParamSpec("stagger_windows", True, "with a window_stride > 1, each pair's windows (its first included) complete "
+              "at its own phase of the stride (swarm.solver.window_phase) instead of every pair's at the same sample",
+              is_bool),
     ParamSpec("markers_period_s", 1.0, "period of relative_pose_markers (s); 0 = off", in_range(0.0, 3600.0)),
     *[s for s in ESTIMATOR_PARAMS if s.name in _SHARED],
     *TOPIC_PARAMS,

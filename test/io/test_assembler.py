@@ -83,14 +83,14 @@ def test_sliding_window_and_decimating_stride():
     assert starts == [stamps[0], stamps[15], stamps[30]]
 
 
-def test_window_phase_staggers_the_second_window_and_keeps_the_stride():
+def test_window_phase_staggers_every_window_and_keeps_the_stride():
     sc, w, asm, stamps = _setup(n=40, window_size=10, window_stride=5, window_phase=2)
     _feed(asm, sc, w, stamps)
     starts = []
     while (x := asm.pop_window()) is not None:
         starts.append(x.stamps_ns[0])
         np.testing.assert_allclose(x.d_m, w.d_m[stamps.index(x.stamps_ns[0]):][:10])
-    assert starts == [stamps[i] for i in (0, 2, 7, 12, 17, 22, 27)]
+    assert starts == [stamps[i] for i in (2, 7, 12, 17, 22, 27)]
     sc, w, asm, stamps = _setup(n=40, window_size=10, window_stride=5)
     _feed(asm, sc, w, stamps)
     assert [asm.pop_window().stamps_ns[0] for _ in range(2)] == [stamps[0], stamps[5]]

@@ -83,17 +83,17 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
     listener.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 50)
     listener.create_subscription(MarkerArray, "relative_pose_markers", got["markers"].append, 50)
     sim = make(SwarmSimulatorNode, parameter_overrides=_params(
-        num_uavs=3, seed=2, samples=2 * N, speedup=20.0, noise_free=True, wait_for_subscribers=1, truth_every=10))
+        num_uavs=3, seed=2, samples=2 * N + 2, speedup=20.0, noise_free=True, wait_for_subscribers=1, truth_every=10))
     assert spin_until(executor, lambda: all(st.stats["windows_published"] >= 2 for st in est.pairs.values())
                       and got["pose"], 60.0), {k: st.stats for k, st in est.pairs.items()}
     assert sorted(est.pairs) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
-    run = SwarmRun(3, seed=2, samples=2 * N)  # the same swarm without ROS
+    run = SwarmRun(3, seed=2, samples=2 * N + 2)  # the same swarm without ROS
     chunk = run.chunk(0)
     noise = NoiseModel.from_db(-20.0, eta=0.3)
     for key, st in est.pairs.items():
         rot, t = _error(sim, est, key)
         assert rot <= 1e-4 and t <= 1e-3, (key, rot, t)
-        start = window_phase(*key, 3, N) or N  # the staggered second window, in the core
+        start = window_phase(*key, 3, N) + N  # the second window, staggered by the pair's phase (0, 1, 2)
         w = chunk.window(*key, start, N)  # sensor_msgs/Range carries float32
         w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))
         ref = solve_window("sdr_toa_aoa", w, noise)
@@ -162,7 +162,8 @@ class _CorruptRelay(Node):
 
 def test_one_corrupt_uav_does_not_harm_the_other_pairs(rig, spin_until, ros_context):
     make, executor = rig
-    est = _estimator(make, spin_until, executor, num_uavs=4, composed=True)
+    # one window of N samples per pair: unstaggered, every pair's window starts at the first sample
+    est = _estimator(make, spin_until, executor, num_uavs=4, composed=True, stagger_windows=False)
     relay = make(lambda **kw: _CorruptRelay(num_uavs=4, **kw))
     sim = make(SwarmSimulatorNode, parameter_overrides=_params(
         num_uavs=4, seed=5, samples=N, speedup=20.0, noise_free=True, wait_for_subscribers=1,
@@ -226,7 +227,7 @@ def test_residuals_clean_needs_no_outlier_and_a_chi2_below_its_999_point():
 def test_per_ego_nodes_with_odometry_exchange_poses_for_the_cycle_test(rig, spin_until):
     make, executor = rig
     egos = [_estimator(make, spin_until, executor, num_uavs=3, ego_id=k, velocity_source="odom",
-                       subscribe_peer_poses=True) for k in range(3)]
+                       subscribe_peer_poses=True, stagger_windows=False) for k in range(3)]  # one window per pair
     make(SwarmSimulatorNode, parameter_overrides=_params(
         num_uavs=3, seed=2, samples=N, speedup=20.0, noise_free=True, wait_for_subscribers=1,
         velocity_output="odom"))
