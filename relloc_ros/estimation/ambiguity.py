@@ -56,6 +56,8 @@ __all__ = [
     "Candidates",
     "search_candidates",
     "with_swapped_side",
+    "swapped_likelihood",
+    "points_across",
 ]
 
 #: Condition number of the length-scaled Fisher information above which the pose is unobservable.
@@ -519,29 +521,41 @@ def _valley_points(points: list[Refined], best: Refined, length_m: float) -> lis
             and _distinct(p, best, length_m) and gaussian_excess_nats(p, best) > AMBIGUITY_NATS]
 
 
+def swapped_likelihood(lik: Likelihood) -> Likelihood:
+    """The range likelihood of ``lik``'s window seen from UAV 2's side: the tracks swapped, no bearings.
+
+    The range likelihood of ``(R, t)`` with the tracks ``(p1, p2)`` is the same function as that of
+    ``(R^T, -R^T t)`` with ``(p2, p1)`` (:func:`points_across`), but the search's starts (a rotation grid,
+    linear translations), its left-perturbation steps and the Laplace check's probes are not symmetric: each
+    side sees points the other misses. Bearings (in UAV 2's axes) are left out.
+    """
+    return Likelihood(Window(lik.p2, lik.p1, lik.d), lik.noise, False)
+
+
+def points_across(lik: Likelihood, points: tuple[Refined, ...] | list[Refined]) -> list[Refined]:
+    """``points`` of the other side mapped to ``lik``'s: ``(R^T, -R^T t)``, NLL and Fisher information evaluated
+    in ``lik`` (a minimum there is one here: the same function, another chart); iterations, convergence and
+    decrement kept."""
+    Rs = np.stack([p.R.T for p in points])
+    ts = -np.einsum("kij,kj->ki", Rs, np.stack([p.t_m for p in points]))
+    nll, _, fisher = lik.evaluate_batch(Rs, ts)
+    return [Refined(R, t, float(f), p.iterations, p.converged, p.decrement, F)
+            for R, t, f, F, p in zip(Rs, ts, nll, fisher, points, strict=True)]
+
+
 def with_swapped_side(lik: Likelihood, cands: Candidates, length_m: float, top: int,
                       max_iter: int = SEARCH_ITER) -> Candidates:
     """``cands`` with the minima and valley points a range-only search from UAV 2's side finds, mapped back.
 
-    The range likelihood of ``(R, t)`` with the tracks ``(p1, p2)`` is the same function as that of
-    ``(R^T, -R^T t)`` with ``(p2, p1)``, but the search's starts (a rotation grid, linear translations) and its
-    left-perturbation steps are not symmetric: each side finds points the other's starts miss. In the K = 10
-    TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side published were ``ambiguous``
-    from the other, one of them with NEES 298. Bearings (in UAV 2's axes) are left out: the swapped likelihood
-    is the range part only, used for starts.
-
-    ``top`` grid starts on the swapped side, refined there (:func:`search_candidates`, no mirrors: they found
-    nothing more). A converged minimum there is one here (the same function, another chart): it joins the
-    minima with the NLL and Fisher information evaluated here; the other points are tested here as valley
-    evidence (:func:`_valley_points`) against the best minimum.
+    In the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side published were
+    ``ambiguous`` from the other, one of them with NEES 298 (:func:`swapped_likelihood`). ``top`` grid starts on
+    the swapped side, refined there (:func:`search_candidates`, no mirrors: they found nothing more); its
+    converged minima join the minima here, its other points are tested here as valley evidence
+    (:func:`_valley_points`) against the best minimum.
     """
-    swapped = Likelihood(Window(lik.p2, lik.p1, lik.d), lik.noise, False)
+    swapped = swapped_likelihood(lik)
     found = search_candidates(swapped, grid_starts_toa(swapped, top=top), length_m, mirrors=False, max_iter=max_iter)
-    Rs = np.stack([m.R.T for m in found.minima])
-    ts = -np.einsum("kij,kj->ki", Rs, np.stack([m.t_m for m in found.minima]))
-    nll, _, fisher = lik.evaluate_batch(Rs, ts)
-    back = [Refined(R, t, float(f), m.iterations, m.converged, m.decrement, F)
-            for R, t, f, F, m in zip(Rs, ts, nll, fisher, found.minima, strict=True)]
+    back = points_across(lik, found.minima)
     minima = _merge_minima([*cands.minima, *(b for b in back if b.converged)], length_m)
     valley = _valley_points([b for b in back if not b.converged], min(minima, key=lambda f: f.nll), length_m)
     return Candidates(tuple(_ranked(_merge_minima(minima + valley, length_m) if valley else minima)))
