@@ -432,18 +432,23 @@ def _distinct(a: Refined | Pose, b: Refined | Pose, length_m: float) -> bool:
 
 def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
     """The distinct finite results, in order of first appearance; of nearby ones (:func:`_distinct`) the lowest NLL."""
-    found: list[Refined] = []
-    for r in results:
-        if not np.isfinite(r.nll):
-            continue
+    keep = [r for r in results if np.isfinite(r.nll)]
+    if len(keep) < 2:
+        return keep
+    Rs = np.stack([r.R for r in keep]).reshape(len(keep), 9)
+    ts = np.stack([r.t_m for r in keep])
+    gap = ts[:, None, :] - ts[None, :, :]
+    near = ((Rs @ Rs.T >= _TRACE_005) & (np.einsum("abi,abi->ab", gap, gap) <= (0.05 * length_m) ** 2)).tolist()
+    found: list[int] = []  # indices into keep, the lowest NLL of each group of nearby results
+    for k, r in enumerate(keep):
         for i, f in enumerate(found):
-            if not _distinct(r, f, length_m):
-                if r.nll < f.nll:
-                    found[i] = r
+            if near[k][f]:
+                if r.nll < keep[f].nll:
+                    found[i] = k
                 break
         else:
-            found.append(r)
-    return found
+            found.append(k)
+    return [keep[i] for i in found]
 
 
 def _refine_all(lik: Likelihood, starts: list[Pose], max_iter: int) -> tuple[list[Refined], list[Refined]]:

@@ -59,7 +59,7 @@ from relloc_ros import kernels
 from relloc_ros.core.crlb import Crlb, left_jacobian
 from relloc_ros.core.likelihood import Likelihood
 from relloc_ros.core.noise import NoiseModel
-from relloc_ros.core.so3 import log_of_rotation, so3_log
+from relloc_ros.core.so3 import log_of_rotation
 from relloc_ros.core.types import Pose, Window, validate_window
 from relloc_ros.estimation.ambiguity import (
     AMBIGUITY_NATS,
@@ -325,14 +325,13 @@ def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
 
 def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
     """Covariance (ROS order) of the mixture of the first ``keep`` minima, about the best one."""
-    best = cands.best
-    nll = np.array([m.nll for m in cands.minima[:keep]])
+    best, minima = cands.best, cands.minima[:keep]
+    nll = np.array([m.nll for m in minima])
     wts = np.exp(-(nll - nll.min()))
     wts /= wts.sum()
-    cov = np.zeros((6, 6))
-    for wgt, m in zip(wts, cands.minima[:keep], strict=True):
-        e = np.concatenate([m.t_m - best.t_m, so3_log(m.R @ best.R.T)])
-        cov += wgt * (_vague_covariance(m.fisher_left) + np.outer(e, e))
+    vague = np.linalg.inv(np.stack([m.fisher_left for m in minima]) + np.eye(6) / UNINFORMATIVE_VAR)
+    e = np.array([np.concatenate([m.t_m - best.t_m, log_of_rotation(m.R @ best.R.T)]) for m in minima])
+    cov = _ros_order(np.tensordot(wts, vague, axes=1)) + (e.T * wts) @ e
     return 0.5 * (cov + cov.T)
 
 
