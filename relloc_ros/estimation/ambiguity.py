@@ -549,17 +549,21 @@ def points_across(lik: Likelihood, points: tuple[Refined, ...] | list[Refined]) 
 
 
 def with_swapped_side(lik: Likelihood, cands: Candidates, length_m: float, top: int,
-                      max_iter: int = SEARCH_ITER) -> Candidates:
+                      max_iter: int = SEARCH_ITER, convex: Pose | None = None) -> Candidates:
     """``cands`` with the minima and valley points a range-only search from UAV 2's side finds, mapped back.
 
     In the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side published were
-    ``ambiguous`` from the other, one of them with NEES 298 (:func:`swapped_likelihood`). ``top`` grid starts on
-    the swapped side, refined there (:func:`search_candidates`, no mirrors: they found nothing more); its
-    converged minima join the minima here, its other points are tested here as valley evidence
-    (:func:`_valley_points`) against the best minimum.
+    ``ambiguous`` from the other, one of them with NEES 298 (:func:`swapped_likelihood`). The starts there: the
+    convex answer ``convex`` seen from UAV 2 (when given), ``top`` grid starts and the mirrors, refined there
+    (:func:`search_candidates`; without the convex answer and the mirrors a window whose best minimum is 1.6 nats
+    below the one found here was published with NEES 458). Its converged minima join the minima here, its other
+    points are tested here as valley evidence (:func:`_valley_points`) against the best minimum.
     """
     swapped = swapped_likelihood(lik)
-    found = search_candidates(swapped, grid_starts_toa(swapped, top=top), length_m, mirrors=False, max_iter=max_iter)
+    starts = grid_starts_toa(swapped, top=top)
+    if convex is not None:
+        starts = [Pose(convex.R.T, -(convex.R.T @ convex.t_m)), *starts]
+    found = search_candidates(swapped, starts, length_m, max_iter=max_iter)
     back = points_across(lik, found.minima)
     minima = _merge_minima([*cands.minima, *(b for b in back if b.converged)], length_m)
     valley = _valley_points([b for b in back if not b.converged], min(minima, key=lambda f: f.nll), length_m)

@@ -466,7 +466,8 @@ def solve_window(
             check_p = CLEANED_P if cleaned else INCONSISTENT_P
             check = consistency(lik, best.pose, check_p)
     if not quick and not cands.ambiguous and (not lik.with_bearings or not np.any(lik.bw)):
-        cands = with_swapped_side(lik, cands, L_m, GRID_STARTS_TOA)  # range-only: search from UAV 2's side too
+        # range-only: searched from UAV 2's side too
+        cands = with_swapped_side(lik, cands, L_m, GRID_STARTS_TOA, convex=Pose(e.R, e.t_m))
         if cands.best is not best:
             best = cands.best
             check = consistency(lik, best.pose, check_p) if robust else None

@@ -530,10 +530,14 @@ def test_profile_covariance_numpy_path_equals_the_compiled_one() -> None:
     assert np.isclose(f1, f2, rtol=1e-6) and np.allclose(C1, C2, rtol=1e-6, atol=1e-12 * np.abs(C1).max())
 
 
-def test_range_only_window_is_searched_from_the_peers_side_too(monkeypatch: pytest.MonkeyPatch) -> None:
-    """K = 10 TOA-only swarm (seed 7), pair (9, 4), samples 30-54: from UAV 1's side the search finds no second
-    minimum within 6 nats and both Laplace rings pass, yet the truth is 4.6 nats above the minimum and ~17 sigma
-    away (NEES ~300). From UAV 2's side the search stops in the valley between them: ambiguous from both sides."""
+@pytest.mark.parametrize("samples, a, b, start", [(60, 9, 4, 30), (100, 7, 5, 31)])
+def test_range_only_window_is_searched_from_the_peers_side_too(
+        monkeypatch: pytest.MonkeyPatch, samples: int, a: int, b: int, start: int) -> None:
+    """K = 10 TOA-only swarm (seed 7). Pair (9, 4), samples 30-54 of a 60-sample run: from UAV 1's side the search
+    finds no second minimum within 6 nats and both Laplace rings pass, yet the truth is 4.6 nats above the minimum
+    and ~17 sigma away (NEES ~300); from UAV 2's side the search stops in the valley between them. Pair (7, 5),
+    samples 31-55 of a 100-sample run: UAV 1's side misses the best minimum (1.6 nats lower, in the truth's basin)
+    that UAV 2's side finds from the convex answer; alone it publishes NEES ~460. Ambiguous from both sides."""
     from dataclasses import replace
 
     from relloc_ros.core.likelihood import Likelihood
@@ -541,18 +545,20 @@ def test_range_only_window_is_searched_from_the_peers_side_too(monkeypatch: pyte
     from relloc_ros.swarm import make_swarm, pose_error, simulate_swarm
 
     sw = make_swarm(10, 7, max_range_m=1000.0)
-    m = simulate_swarm(sw, NOISE, np.random.default_rng(8), 0, 60, with_bearings=False)
-    for a, b in ((9, 4), (4, 9)):
-        w = m.window(a, b, 30, 25)
-        w = replace(w, d_m=w.d_m.astype(np.float32).astype(float))  # as sensor_msgs/Range carries them
-        r = solve_window("sdr_toa", w, NOISE)
-        assert r.status == "ambiguous", (a, b, r.message)
-        truth = sw.relative_pose(a, b)
-        lik = Likelihood(w, NOISE, False)
+    m = simulate_swarm(sw, NOISE, np.random.default_rng(8), 0, samples, with_bearings=False)
+
+    def window(i: int, j: int) -> Window:
+        w = m.window(i, j, start, 25)
+        return replace(w, d_m=w.d_m.astype(np.float32).astype(float))  # as sensor_msgs/Range carries them
+
+    for i, j in ((a, b), (b, a)):
+        r = solve_window("sdr_toa", window(i, j), NOISE)
+        assert r.status == "ambiguous", (i, j, r.message)
+        truth = sw.relative_pose(i, j)
+        lik = Likelihood(window(i, j), NOISE, False)
         assert lik.nll(truth.R, truth.t_m) - lik.nll(r.pose.R, r.pose.t_m) < 6.0
     with monkeypatch.context() as mp:  # one side only: published, confident and wrong
-        mp.setattr(pipeline, "with_swapped_side", lambda lik, cands, *args: cands)
-        w = m.window(9, 4, 30, 25)
-        r = solve_window("sdr_toa", replace(w, d_m=w.d_m.astype(np.float32).astype(float)), NOISE)
-        err = pose_error(sw.relative_pose(9, 4), r.pose)
+        mp.setattr(pipeline, "with_swapped_side", lambda lik, cands, *args, **kwargs: cands)
+        r = solve_window("sdr_toa", window(a, b), NOISE)
+        err = pose_error(sw.relative_pose(a, b), r.pose)
         assert r.status == "ok" and err @ np.linalg.solve(r.cov_ros, err) > 100.0
