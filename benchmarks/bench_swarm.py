@@ -143,7 +143,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
     per_pair_nees = [np.mean(v) for v in nees.values() if v]
     out = {
-        "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window,
+        "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window, "staggered": stagger,
         "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else "")
         + ("" if stagger or stride == 1 else ", not staggered"),
         "wall_s": wall, "solved": sum(s["windows_solved"] for s in stats.values()),
@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(main_run)
     print(HEADER)
     print(_row(main_run), flush=True)
-    burst = -(-main_run["pairs"] // (main_run["stride"] if "not staggered" not in main_run["executor"] else 1))
+    burst = -(-main_run["pairs"] // (main_run["stride"] if main_run["staggered"] else 1))
     print(f"solvers: {main_run['wall_per_estimate_ms']:.2f} ms wall per estimate in solve_window, busy "
           f"{main_run['solver_busy'] / main_run['workers']:.2f} of the time each, waiting for a window "
           f"{main_run['solver_idle']:.2f}; burst bound on the latency of the last window of a sample: "

@@ -319,8 +319,13 @@ def _estimate_back(e: Estimate, frames: Frames) -> Estimate:
     return dataclasses.replace(e, R=p.R, t_m=p.t_m, phi_rad=log_of_rotation(p.R))
 
 
+def _vague_left(fisher_left: np.ndarray) -> np.ndarray:
+    """``(F + I / UNINFORMATIVE_VAR)^-1`` over ``(dtheta, t)`` of one Fisher information (6, 6) or a stack (k, 6, 6)."""
+    return np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR)
+
+
 def _vague_covariance(fisher_left: np.ndarray) -> np.ndarray:
-    return _ros_order(np.linalg.inv(fisher_left + np.eye(6) / UNINFORMATIVE_VAR))
+    return _ros_order(_vague_left(fisher_left))
 
 
 def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
@@ -329,7 +334,7 @@ def _mixture_covariance(cands: Candidates, keep: int) -> np.ndarray:
     nll = np.array([m.nll for m in minima])
     wts = np.exp(-(nll - nll.min()))
     wts /= wts.sum()
-    vague = np.linalg.inv(np.stack([m.fisher_left for m in minima]) + np.eye(6) / UNINFORMATIVE_VAR)
+    vague = _vague_left(np.stack([m.fisher_left for m in minima]))
     e = np.array([np.concatenate([m.t_m - best.t_m, log_of_rotation(m.R @ best.R.T)]) for m in minima])
     cov = _ros_order(np.tensordot(wts, vague, axes=1)) + (e.T * wts) @ e
     return 0.5 * (cov + cov.T)

@@ -577,11 +577,10 @@ class SampleAssembler(StampedStreams):
             stamps_s=stamps_ns.astype(float) / NS_PER_S,
             stamps_ns=stamps_ns,
         )
-        step = self.config.stride
-        drop = min(step, len(self._samples))
+        drop = min(self.config.stride, len(self._samples))
         for _ in range(drop):
             self._samples.popleft()
-        self._skip = step - drop
+        self._skip = self.config.stride - drop
         return w
 
     def flush(self) -> None:

@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing.connection import wait as wait_for
 
 import numpy as np
@@ -264,15 +264,14 @@ class SwarmEstimatorNode(Node):
 
     def _make_pair(self, e: tuple[int, int]) -> PairState:
         p = self._p
-        stride = int(p["window_stride"]) or int(p["window_size"])
-        phase = window_phase(*e, int(p["num_uavs"]), stride) if p["stagger_windows"] else 0
         cfg = AssemblerConfig(
-            window_size=int(p["window_size"]), window_stride=int(p["window_stride"]), window_phase=phase,
-            need_bearing=self._need_bearing,
+            window_size=int(p["window_size"]), window_stride=int(p["window_stride"]), need_bearing=self._need_bearing,
             p1_initial_m=tuple(self._init_m[e[0]]), p2_initial_m=tuple(self._init_m[e[1]]),
             sync_tolerance_ns=int(round(float(p["sync_tolerance_s"]) * NS_PER_S)),
             match_timeout_ns=int(round(float(p["match_timeout_s"]) * NS_PER_S)),
             max_waiting=int(p["max_waiting_ranges"]), bearing_unit_tol=float(p["bearing_unit_tolerance"]))
+        if p["stagger_windows"]:
+            cfg = replace(cfg, window_phase=window_phase(*e, int(p["num_uavs"]), cfg.stride))
         return PairState(e[0], e[1], SampleAssembler(cfg, on_reject=lambda r, e=e: self._warn(
             f"{e}:{r.reason}", f"uav_{e[0]} -> uav_{e[1]}: rejected {r.stream} at {r.stamp_ns} ns: {r.detail}")))
 
