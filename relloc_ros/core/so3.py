@@ -6,6 +6,8 @@ Rotation vectors ``phi_rad`` are axis * angle (rad). Quaternions are scalar-last
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -189,8 +191,25 @@ def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     a = _as_mat3(r, "r")
     if not is_so3(a, atol=1e-5):
         raise GeometryError("r is not a rotation matrix")
-    q = Rotation.from_matrix(a).as_quat()
-    return -q if q[3] < 0 else q
+    return _markley_quat(a.tolist())
+
+
+def _markley_quat(m: list[list[float]]) -> np.ndarray:
+    """Markley's quaternion of a rotation matrix (rows as lists): from the largest of the diagonal and the trace,
+    normalised, ``w >= 0``; scalar arithmetic (a message's quaternion, many times a second)."""
+    tr = m[0][0] + m[1][1] + m[2][2]
+    i = max(range(3), key=lambda k: m[k][k])
+    q = [0.0, 0.0, 0.0, 0.0]
+    if tr > m[i][i]:
+        q = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1], 1.0 + tr]
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q[i] = 1.0 - tr + 2.0 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+        q[3] = m[k][j] - m[j][k]
+    s = (-1.0 if q[3] < 0 else 1.0) / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([q[0] * s, q[1] * s, q[2] * s, q[3] * s])
 
 
 def matrix_from_quat(q_xyzw: np.ndarray) -> np.ndarray:

@@ -14,12 +14,48 @@ __all__ = ["certificate_spectrum"]
 
 @kernel
 def _combine(z, Cs):  # pragma: no cover - compiled
-    """``sum_k z_k Cs[k]`` (n x n)."""
+    """``sum_k z_k Cs[k]`` (n x n), summed over ``k`` in order, entry by entry (no temporaries)."""
     n = Cs.shape[1]
     out = np.zeros((n, n))
     for k in range(Cs.shape[0]):
-        out += z[k] * Cs[k]
+        zk = z[k]
+        for i in range(n):
+            for j in range(n):
+                out[i, j] += zk * Cs[k, i, j]
     return out
+
+
+@kernel
+def _nonzeros(Cs):  # pragma: no cover - compiled
+    """The nonzero entries of the stack ``Cs`` as ``(k, i, j, value)`` arrays, in ``k``-major order."""
+    count = 0
+    for v in Cs.ravel():
+        if v != 0.0:
+            count += 1
+    ks, rows, cols = np.empty(count, np.int64), np.empty(count, np.int64), np.empty(count, np.int64)
+    vals = np.empty(count)
+    c = 0
+    for k in range(Cs.shape[0]):
+        for i in range(Cs.shape[1]):
+            for j in range(Cs.shape[2]):
+                if Cs[k, i, j] != 0.0:
+                    ks[c], rows[c], cols[c], vals[c] = k, i, j, Cs[k, i, j]
+                    c += 1
+    return ks, rows, cols, vals
+
+
+@kernel
+def _combine_columns(N, Cs):  # pragma: no cover - compiled
+    """``G[j] = sum_k N[k, j] Cs[k]`` for every column ``j`` of ``N`` over the stack's nonzero entries only:
+    the sparse constraint matrices make this a few thousand products. Equal to :func:`_combine` of each column
+    (the same order over ``k``; the skipped terms are exact zeros)."""
+    ks, rows, cols, vals = _nonzeros(Cs)
+    nz, n = N.shape[1], Cs.shape[1]
+    G = np.zeros((nz, n, n))
+    for j in range(nz):
+        for c in range(ks.shape[0]):
+            G[j, rows[c], cols[c]] += N[ks[c], j] * vals[c]
+    return G
 
 
 @kernel
@@ -35,10 +71,8 @@ def _off_y(S, yh):  # pragma: no cover - compiled
 @kernel
 def _push_psd(S, y, Cs, N, norm, max_iter, cert_tol):  # pragma: no cover - compiled
     """The spectrum off ``y`` after moving ``S`` along the multiplier null space ``N`` (the numpy twin's steps)."""
+    G = _combine_columns(N, Cs)
     nz = N.shape[1]
-    G = np.empty((nz, S.shape[0], S.shape[0]))
-    for j in range(nz):
-        G[j] = _combine(np.ascontiguousarray(N[:, j]), Cs)
     yh = y / np.linalg.norm(y)
     goal = 1e-6 * norm
     ev, V = _off_y(S, yh)
