@@ -77,6 +77,12 @@ def _rmse(truth: dict, book: dict) -> tuple[float, float]:
     return float(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1)))), float(np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))))
 
 
+def _nees(truth, e) -> float:
+    """NEES (6 dof) of a published estimate against the truth."""
+    err = pose_error(truth, e.pose)
+    return float(err @ np.linalg.solve(e.cov_ros, err))
+
+
 def run(k: int, method: str, stride: int, window: int, duration_s: float, executor_kind: str,
         snapshots: int = 0, solver_processes: int = 0, stagger: bool = True) -> dict:
     """One configuration for ``duration_s`` of simulated (= wall) time; returns its figures."""
@@ -98,7 +104,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     truth_sw = make_swarm(k, SEED, max_range_m=1000.0)
     truth = {e: truth_sw.relative_pose(*e) for e in truth_sw.edges}
     books: list[dict] = []
-    nees: dict = {e: [] for e in truth}
+    published: dict = {e: [] for e in truth}
     seen: dict = {}
     # wait for the first sample, then measure the run
     while est.messages_received == 0:
@@ -116,12 +122,11 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         if now - last_check < 0.1:
             continue
         last_check = now
-        for key, st in est.pairs.items():  # NEES of every new published pose (10 times a second)
+        for key, st in est.pairs.items():  # every new published pose (10 times a second); NEES after the run
             e = st.estimate
             if e is not None and seen.get(key) != e.stamp_ns:
                 seen[key] = e.stamp_ns
-                err = pose_error(truth[key], e.pose)
-                nees[key].append(float(err @ np.linalg.solve(e.cov_ros, err)))
+                published[key].append(e)
         if sim.poll() is not None and not any(st.pending for st in est.pairs.values()) and now - wall0 > duration_s:
             break
     wall, own_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -141,7 +146,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     solver_wall = float(sum(x[1] for x in log))
     children = cpu - own_cpu
     lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
-    per_pair_nees = [np.mean(v) for v in nees.values() if v]
+    per_pair_nees = [np.mean([_nees(truth[key], e) for e in v]) for key, v in published.items() if v]
     out = {
         "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window, "staggered": stagger,
         "executor": executor_kind + (f" + {solver_processes} procs" if solver_processes else "")
