@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -320,3 +322,24 @@ def test_window_phases_spread_the_pairs_evenly_and_match_both_directions(k, stri
         window_phase(2, 2, k, stride)
     with pytest.raises(ValueError, match="distinct ids"):
         window_phase(0, k, k, stride)
+
+
+def test_solver_workers_start_with_one_blas_thread_and_leave_this_process_environment_alone(monkeypatch):
+    from pathlib import Path
+
+    from relloc_ros.swarm.pool import SINGLE_THREAD_VARS, SolverWorker
+
+    for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # a user's own setting is kept
+    before = dict(os.environ)
+    wk = SolverWorker()
+    try:
+        wk.wait_started()
+        raw = Path(f"/proc/{wk.pid}/environ").read_bytes().split(b"\0")
+        env = dict(kv.decode().split("=", 1) for kv in raw if b"=" in kv)
+    finally:
+        wk.close()
+    assert env["OPENBLAS_NUM_THREADS"] == "1" and env["MKL_NUM_THREADS"] == "1" and env["OMP_NUM_THREADS"] == "3"
+    assert set(SINGLE_THREAD_VARS) <= set(env)
+    assert dict(os.environ) == before
