@@ -4,7 +4,8 @@ The swarm simulator runs in its own process (as drivers would) and publishes at 
 composed swarm estimator (every UAV an ego, one subscription per topic) runs here, solving in its solver
 thread or in worker processes (``solver_processes``). Per configuration: windows solved / published /
 withheld by the swarm gate (contradicted + unchecked) / dropped, p50 / p95 latency (a window's last
-sample arriving -> its pose published or withheld), CPU per pair-estimate in ``solve_window`` and in the
+sample arriving -> its pose published or withheld) and from the window's last stamp (the simulator's
+publication, transport and the node's intake included), CPU per pair-estimate in ``solve_window`` and in the
 route test, CPU per estimate of the node's process (intake, assembly, dispatch, publishing, diagnostics,
 this loop) and of the workers, process CPU, intake CPU per message (the node's process less its in-process
 solves, per message), mean NEES per pair of the published poses, and the RMSE of the fused estimate
@@ -146,6 +147,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
     solver_wall = float(sum(x[1] for x in log))
     children = cpu - own_cpu
     lat = np.array([x[3] for x in log]) * 1e3 if log else np.array([np.nan])
+    age = np.array([x[5] for x in log]) * 1e3 if log else np.array([np.nan])
     per_pair_nees = [np.mean([_nees(truth[key], e) for e in v]) for key, v in published.items() if v]
     out = {
         "k": k, "pairs": len(stats), "method": method, "stride": stride, "window": window, "staggered": stagger,
@@ -156,6 +158,7 @@ def run(k: int, method: str, stride: int, window: int, duration_s: float, execut
         "gated": sum(s["windows_contradicted"] + s["windows_unchecked"] for s in stats.values()),
         "dropped": sum(s["windows_dropped"] for s in stats.values()),
         "lat_p50_ms": float(np.median(lat)), "lat_p95_ms": float(np.percentile(lat, 95)),
+        "age_p50_ms": float(np.median(age)), "age_p95_ms": float(np.percentile(age, 95)),
         "cpu_per_estimate_ms": 1e3 * solver_cpu / max(len(log), 1), "process_cpu_per_s": cpu / wall,
         "check_cpu_per_estimate_ms": 1e3 * check_cpu / max(len(log), 1),
         "node_cpu_per_estimate_ms": 1e3 * (own_cpu - (0.0 if solver_processes else solver_cpu + check_cpu))
@@ -244,6 +247,7 @@ def intake(executor_kind: str, raw: bool, topics: int = 90, rounds: int = 60) ->
 def _row(r: dict) -> str:
     return (f"| {r['k']} | {r['pairs']} | {r['method']} | {r['stride']} | {r['executor']} | {r['solved']} | "
             f"{r['published']} | {r['gated']} | {r['dropped']} | {r['lat_p50_ms']:.1f} | {r['lat_p95_ms']:.1f} | "
+            f"{r['age_p50_ms']:.1f} / {r['age_p95_ms']:.1f} | "
             f"{r['cpu_per_estimate_ms']:.2f} + {r['check_cpu_per_estimate_ms']:.2f} | "
             f"{r['node_cpu_per_estimate_ms']:.2f} / {r['worker_cpu_per_estimate_ms']:.2f} | "
             f"{r['process_cpu_per_s']:.2f} | {r['messages'] / r['wall_s']:.0f} | "
@@ -252,9 +256,10 @@ def _row(r: dict) -> str:
 
 
 HEADER = ("| K | directed pairs | method | stride | executor | windows solved | published | gated | dropped | "
-          "latency p50 (ms) | p95 (ms) | CPU per estimate: solve_window + route test (ms) | "
+          "latency p50 (ms) | p95 (ms) | from the stamp p50 / p95 (ms) | "
+          "CPU per estimate: solve_window + route test (ms) | "
           "CPU per estimate: node / workers (ms) | process CPU (cores) | msgs/s | "
-          "intake CPU per msg (us) | mean NEES (pair min-max) |\n|" + "---|" * 17)
+          "intake CPU per msg (us) | mean NEES (pair min-max) |\n|" + "---|" * 18)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -312,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
               "process CPU (cores, workers included), solve_window CPU per estimate (ms), dropped")
         for r in sweep:
             print(f"  K = {r['k']:2d}: {r['pairs']:3d} pairs, {r['process_cpu_per_s']:.3f} cores, "
-                  f"{r['cpu_per_estimate_ms']:.2f} ms, dropped {r['dropped']}, p95 {r['lat_p95_ms']:.1f} ms")
+                  f"{r['cpu_per_estimate_ms']:.2f} ms, dropped {r['dropped']}, p95 {r['lat_p95_ms']:.1f} ms "
+                  f"(from the stamp {r['age_p95_ms']:.1f} ms)")
         for name, rows_fit in (("all K", sweep), ("K without dropped windows", [r for r in sweep if not r["dropped"]])):
             if len(rows_fit) < 3:
                 print(f"  linear fit over {name}: fewer than 3 points")

@@ -184,7 +184,9 @@ class SwarmEstimatorNode(Node):
         reverse_tests: the last tests of the pairs estimated both ways (:func:`relloc_ros.swarm.reverse_tests`).
         latencies_s: every published pose's latency, last sample's arrival -> published (s).
         solve_log: (pair, solve_time_s, solver thread CPU s in solve_window, latency_s, CPU s of the route test
-            and the quaternion) of every solved window (bounded).
+            and the quaternion, age_s) of every solved window (bounded); ``age_s``: this machine's clock at the
+            answer less the window's last stamp (transport and intake included; meaningful when the stamps come
+            from a clock synchronised with this machine's, as the simulator's).
         solver_idle_s: time the solver thread waited for a window (s).
         messages_received: input messages taken by the callbacks (each counted once, however many pairs it feeds).
         ready: set once the solver thread has compiled (or loaded) its kernels.
@@ -221,7 +223,7 @@ class SwarmEstimatorNode(Node):
         self.cycle_tests: list = []
         self.reverse_tests: list = []
         self.latencies_s: deque[float] = deque(maxlen=100_000)
-        self.solve_log: deque[tuple[tuple[int, int], float, float, float, float]] = deque(maxlen=100_000)
+        self.solve_log: deque[tuple[tuple[int, int], float, float, float, float, float]] = deque(maxlen=100_000)
         self.messages_received = 0
         self.solver_idle_s = 0.0
         self._ego_reported: dict[int, int] = {}
@@ -565,6 +567,7 @@ class SwarmEstimatorNode(Node):
             except Exception as exc:  # noqa: BLE001 - context shut down while solving
                 self.get_logger().debug(f"publish failed: {exc}")
         latency = time.perf_counter() - arrival_s
+        age = (time.time_ns() - w.last_stamp_ns) / NS_PER_S
         with self._lock:
             s = st.stats
             s["windows_solved"] += 1
@@ -572,7 +575,7 @@ class SwarmEstimatorNode(Node):
             s["route_chi2"], s["routes"] = res.route_chi2, res.routes
             s["residual_chi2"], s["residual_dof"] = res.residual_chi2, res.residual_dof
             s["last_stamp_ns"] = max(s["last_stamp_ns"], w.last_stamp_ns)
-            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency, res.check_cpu_s))
+            self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency, res.check_cpu_s, age))
             if published:
                 s["windows_published"] += 1
                 s["latency_s"] = latency
