@@ -74,6 +74,8 @@ Nothing that was good is dropped because something else was bad."""
 from __future__ import annotations
 
 import bisect
+import itertools
+import math
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -267,7 +269,10 @@ class _Track:
 
     def prune(self, before_ns: int | None, keep: int) -> None:
         """Drop entries older than ``before_ns`` (the newest always stays) and beyond the cap ``keep``."""
-        k = len(self.stamps) - keep
+        n = len(self.stamps)
+        if n <= keep and (before_ns is None or n == 0 or self.stamps[0] >= before_ns):
+            return  # nothing to drop (after every message of every pair: the common case)
+        k = n - keep
         if before_ns is not None:
             k = max(k, min(bisect.bisect_left(self.stamps, before_ns), len(self.stamps) - 1))
         if k > 0:
@@ -302,6 +307,8 @@ def _median(values: list[int]) -> float:
 
 def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     """``x`` as a float (3,) array, or None when it is not 3 finite numbers."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (3,):  # a converted message: no copy
+        return x if math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2]) else None
     try:
         a = np.asarray(x, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -309,6 +316,12 @@ def _vec3(x: Sequence[float] | np.ndarray) -> np.ndarray | None:
     if a.shape != (3,) or not np.isfinite(a).all():
         return None
     return a
+
+
+def _norm3(a: np.ndarray) -> float:
+    """``float(np.linalg.norm(a))`` of a float (3,) array (the same ``sqrt(a . a)``) without its per-call cost."""
+    return math.sqrt(float(a @ a))
+
 
 class RejectionCounter:
     """Counted, reported rejections of bad input (shared by the sample and the odometry assemblers).
@@ -357,7 +370,7 @@ def check_bearing(u: Sequence[float] | np.ndarray, unit_tol: float) -> tuple[np.
     a = _vec3(u)
     if a is None:
         return None, "nonfinite", f"bearing {u!r} is not 3 finite numbers"
-    norm = float(np.linalg.norm(a))
+    norm = _norm3(a)
     if abs(norm - 1.0) > unit_tol:
         return None, "bearing_not_unit", f"bearing norm {norm:.6g}, tolerance {unit_tol:.3g}"
     return a / norm, "", ""
@@ -367,9 +380,12 @@ def first_of_one_segment(samples: deque, n: int, seg: Callable[[Any], Any]) -> l
     """The first ``n`` of ``samples`` when they share one segment (``seg(sample)``); samples before a change of
     segment within them are dropped from ``samples`` (a window never spans a break). None when too few."""
     while len(samples) >= n:
-        s = [samples[i] for i in range(n)]
-        j = next((i for i in range(1, n) if seg(s[i]) != seg(s[0])), None)
-        if j is None:
+        s = list(itertools.islice(samples, n))
+        s0 = seg(s[0])
+        for j in range(1, n):
+            if seg(s[j]) != s0:
+                break
+        else:
             return s
         for _ in range(j):
             samples.popleft()
@@ -608,7 +624,7 @@ class SampleAssembler(StampedStreams):
         v = _vec3(v_mps)
         if v is None:
             return self._reject(stream, "nonfinite", stamp_ns, f"{stream} velocity {v_mps!r} is not 3 finite numbers")
-        speed = float(np.linalg.norm(v))
+        speed = _norm3(v)
         if speed > cfg.max_speed_mps:
             return self._reject(stream, "twist_implausible_speed", stamp_ns,
                                 f"{stream} speed {speed:.6g} m/s above {cfg.max_speed_mps:.6g} m/s")
@@ -617,7 +633,7 @@ class SampleAssembler(StampedStreams):
             return bad
         if track.stamps and 0 < stamp_ns - track.stamps[-1] <= cfg.max_twist_gap_ns:
             dt_s = (stamp_ns - track.stamps[-1]) / NS_PER_S
-            accel = float(np.linalg.norm(v - track.v_mps[-1])) / dt_s
+            accel = _norm3(v - track.v_mps[-1]) / dt_s
             if accel > cfg.max_accel_mps2:
                 return self._reject(stream, "twist_implausible_accel", stamp_ns,
                                     f"{stream} velocity change {accel:.6g} m/s^2 above {cfg.max_accel_mps2:.6g}")
