@@ -160,7 +160,7 @@ class PairState:
         "route_chi2": float("nan"), "routes": 0, "residual_chi2": float("nan"), "residual_dof": 0,
         "last_stamp_ns": 0, "last_status": "waiting", "last_message": "no window yet",
         "samples_used": 0,
-        "solve_time_s": float("nan"), "latency_s": float("nan")})
+        "solve_time_s": float("nan"), "latency_s": float("nan"), "age_s": float("nan")})
     estimate: PoseEstimate | None = None
     last_positions_m: tuple[np.ndarray, np.ndarray] | None = None
     latencies_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
@@ -578,7 +578,7 @@ class SwarmEstimatorNode(Node):
             self.solve_log.append((st.key, res.solve_time_s, res.cpu_s, latency, res.check_cpu_s, age))
             if published:
                 s["windows_published"] += 1
-                s["latency_s"] = latency
+                s["latency_s"], s["age_s"] = latency, age
                 st.latencies_s.append(latency)
                 self.latencies_s.append(latency)
                 if st.estimate is None or w.last_stamp_ns >= st.estimate.stamp_ns:  # solver threads may finish
@@ -663,6 +663,7 @@ class SwarmEstimatorNode(Node):
                 "route_chi2": f"{s['route_chi2']:.3g}", "routes": s["routes"],
                 "residual_chi2": f"{s['residual_chi2']:.3g}", "residual_dof": s["residual_dof"],
                 "solve_time_s": f"{s['solve_time_s']:.6f}", "latency_s": f"{s['latency_s']:.6f}",
+                "age_s": f"{s['age_s']:.6f}",
                 "cycle_tests": len(mine), "cycle_failures": len(failed),
                 "cycle_worst_chi2": f"{max((t.chi2 for t in mine), default=float('nan')):.3g}",
                 "cycle_failed_triangles": " ".join("-".join(map(str, t.triangle)) for t in failed),

@@ -116,6 +116,7 @@ def test_composed_swarm_over_dds_every_pair_exact_and_equal_to_solve_window(rig,
     assert values["cycle_tests"] == "1" and values["cycle_failures"] == "0" and values["status"] == "ok"
     assert values["reverse_consistent"] == "True"  # uav_0 -> uav_1 against uav_1 -> uav_0
     assert int(values["windows_published"]) >= 2 and values["rejected_total"] == "0"
+    assert np.isfinite(float(values["latency_s"])) and np.isfinite(float(values["age_s"]))  # both set on publish
 
 
 def test_a_solver_process_that_dies_is_replaced_and_the_node_goes_on(rig, spin_until):
