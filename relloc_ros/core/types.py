@@ -48,6 +48,11 @@ class Pose:
         """Map global points ``(..., 3)`` to UAV 2's local frame."""
         return (np.asarray(p_global_m) - self.t_m) @ self.R
 
+    def inverse(self) -> Pose:
+        """The inverse transform (global -> UAV 2 local): ``(R^T, -R^T t)``."""
+        Rt = self.R.T
+        return Pose(Rt, -(Rt @ np.asarray(self.t_m, float)))
+
 @dataclass(frozen=True)
 class Window:
     """N synchronous samples.

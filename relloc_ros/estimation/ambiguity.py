@@ -421,13 +421,15 @@ class Candidates:
         return self.gap_nats < AMBIGUITY_NATS
 
 
-#: cos(0.05 rad) in trace form: two rotations are more than 0.05 rad apart when trace(Ra^T Rb) < this.
-_TRACE_005 = 1.0 + 2.0 * float(np.cos(0.05))
+#: Two poses are one minimum within this rotation (rad) and this fraction of the length scale in translation.
+_NEAR = 0.05
+#: cos(_NEAR) in trace form: two rotations are more than _NEAR rad apart when trace(Ra^T Rb) < this.
+_TRACE_005 = 1.0 + 2.0 * float(np.cos(_NEAR))
 
 
 def _distinct(a: Refined | Pose, b: Refined | Pose, length_m: float) -> bool:
     """More than 0.05 rad or 0.05 L apart (rotation compared by ``trace(Ra^T Rb)``: no validation, hot path)."""
-    return float(np.vdot(a.R, b.R)) < _TRACE_005 or float(np.linalg.norm(a.t_m - b.t_m)) > 0.05 * length_m
+    return float(np.vdot(a.R, b.R)) < _TRACE_005 or float(np.linalg.norm(a.t_m - b.t_m)) > _NEAR * length_m
 
 
 def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
@@ -438,7 +440,8 @@ def _merge_minima(results: list[Refined], length_m: float) -> list[Refined]:
     Rs = np.stack([r.R for r in keep]).reshape(len(keep), 9)
     ts = np.stack([r.t_m for r in keep])
     gap = ts[:, None, :] - ts[None, :, :]
-    near = ((Rs @ Rs.T >= _TRACE_005) & (np.einsum("abi,abi->ab", gap, gap) <= (0.05 * length_m) ** 2)).tolist()
+    # the rule of _distinct for every pair at once
+    near = ((Rs @ Rs.T >= _TRACE_005) & (np.einsum("abi,abi->ab", gap, gap) <= (_NEAR * length_m) ** 2)).tolist()
     found: list[int] = []  # indices into keep, the lowest NLL of each group of nearby results
     for k, r in enumerate(keep):
         for i, f in enumerate(found):
@@ -552,17 +555,17 @@ def with_swapped_side(lik: Likelihood, cands: Candidates, length_m: float, top: 
                       max_iter: int = SEARCH_ITER, convex: Pose | None = None) -> Candidates:
     """``cands`` with the minima and valley points a range-only search from UAV 2's side finds, mapped back.
 
-    In the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side published were
-    ``ambiguous`` from the other, one of them with NEES 298 (:func:`swapped_likelihood`). The starts there: the
+    On the K = 10 TOA-only swarm (seed 7) 10 of the 16 unordered pairs' windows that one side alone would publish
+    are ``ambiguous`` from the other, one of them with NEES 298 (:func:`swapped_likelihood`). The starts there: the
     convex answer ``convex`` seen from UAV 2 (when given), ``top`` grid starts and the mirrors, refined there
     (:func:`search_candidates`; without the convex answer and the mirrors a window whose best minimum is 1.6 nats
-    below the one found here was published with NEES 458). Its converged minima join the minima here, its other
+    below the one found here is published with NEES 458). Its converged minima join the minima here, its other
     points are tested here as valley evidence (:func:`_valley_points`) against the best minimum.
     """
     swapped = swapped_likelihood(lik)
     starts = grid_starts_toa(swapped, top=top)
     if convex is not None:
-        starts = [Pose(convex.R.T, -(convex.R.T @ convex.t_m)), *starts]
+        starts = [convex.inverse(), *starts]
     found = search_candidates(swapped, starts, length_m, max_iter=max_iter)
     back = points_across(lik, found.minima)
     minima = _merge_minima([*cands.minima, *(b for b in back if b.converged)], length_m)

@@ -470,8 +470,8 @@ def solve_window(
             cleaned = bool(fit.range_outliers or fit.bearing_outliers)
             check_p = CLEANED_P if cleaned else INCONSISTENT_P
             check = consistency(lik, best.pose, check_p)
-    if not quick and not cands.ambiguous and (not lik.with_bearings or not np.any(lik.bw)):
-        # range-only: searched from UAV 2's side too
+    range_only = not lik.with_bearings or not np.any(lik.bw)  # bearings absent or all gated out
+    if not quick and not cands.ambiguous and range_only:  # searched from UAV 2's side too
         cands = with_swapped_side(lik, cands, L_m, GRID_STARTS_TOA, convex=Pose(e.R, e.t_m))
         if cands.best is not best:
             best = cands.best
@@ -481,10 +481,9 @@ def solve_window(
     obs = observability(best.fisher_left, L_m)
     laplace = None
     if obs.observable and not cands.ambiguous:
-        # the outer (4-sigma) ring for range-only likelihoods only (bearings absent or all gated out): with
-        # bearings it flags 80 % of the far s3 long-run windows whose NEES is 7.3 (docs/beyond.md)
-        toa_only = not lik.with_bearings or not np.any(lik.bw)
-        laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if toa_only else None)
+        # the outer (4-sigma) ring for range-only likelihoods only: with bearings it flags 80 % of the far s3
+        # long-run windows whose NEES is 7.3 (docs/beyond.md)
+        laplace = laplace_check(lik, best, k_outer=LAPLACE_K_OUTER if range_only else None)
     prof = None
     if laplace is not None and laplace.valid and laplace.ratio < PROFILE_COV_GATE:
         # the profile is clearly flatter than the Gaussian (a banana): publish the profile-likelihood covariance

@@ -274,7 +274,7 @@ class _Track:
             return  # nothing to drop (after every message of every pair: the common case)
         k = n - keep
         if before_ns is not None:
-            k = max(k, min(bisect.bisect_left(self.stamps, before_ns), len(self.stamps) - 1))
+            k = max(k, min(bisect.bisect_left(self.stamps, before_ns), n - 1))
         if k > 0:
             del self.stamps[:k], self.p_m[:k], self.v_mps[:k], self.seg[:k]
 

@@ -68,7 +68,7 @@ def invert(a: PoseEstimate) -> PoseEstimate:
     J[:3, 3:] = -R.T @ hat(t)
     J[3:, 3:] = -R.T
     cov = J @ a.cov_ros @ J.T
-    return PoseEstimate(Pose(R.T, -R.T @ t), 0.5 * (cov + cov.T), a.stamp_ns)
+    return PoseEstimate(a.pose.inverse(), 0.5 * (cov + cov.T), a.stamp_ns)
 
 
 def point_with_covariance(a: PoseEstimate, p_local_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
